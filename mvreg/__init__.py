@@ -1,0 +1,17 @@
+"""mvreg: multi-view 2D/3D rigid X-ray/CT registration (pose regression and refinement) on top of warp_drr.
+
+Sub-modules are imported on demand so that ``import mvreg`` stays cheap and never pulls in warp:
+
+- :mod:`mvreg.se3` — batched SE(3) Exp/Log, composition, inverse, geodesic distances
+- :mod:`mvreg.sampling` — paired-view pose sampling around a reference (PA) pose
+- :mod:`mvreg.data` — the built-in CT phantom, NIfTI CT and landmark loading
+- :mod:`mvreg.model` — the ResNet18 + MLP pose regressor
+- :mod:`mvreg.losses` — NCC and the local / cross-view training losses
+- :mod:`mvreg.metrics` — 3D mTRE, rotation / translation errors
+- :mod:`mvreg.config` — dataclass configuration, TOML / YAML loading
+- :mod:`mvreg.train` — ``python -m mvreg.train``
+"""
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__"]

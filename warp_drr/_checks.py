@@ -1,0 +1,113 @@
+"""Input validation shared by the public API. Every failure names the argument and the problem.
+
+Metadata checks (type, shape, dtype, device) are free. Value checks (finiteness, rigidity, invertibility) read
+data, which on CUDA costs one host synchronisation; callers gather them and run them only when ``check=True``.
+"""
+
+import torch
+
+FLOAT_DTYPES = (torch.float32, torch.float64)
+VOLUME_DTYPES = (torch.float16, torch.float32, torch.float64)
+
+
+def as_tensor(x, name: str, *, device=None, dtype=None) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        t = x
+    else:
+        try:
+            t = torch.as_tensor(x)
+        except Exception as exc:  # numpy arrays, nested lists...
+            raise TypeError(f"{name} must be a torch.Tensor or array-like, got {type(x).__name__}") from exc
+    if dtype is not None or device is not None:
+        t = t.to(device=device if device is not None else t.device, dtype=dtype if dtype is not None else t.dtype)
+    return t
+
+
+def check_volume(volume, name: str = "volume") -> torch.Tensor:
+    if not isinstance(volume, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape (X, Y, Z), got {type(volume).__name__}")
+    if volume.ndim != 3:
+        raise ValueError(f"{name} must have shape (X, Y, Z), got shape {tuple(volume.shape)}")
+    if volume.numel() == 0:
+        raise ValueError(f"{name} is empty: shape {tuple(volume.shape)}")
+    if volume.dtype not in VOLUME_DTYPES:
+        raise TypeError(f"{name} must be float16, float32 or float64, got {volume.dtype}")
+    return volume
+
+
+def check_points(points, name: str) -> torch.Tensor:
+    if not isinstance(points, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape (..., 3) in mm, got {type(points).__name__}")
+    if points.ndim == 0 or points.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., 3) (x, y, z in mm), got shape {tuple(points.shape)}")
+    if points.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name} must be float32 or float64, got {points.dtype}")
+    return points
+
+
+def check_affine_shape(affine: torch.Tensor, name: str = "affine") -> torch.Tensor:
+    if affine.shape != (4, 4):
+        raise ValueError(f"{name} must be a (4, 4) voxel -> world matrix, got shape {tuple(affine.shape)}")
+    if not affine.dtype.is_floating_point:
+        affine = affine.to(torch.float64)
+    return affine
+
+
+def affine_problem(affine: torch.Tensor) -> str | None:
+    """Why a (4, 4) voxel -> world affine is unusable, or None. Reads values (syncs if on CUDA)."""
+    a = affine.detach().to("cpu", torch.float64)
+    if not torch.isfinite(a).all():
+        return "affine contains NaN or Inf"
+    if not torch.allclose(a[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+        return f"affine's last row must be [0, 0, 0, 1], got {a[3].tolist()}"
+    svals = torch.linalg.svdvals(a[:3, :3])
+    if svals.min() <= 1e-9 * max(float(svals.max()), 1e-300):
+        return f"affine is singular (singular values {svals.tolist()})"
+    return None
+
+
+def check_affine(affine) -> torch.Tensor:
+    """Validate a voxel -> world affine completely and return it as a float64 CPU tensor."""
+    a = check_affine_shape(as_tensor(affine, "affine"))
+    problem = affine_problem(a)
+    if problem:
+        raise ValueError(problem)
+    return a.detach().to("cpu", torch.float64)
+
+
+def nonfinite_names(named: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the tensors holding NaN or Inf, with one host synchronisation for all of them."""
+    if not named:
+        return []
+    flags = torch.stack([~torch.isfinite(t.detach()).all() for t in named.values()])
+    bad = flags.cpu().tolist()
+    return [name for name, b in zip(named, bad) if b]
+
+
+def raise_if_nonfinite(named: dict[str, torch.Tensor]) -> None:
+    bad = nonfinite_names(named)
+    if bad:
+        raise ValueError(f"{', '.join(bad)} contain(s) NaN or Inf")
+
+
+def rigid_problem(T: torch.Tensor, name: str, tol: float = 1e-4) -> str | None:
+    """Why a batch of (B, 4, 4) matrices is not proper rigid, or None. Reads values (one sync on CUDA)."""
+    T = T.detach()
+    R = T[..., :3, :3].to(torch.float64)
+    eye = torch.eye(3, dtype=torch.float64, device=T.device)
+    orth_err = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
+    det = torch.linalg.det(R)
+    bottom = T[..., 3, :].to(torch.float64)
+    bottom_err = (bottom - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=T.device)).abs().amax(-1)
+    finite = torch.isfinite(T).flatten(1).all(dim=1) if T.ndim == 3 else torch.isfinite(T).all().reshape(1)
+    stats = torch.stack([(~finite).any().double(), orth_err.max(), det.min(), bottom_err.max()]).cpu().tolist()
+    nonfinite, orth, det_min, bot = stats
+    if nonfinite:
+        return f"{name} contains NaN or Inf"
+    if bot > tol:
+        return f"{name}'s last row must be [0, 0, 0, 1] (error {bot:.3g})"
+    if orth > tol:
+        return f"{name} is not rigid: its rotation part is not orthonormal (max |RᵀR - I| = {orth:.3g})"
+    if det_min < 0:
+        return f"{name} is a reflection (det R = {det_min:.3g}), not a proper rotation"
+    return None

@@ -1,0 +1,202 @@
+"""Line integral of the trilinearly interpolated volume, by the midpoint rule over each ray's own in-volume range.
+
+The continuous volume ``f`` interpolates voxel centres (index coordinates ``c = q - 0.5``) and is clamped to the
+border voxels in the outer half-voxel shell, so it is defined on the same box ``[0, n)`` (shifted index space) as
+Siddon's piecewise-constant volume and both methods agree on a constant volume. A ray clipped to
+``[a_s, a_e]`` gets ``n = max(1, ceil(samples_per_voxel * index-space length))`` samples at
+``a_m = a_s + (m + 1/2) h``, ``h = (a_e - a_s) / n``, and
+
+    S = h * sum_m f(s + a_m d),        I = |t_world - s_world| * S.
+
+Backward by hand (the sample count is data-dependent): with ``u_m = (m + 1/2) / n``,
+``dS/ds = dh/ds * F + h * sum_m [(1 - a_m) grad f_m + (grad f_m . d) ((1 - u_m) da_s/ds + u_m da_e/ds)]``
+and likewise for ``t`` with ``a_m`` in place of ``1 - a_m``; ``dh = (da_e - da_s) / n``.
+"""
+
+import warp as wp
+
+from .geometry import make_geometry
+
+
+def make_trilinear(scalar, storage):
+    """Build (forward, backward) kernels for compute dtype ``scalar`` and volume storage dtype ``storage``."""
+    geo = make_geometry(scalar)
+    vec3 = geo["vec3"]
+    load_point = geo["load_point"]
+    to_index = geo["to_index"]
+    index_grad_to_world = geo["index_grad_to_world"]
+    clip_to_box = geo["clip_to_box"]
+    plane_param_grads = geo["plane_param_grads"]
+
+    @wp.func
+    def cell(c: scalar, n: int):
+        """Lower corner index, upper corner index and fraction along one axis; clamped to the border voxels."""
+        top = scalar(n - 1)
+        inside = c > scalar(0.0) and c < top
+        cc = wp.clamp(c, scalar(0.0), top)
+        i0 = wp.min(int(wp.floor(cc)), wp.max(n - 2, 0))
+        i1 = wp.min(i0 + 1, n - 1)
+        frac = cc - scalar(i0)
+        slope = scalar(0.0)
+        if inside:
+            slope = scalar(1.0)
+        return i0, i1, frac, slope
+
+    @wp.func
+    def corner(vol: wp.array3d(dtype=storage), i: int, j: int, k: int):
+        return scalar(vol[i, j, k])
+
+    def make_march(with_grads: bool):
+        @wp.func
+        def march(
+            vol: wp.array3d(dtype=storage),
+            s: vec3,
+            d: vec3,
+            samples_per_voxel: scalar,
+            vol_grad: wp.array3d(dtype=scalar),
+            vol_weight: scalar,
+            want_vol: int,
+        ):
+            """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * h * weights if asked."""
+            size = vec3(scalar(vol.shape[0]), scalar(vol.shape[1]), scalar(vol.shape[2]))
+            zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+            a_s, a_e, axis_s, axis_e = clip_to_box(s, d, size)
+            if a_s >= a_e:
+                return scalar(0.0), zero3, zero3
+            span = a_e - a_s
+            count = wp.max(int(wp.ceil(samples_per_voxel * span * wp.length(d))), 1)
+            h = span / scalar(count)
+            total = scalar(0.0)
+            g_s = zero3  # sum (1 - a_m) grad f
+            g_t = zero3  # sum a_m grad f
+            d_lo = scalar(0.0)  # sum (1 - u_m) grad f . d
+            d_hi = scalar(0.0)  # sum u_m grad f . d
+            half = scalar(0.5)
+            for m in range(count):
+                u = (scalar(m) + half) / scalar(count)
+                a = a_s + (scalar(m) + half) * h
+                c = s + a * d - vec3(half, half, half)
+                i0, i1, fx, sx = cell(c[0], vol.shape[0])
+                j0, j1, fy, sy = cell(c[1], vol.shape[1])
+                k0, k1, fz, sz = cell(c[2], vol.shape[2])
+                v000 = corner(vol, i0, j0, k0)
+                v100 = corner(vol, i1, j0, k0)
+                v010 = corner(vol, i0, j1, k0)
+                v110 = corner(vol, i1, j1, k0)
+                v001 = corner(vol, i0, j0, k1)
+                v101 = corner(vol, i1, j0, k1)
+                v011 = corner(vol, i0, j1, k1)
+                v111 = corner(vol, i1, j1, k1)
+                one = scalar(1.0)
+                # Interpolate along x, then y, then z.
+                v00 = v000 + fx * (v100 - v000)
+                v10 = v010 + fx * (v110 - v010)
+                v01 = v001 + fx * (v101 - v001)
+                v11 = v011 + fx * (v111 - v011)
+                v0 = v00 + fy * (v10 - v00)
+                v1 = v01 + fy * (v11 - v01)
+                total += v0 + fz * (v1 - v0)
+                if wp.static(with_grads):
+                    dfx = (one - fy) * (one - fz) * (v100 - v000) + fy * (one - fz) * (v110 - v010)
+                    dfx += (one - fy) * fz * (v101 - v001) + fy * fz * (v111 - v011)
+                    dfy = (one - fz) * (v10 - v00) + fz * (v11 - v01)
+                    dfz = v1 - v0
+                    grad_f = vec3(dfx * sx, dfy * sy, dfz * sz)
+                    g_s += (one - a) * grad_f
+                    g_t += a * grad_f
+                    along = wp.dot(grad_f, d)
+                    d_lo += (one - u) * along
+                    d_hi += u * along
+                    if want_vol != 0:
+                        w = vol_weight * h
+                        gx0 = one - fx
+                        gy0 = one - fy
+                        gz0 = one - fz
+                        wp.atomic_add(vol_grad, i0, j0, k0, w * gx0 * gy0 * gz0)
+                        wp.atomic_add(vol_grad, i1, j0, k0, w * fx * gy0 * gz0)
+                        wp.atomic_add(vol_grad, i0, j1, k0, w * gx0 * fy * gz0)
+                        wp.atomic_add(vol_grad, i1, j1, k0, w * fx * fy * gz0)
+                        wp.atomic_add(vol_grad, i0, j0, k1, w * gx0 * gy0 * fz)
+                        wp.atomic_add(vol_grad, i1, j0, k1, w * fx * gy0 * fz)
+                        wp.atomic_add(vol_grad, i0, j1, k1, w * gx0 * fy * fz)
+                        wp.atomic_add(vol_grad, i1, j1, k1, w * fx * fy * fz)
+            gs = zero3
+            gt = zero3
+            if wp.static(with_grads):
+                es, et = plane_param_grads(axis_s, a_s, d)
+                xs, xt = plane_param_grads(axis_e, a_e, d)
+                inv_count = scalar(1.0) / scalar(count)
+                gs = (xs - es) * inv_count * total + h * (g_s + d_lo * es + d_hi * xs)
+                gt = (xt - et) * inv_count * total + h * (g_t + d_lo * et + d_hi * xt)
+            return h * total, gs, gt
+
+        return march
+
+    march_value = make_march(False)
+    march_grads = make_march(True)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def forward(
+        vol: wp.array3d(dtype=storage),
+        inv_affine: wp.array2d(dtype=scalar),
+        src: wp.array2d(dtype=scalar),
+        src_rep: int,
+        src_count: int,
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+        out: wp.array(dtype=scalar),
+    ):
+        ray = wp.tid()
+        s_w = load_point(src, ray, src_rep, src_count)
+        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
+        length = wp.length(t_w - s_w)
+        result = scalar(0.0)
+        if length > scalar(0.0):
+            s = to_index(inv_affine, s_w)
+            d = to_index(inv_affine, t_w) - s
+            total, gs, gt = march_value(vol, s, d, samples_per_voxel, dummy_grad, scalar(0.0), 0)
+            result = length * total
+        out[ray] = result
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def backward(
+        vol: wp.array3d(dtype=storage),
+        inv_affine: wp.array2d(dtype=scalar),
+        src: wp.array2d(dtype=scalar),
+        src_rep: int,
+        src_count: int,
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        samples_per_voxel: scalar,
+        grad_out: wp.array(dtype=scalar),
+        want_rays: int,
+        want_vol: int,
+        grad_src: wp.array2d(dtype=scalar),
+        grad_tgt: wp.array2d(dtype=scalar),
+        grad_vol: wp.array3d(dtype=scalar),
+    ):
+        ray = wp.tid()
+        g = grad_out[ray]
+        s_w = load_point(src, ray, src_rep, src_count)
+        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
+        diff = t_w - s_w
+        length = wp.length(diff)
+        ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        if length > scalar(0.0):
+            s = to_index(inv_affine, s_w)
+            d = to_index(inv_affine, t_w) - s
+            total, gs, gt = march_grads(vol, s, d, samples_per_voxel, grad_vol, g * length, want_vol)
+            u = diff / length
+            ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))
+            dt_w = g * (total * u + length * index_grad_to_world(inv_affine, gt))
+        if want_rays != 0:
+            for c in range(3):
+                grad_src[ray, c] = ds_w[c]
+                grad_tgt[ray, c] = dt_w[c]
+
+    return forward, backward

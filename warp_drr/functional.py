@@ -1,0 +1,121 @@
+"""``project``: line integrals of a voxel volume along source -> target segments (the stateless public op)."""
+
+import math
+
+import torch
+
+from . import _checks
+from ._autograd import ProjectFunction, RayPlan
+
+METHODS = ("siddon", "trilinear")
+
+__all__ = ["project", "METHODS"]
+
+
+def _broadcast_plan(points: torch.Tensor, shape: torch.Size) -> tuple[torch.Tensor, int, int]:
+    """Rows ``(M, 3)`` and ``(rep, count)`` such that ray ``n`` of ``shape`` reads row ``(n // rep) % count``.
+
+    Without a copy when the broadcast dims of ``points`` (left-padded to ``len(shape)``) are 1 outside one
+    contiguous run of full dims: e.g. sources ``(B, 1, 1, 3)`` against targets ``(B, H, W, 3)``, or targets
+    ``(H, W, 3)`` shared by a batch of sources. Other patterns are materialised.
+    """
+    lead = (1,) * (len(shape) - (points.ndim - 1)) + tuple(points.shape[:-1])
+    full = [i for i, (a, b) in enumerate(zip(lead, shape)) if a == b and b != 1]
+    if not full:
+        return points.reshape(1, 3), 1, 1
+    first, last = full[0], full[-1]
+    if all(lead[i] == shape[i] for i in range(first, last + 1)):
+        rep = math.prod(shape[last + 1 :])
+        count = math.prod(shape[first : last + 1])
+        return points.reshape(count, 3), rep, count
+    return points.expand(*shape, 3).reshape(-1, 3), 1, math.prod(shape)
+
+
+def world_to_index(affine: torch.Tensor, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """The (4, 4) index <- world matrix the kernels use, from a float64 (4, 4) voxel -> world affine."""
+    return torch.linalg.inv(affine.to(torch.float64)).to(device=device, dtype=dtype).contiguous()
+
+
+def _check_devices(volume, sources, targets) -> None:
+    devices = {"volume": volume.device, "sources": sources.device, "targets": targets.device}
+    if len(set(devices.values())) > 1:
+        listed = ", ".join(f"{k} on {v}" for k, v in devices.items())
+        raise ValueError(f"all tensors must be on one device, got {listed}")
+    if volume.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"warp_drr runs on cpu or cuda devices, got {volume.device}")
+
+
+def _check_dtypes(volume, sources, targets) -> None:
+    if sources.dtype != targets.dtype:
+        raise TypeError(f"sources ({sources.dtype}) and targets ({targets.dtype}) must share one dtype")
+    if volume.dtype.itemsize > sources.dtype.itemsize:
+        raise TypeError(
+            f"volume is {volume.dtype} but rays are {sources.dtype}: the volume may not be more precise than "
+            "the computation; cast the rays up or the volume down"
+        )
+
+
+def project(
+    volume: torch.Tensor,
+    affine,
+    sources: torch.Tensor,
+    targets: torch.Tensor,
+    *,
+    method: str = "siddon",
+    samples_per_voxel: float = 2.0,
+    check: bool = True,
+    _inv_affine: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Integrate ``volume`` along the segments from ``sources`` to ``targets``.
+
+    Args:
+        volume: ``(X, Y, Z)`` float16/32/64 tensor on CPU or CUDA, indexed like a nibabel data array. Voxel
+            ``(i, j, k)`` is centred at ``affine @ (i, j, k, 1)`` and fills ``index ± ½`` on each axis.
+        affine: ``(4, 4)`` voxel -> world matrix (mm); any invertible affine. Not differentiated.
+        sources, targets: ``(..., 3)`` world points (mm), float32 or float64, broadcast against each other.
+        method: ``"siddon"`` (exact for the piecewise-constant voxel volume) or ``"trilinear"`` (midpoint rule
+            over the trilinearly interpolated volume, on each ray's own in-volume range).
+        samples_per_voxel: trilinear only: samples per voxel length of index-space path (> 0).
+        check: validate values too (NaN/Inf in any input, singular affine). Costs one host synchronisation on
+            CUDA and a pass over the volume; pass ``False`` in hot loops on inputs you have validated.
+
+    Returns:
+        Tensor of the broadcast shape ``(...)``: the integral over the part of each segment inside the volume,
+        in volume units × mm, in the rays' dtype. Differentiable w.r.t. ``volume``, ``sources`` and ``targets``.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not (isinstance(samples_per_voxel, (int, float)) and math.isfinite(samples_per_voxel) and samples_per_voxel > 0):
+        raise ValueError(f"samples_per_voxel must be a positive number, got {samples_per_voxel!r}")
+    volume = _checks.check_volume(volume)
+    sources = _checks.check_points(sources, "sources")
+    targets = _checks.check_points(targets, "targets")
+    _check_devices(volume, sources, targets)
+    _check_dtypes(volume, sources, targets)
+    try:
+        shape = torch.broadcast_shapes(sources.shape[:-1], targets.shape[:-1])
+    except RuntimeError as exc:
+        raise ValueError(
+            f"sources {tuple(sources.shape)} and targets {tuple(targets.shape)} do not broadcast"
+        ) from exc
+    num_rays = math.prod(shape)
+    if num_rays == 0:
+        raise ValueError(f"no rays: the broadcast shape {tuple(shape)} is empty")
+
+    if _inv_affine is None:
+        affine_t = _checks.check_affine_shape(_checks.as_tensor(affine, "affine"))
+        if check:
+            problem = _checks.affine_problem(affine_t)
+            if problem:
+                raise ValueError(problem)
+        inv_affine = world_to_index(affine_t, volume.device, sources.dtype)
+    else:
+        inv_affine = _inv_affine
+    if check:
+        _checks.raise_if_nonfinite({"volume": volume, "sources": sources, "targets": targets})
+
+    src_rows, src_rep, src_count = _broadcast_plan(sources, shape)
+    tgt_rows, tgt_rep, tgt_count = _broadcast_plan(targets, shape)
+    plan = RayPlan(num_rays, src_rep, src_count, tgt_rep, tgt_count, method, float(samples_per_voxel))
+    out = ProjectFunction.apply(volume, inv_affine, src_rows, tgt_rows, plan)
+    return out.reshape(shape)
