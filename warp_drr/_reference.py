@@ -53,8 +53,8 @@ def siddon_reference(volume, affine, sources, targets) -> torch.Tensor:
 def _clip(s, d, sizes):
     lo, hi = 0.0, 1.0
     for axis in range(3):
-        if abs(float(d[axis])) < 1e-12:
-            if not (0.0 <= float(s[axis]) < sizes[axis]):
+        if abs(float(d[axis].detach())) < 1e-12:
+            if not (0.0 <= float(s[axis].detach()) < sizes[axis]):
                 return None
             continue
         a0 = (0.0 - s[axis]) / d[axis]
@@ -91,12 +91,12 @@ def trilinear_reference(volume, affine, sources, targets, samples_per_voxel: flo
     d = t - s
     out = []
     for r in range(s.shape[0]):
-        clipped = _clip(s[r], d[r], volume.shape) if float(length[r]) > 0 else None
+        clipped = _clip(s[r], d[r], volume.shape) if float(length[r].detach()) > 0 else None
         if clipped is None:
             out.append(torch.zeros((), dtype=s.dtype) + 0.0 * s[r].sum() + 0.0 * t[r].sum())
             continue
         lo, hi = clipped
-        count = max(int(math.ceil(samples_per_voxel * float(hi - lo) * float(torch.linalg.norm(d[r])))), 1)
+        count = max(int(math.ceil(samples_per_voxel * float((hi - lo).detach()) * float(torch.linalg.norm(d[r].detach())))), 1)
         h = (hi - lo) / count
         m = torch.arange(count, dtype=s.dtype)
         a = lo + (m + 0.5) * h
