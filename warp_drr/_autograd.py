@@ -5,6 +5,8 @@ world -> index matrix, and source/target *rows* ``(M, 3)`` with a broadcast rule
 row ``(n // rep) % count``. The output is one line integral per ray, ``(N,)``.
 """
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -60,15 +62,49 @@ def _dummy2d(device: torch.device, dtype: torch.dtype) -> wp.array:
     return _wp(_dummies[key])
 
 
-def _launch(kernel, num: int, inputs: list, device: torch.device) -> None:
+# Warp runs a CPU launch on one thread. Rays are independent, so large CPU launches are split into chunks run by
+# a thread pool (ctypes releases the GIL inside the kernel). Not for scatters: Warp's CPU atomics are plain adds.
+_CPU_CHUNK_MIN_RAYS = 4096
+_cpu_pool: ThreadPoolExecutor | None = None
+_cpu_pool_lock = threading.Lock()
+_loaded_cpu_kernels: set = set()
+
+
+def _cpu_threads() -> int:
+    return max(1, torch.get_num_threads())
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _cpu_pool
+    with _cpu_pool_lock:
+        if _cpu_pool is None or _cpu_pool._max_workers != _cpu_threads():
+            _cpu_pool = ThreadPoolExecutor(max_workers=_cpu_threads(), thread_name_prefix="warp_drr")
+        return _cpu_pool
+
+
+def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok: bool = True) -> None:
+    """Launch ``kernel`` over rays ``0 .. num-1`` (its last argument is the ray offset)."""
     _ensure_warp()
     wp_device = wp.device_from_torch(device)
     if device.type == "cuda":
         # Same stream as the surrounding torch work: no race and no host synchronisation.
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=num, inputs=inputs, device=wp_device, stream=stream)
-    else:
-        wp.launch(kernel, dim=num, inputs=inputs, device=wp_device)
+        wp.launch(kernel, dim=num, inputs=inputs + [0], device=wp_device, stream=stream)
+        return
+    threads = _cpu_threads() if threads_ok else 1
+    if threads == 1 or num < _CPU_CHUNK_MIN_RAYS or kernel not in _loaded_cpu_kernels:
+        # The first launch of a kernel compiles/loads its module: keep that on one thread.
+        wp.launch(kernel, dim=num, inputs=inputs + [0], device=wp_device)
+        _loaded_cpu_kernels.add(kernel)
+        return
+    bounds = [num * i // threads for i in range(threads + 1)]
+    futures = [
+        _pool().submit(wp.launch, kernel, dim=hi - lo, inputs=inputs + [lo], device=wp_device)
+        for lo, hi in zip(bounds[:-1], bounds[1:])
+        if hi > lo
+    ]
+    for f in futures:
+        f.result()
 
 
 def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
@@ -138,7 +174,7 @@ class ProjectFunction(torch.autograd.Function):
         if plan.method == "trilinear":
             inputs.append(plan.samples_per_voxel)
         inputs += [_wp(grad_out), int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
-        _launch(backward_kernel, plan.num_rays, inputs, device)
+        _launch(backward_kernel, plan.num_rays, inputs, device, threads_ok=not want_vol)
         d_volume = grad_vol.to(volume.dtype) if want_vol else None
         d_src = _sum_rows(grad_src, plan.src_rep, plan.src_count) if want_src else None
         d_tgt = _sum_rows(grad_tgt, plan.tgt_rep, plan.tgt_count) if want_tgt else None

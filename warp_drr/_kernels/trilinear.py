@@ -148,8 +148,9 @@ def make_trilinear(scalar, storage):
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
+        ray_offset: int,
     ):
-        ray = wp.tid()
+        ray = wp.tid() + ray_offset
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
         length = wp.length(t_w - s_w)
@@ -178,8 +179,9 @@ def make_trilinear(scalar, storage):
         grad_src: wp.array2d(dtype=scalar),
         grad_tgt: wp.array2d(dtype=scalar),
         grad_vol: wp.array3d(dtype=scalar),
+        ray_offset: int,
     ):
-        ray = wp.tid()
+        ray = wp.tid() + ray_offset
         g = grad_out[ray]
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
