@@ -29,6 +29,8 @@ class RayPlan:
     tgt_count: int
     method: str
     samples_per_voxel: float
+    grid_h: int = 1  # rays form groups of grid_h x grid_w pixels (the last two broadcast dims)
+    grid_w: int = 1
 
 
 _initialized = False
@@ -107,6 +109,12 @@ def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok:
         f.result()
 
 
+def _fast_axis(volume: torch.Tensor) -> int:
+    """The volume axis with the smallest memory stride (ignoring axes of size 1)."""
+    strides = [st if n > 1 else float("inf") for st, n in zip(volume.stride(), volume.shape)]
+    return int(min(range(3), key=lambda a: strides[a]))
+
+
 def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
     """Reduce per-ray gradients (N, 3) to the rows they were read from (count, 3)."""
     outer = per_ray.shape[0] // (rep * count)
@@ -132,7 +140,7 @@ class ProjectFunction(torch.autograd.Function):
         ]
         if plan.method == "trilinear":
             inputs.append(plan.samples_per_voxel)
-        inputs += [_dummy3d(device, src_rows.dtype), _wp(out)]
+        inputs += [_dummy3d(device, src_rows.dtype), _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume)]
         _launch(forward_kernel, plan.num_rays, inputs, device)
         ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows)
         ctx.plan = plan
@@ -174,6 +182,7 @@ class ProjectFunction(torch.autograd.Function):
         if plan.method == "trilinear":
             inputs.append(plan.samples_per_voxel)
         inputs += [_wp(grad_out), int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
+        inputs += [plan.grid_h, plan.grid_w, _fast_axis(volume)]
         _launch(backward_kernel, plan.num_rays, inputs, device, threads_ok=not want_vol)
         d_volume = grad_vol.to(volume.dtype) if want_vol else None
         d_src = _sum_rows(grad_src, plan.src_rep, plan.src_count) if want_src else None

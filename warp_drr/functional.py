@@ -116,6 +116,9 @@ def project(
 
     src_rows, src_rep, src_count = _broadcast_plan(sources, shape)
     tgt_rows, tgt_rep, tgt_count = _broadcast_plan(targets, shape)
-    plan = RayPlan(num_rays, src_rep, src_count, tgt_rep, tgt_count, method, float(samples_per_voxel))
+    grid_h, grid_w = (shape[-2], shape[-1]) if len(shape) >= 2 else (1, num_rays)
+    plan = RayPlan(
+        num_rays, src_rep, src_count, tgt_rep, tgt_count, method, float(samples_per_voxel), grid_h, grid_w
+    )
     out = ProjectFunction.apply(volume, inv_affine, src_rows, tgt_rows, plan)
     return out.reshape(shape)

@@ -23,9 +23,22 @@ def _pose(angle=0.3, axis=(0.1, 0.05, 1.0), source=(2.0, -1.0, -250.0), dtype=to
     return T.to(dtype)
 
 
-def test_forward_shape_and_rays_follow_the_conventions():
+def _side_view():
+    """Camera looking along world +x with image rows along world +z (the volume's fastest memory axis)."""
+    T = torch.eye(4)
+    # Columns are the camera axes in world: x -> world -y, y (rows) -> world -z, z (view) -> world +x.
+    T[:3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    T[:3, 3] = torch.tensor([-250.0, 1.0, -2.0])
+    return T
+
+
+@pytest.mark.parametrize("view", ["front", "side"])
+def test_forward_shape_and_rays_follow_the_conventions(view):
     drr, vol, affine, det = _scene()
-    T = torch.stack([_pose(0.1), _pose(-0.2, source=(0.0, 8.0, -240.0))])
+    if view == "front":
+        T = torch.stack([_pose(0.1), _pose(-0.2, source=(0.0, 8.0, -240.0))])
+    else:
+        T = torch.stack([_side_view(), _side_view() @ _pose(0.1, source=(0.0, 0.0, 0.0))])
     img = drr(T)
     assert img.shape == (2, 1, det.height, det.width) and img.dtype == torch.float32
     assert (img > 0).float().mean() > 0.5  # the volume fills most of the view

@@ -41,6 +41,43 @@ def make_geometry(scalar):
         )
 
     @wp.func
+    def ray_for_thread(
+        tid: int,
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
+        inv_affine: wp.array2d(dtype=scalar),
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+    ):
+        """Map a thread to a ray so that consecutive threads walk neighbouring rays through neighbouring memory.
+
+        Rays form groups of ``grid_h x grid_w`` pixels (an image). Within a group, threads run along whichever
+        image axis (columns or rows) is better aligned with the volume's fastest-varying memory axis: adjacent
+        lanes then read adjacent addresses (coalesced on CUDA, cache-line reuse on CPU). The choice is made from
+        the group's own corner pixels, so it follows each pose without a host round trip.
+        """
+        per_group = grid_h * grid_w
+        group = tid // per_group
+        local = tid - group * per_group
+        base = group * per_group
+        ray = tid
+        if grid_h > 1 and grid_w > 1:
+            t00 = to_index(inv_affine, load_point(tgt, base, tgt_rep, tgt_count))
+            t01 = to_index(inv_affine, load_point(tgt, base + grid_w - 1, tgt_rep, tgt_count))
+            t10 = to_index(inv_affine, load_point(tgt, base + (grid_h - 1) * grid_w, tgt_rep, tgt_count))
+            along_cols = t01 - t00
+            along_rows = t10 - t00
+            col_align = wp.abs(along_cols[fast_axis]) / (wp.length(along_cols) + tiny)
+            row_align = wp.abs(along_rows[fast_axis]) / (wp.length(along_rows) + tiny)
+            if row_align > col_align:
+                row = local % grid_h
+                col = local // grid_h
+                ray = base + row * grid_w + col
+        return ray
+
+    @wp.func
     def clip_to_box(s: vec3, d: vec3, size: vec3):
         """Clip the segment s + a d, a in [0, 1], to the box [0, size).
 
@@ -84,6 +121,7 @@ def make_geometry(scalar):
         "tiny": tiny,
         "load_point": load_point,
         "to_index": to_index,
+        "ray_for_thread": ray_for_thread,
         "index_grad_to_world": index_grad_to_world,
         "clip_to_box": clip_to_box,
         "plane_param_grads": plane_param_grads,

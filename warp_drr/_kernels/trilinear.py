@@ -24,6 +24,7 @@ def make_trilinear(scalar, storage):
     vec3 = geo["vec3"]
     load_point = geo["load_point"]
     to_index = geo["to_index"]
+    ray_for_thread = geo["ray_for_thread"]
     index_grad_to_world = geo["index_grad_to_world"]
     clip_to_box = geo["clip_to_box"]
     plane_param_grads = geo["plane_param_grads"]
@@ -148,9 +149,12 @@ def make_trilinear(scalar, storage):
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
         ray_offset: int,
     ):
-        ray = wp.tid() + ray_offset
+        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
         length = wp.length(t_w - s_w)
@@ -179,9 +183,12 @@ def make_trilinear(scalar, storage):
         grad_src: wp.array2d(dtype=scalar),
         grad_tgt: wp.array2d(dtype=scalar),
         grad_vol: wp.array3d(dtype=scalar),
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
         ray_offset: int,
     ):
-        ray = wp.tid() + ray_offset
+        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
         g = grad_out[ray]
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
