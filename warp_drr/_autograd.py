@@ -115,6 +115,13 @@ def _fast_axis(volume: torch.Tensor) -> int:
     return int(min(range(3), key=lambda a: strides[a]))
 
 
+def _volume_args(volume: torch.Tensor) -> list:
+    """The volume as (flat storage array, shape, element strides): kernels address voxels by offset."""
+    span = 1 + sum((n - 1) * st for n, st in zip(volume.shape, volume.stride()))
+    flat = volume.as_strided((span,), (1,))
+    return [_wp(flat), wp.vec3i(*volume.shape), wp.vec3i(*volume.stride())]
+
+
 def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
     """Reduce per-ray gradients (N, 3) to the rows they were read from (count, 3)."""
     outer = per_ray.shape[0] // (rep * count)
@@ -128,8 +135,7 @@ class ProjectFunction(torch.autograd.Function):
         forward_kernel, _ = get_kernels(plan.method, scalar, _WP_STORAGE[volume.dtype])
         device = volume.device
         out = torch.empty(plan.num_rays, device=device, dtype=src_rows.dtype)
-        inputs = [
-            _wp(volume),
+        inputs = _volume_args(volume) + [
             _wp(inv_affine),
             _wp(src_rows),
             plan.src_rep,
@@ -169,8 +175,7 @@ class ProjectFunction(torch.autograd.Function):
             wp_vol = _wp(grad_vol)
         else:
             wp_vol = _dummy3d(device, dtype)
-        inputs = [
-            _wp(volume),
+        inputs = _volume_args(volume) + [
             _wp(inv_affine),
             _wp(src_rows),
             plan.src_rep,

@@ -62,3 +62,16 @@ def test_half_precision_storage_accumulates_in_float32():
     assert half.dtype == torch.float32
     torch.testing.assert_close(half, exact_half, rtol=1e-5, atol=1e-5)  # only storage is rounded
     torch.testing.assert_close(half, full, rtol=2e-3, atol=2e-3)
+
+
+@pytest.mark.parametrize("method", warp_drr.METHODS)
+def test_strided_volume_equals_contiguous(method):
+    """Kernels address voxels by the tensor's strides: a permuted or sliced view needs no copy."""
+    vol, affine, s, t = _inputs(torch.float32, seed=14)
+    base = torch.rand(SHAPE[2], SHAPE[0], SHAPE[1] * 2, generator=torch.Generator().manual_seed(1))
+    view = base.permute(1, 2, 0)[:, ::2, :]  # shape SHAPE, non-contiguous
+    assert view.shape == SHAPE and not view.is_contiguous()
+    torch.testing.assert_close(
+        warp_drr.project(view, affine, s, t, method=method),
+        warp_drr.project(view.contiguous(), affine, s, t, method=method),
+    )

@@ -33,18 +33,26 @@ def make_siddon(scalar, storage):
     def make_traverse(with_grads: bool):
         @wp.func
         def traverse(
-            vol: wp.array3d(dtype=storage),
+            vol: wp.array(dtype=storage),
+            shape: wp.vec3i,
+            strides: wp.vec3i,
             s: vec3,
             d: vec3,
             vol_grad: wp.array3d(dtype=scalar),
             vol_weight: scalar,
             want_vol: int,
         ):
-            """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * segment into vol_grad if asked."""
-            size = vec3(scalar(vol.shape[0]), scalar(vol.shape[1]), scalar(vol.shape[2]))
+            """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * segment into vol_grad if asked.
+
+            ``vol`` is the volume's storage as a flat array read at ``i*strides[0] + j*strides[1] + k*strides[2]``;
+            the loop keeps that offset up to date instead of recomputing it, and keeps each axis in its own
+            scalars (dynamically indexed local vectors would live in slow local memory on CUDA).
+            """
+            size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
             total = scalar(0.0)
-            gs = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
-            gt = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+            zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+            gs = zero3
+            gt = zero3
             a_enter, a_exit, enter_axis, exit_axis = clip_to_box(s, d, size)
             if a_enter >= a_exit:
                 return total, gs, gt
@@ -56,48 +64,62 @@ def make_siddon(scalar, storage):
             next_a = vec3(big, big, big)
             delta_a = vec3(big, big, big)
             for axis in range(3):
-                n_axis = vol.shape[axis]
+                n_axis = shape[axis]
                 if d[axis] > tiny:
-                    i = int(wp.floor(p0[axis]))
-                    i = wp.clamp(i, 0, n_axis - 1)
+                    i = wp.clamp(int(wp.floor(p0[axis])), 0, n_axis - 1)
                     idx[axis] = i
                     step_dir[axis] = 1
                     next_a[axis] = (scalar(i + 1) - s[axis]) / d[axis]
                     delta_a[axis] = scalar(1.0) / d[axis]
                 elif d[axis] < -tiny:
-                    i = int(wp.ceil(p0[axis])) - 1
-                    i = wp.clamp(i, 0, n_axis - 1)
+                    i = wp.clamp(int(wp.ceil(p0[axis])) - 1, 0, n_axis - 1)
                     idx[axis] = i
                     step_dir[axis] = -1
                     next_a[axis] = (scalar(i) - s[axis]) / d[axis]
                     delta_a[axis] = scalar(-1.0) / d[axis]
                 else:
-                    i = int(wp.floor(p0[axis]))
-                    idx[axis] = wp.clamp(i, 0, n_axis - 1)
+                    idx[axis] = wp.clamp(int(wp.floor(p0[axis])), 0, n_axis - 1)
+            ix, iy, iz = idx[0], idx[1], idx[2]
+            nxa, nya, nza = next_a[0], next_a[1], next_a[2]
+            dxa, dya, dza = delta_a[0], delta_a[1], delta_a[2]
+            offset = ix * strides[0] + iy * strides[1] + iz * strides[2]
+            off_x = step_dir[0] * strides[0]
+            off_y = step_dir[1] * strides[1]
+            off_z = step_dir[2] * strides[2]
 
-            value = scalar(vol[idx[0], idx[1], idx[2]])
+            value = scalar(vol[offset])
             if wp.static(with_grads):
                 # Entry boundary: outside (0) before, first voxel after.
                 es, et = plane_param_grads(enter_axis, a_enter, d)
                 gs -= value * es
                 gt -= value * et
+            # Per-axis accumulators of (V_before - V_after) for the crossing-parameter gradients:
+            #   dS/ds_x += c (a - 1) / d_x,  dS/dt_x += -c a / d_x
+            cx_s = scalar(0.0)
+            cy_s = scalar(0.0)
+            cz_s = scalar(0.0)
+            cx_t = scalar(0.0)
+            cy_t = scalar(0.0)
+            cz_t = scalar(0.0)
 
             a = a_enter
-            max_steps = vol.shape[0] + vol.shape[1] + vol.shape[2] + 3
+            max_steps = shape[0] + shape[1] + shape[2] + 3
             for _step in range(max_steps):
                 axis = int(0)
-                if next_a[1] < next_a[axis]:
+                a_next = nxa
+                if nya < a_next:
                     axis = 1
-                if next_a[2] < next_a[axis]:
+                    a_next = nya
+                if nza < a_next:
                     axis = 2
-                a_next = next_a[axis]
+                    a_next = nza
                 if a_next >= a_exit:
                     # Last segment ends at the exit boundary: last voxel before, outside (0) after.
                     seg = a_exit - a
                     total += seg * value
                     if wp.static(with_grads):
                         if want_vol != 0:
-                            wp.atomic_add(vol_grad, idx[0], idx[1], idx[2], vol_weight * seg)
+                            wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
                         xs, xt = plane_param_grads(exit_axis, a_exit, d)
                         gs += value * xs
                         gt += value * xt
@@ -106,22 +128,53 @@ def make_siddon(scalar, storage):
                 total += seg * value
                 if wp.static(with_grads):
                     if want_vol != 0:
-                        wp.atomic_add(vol_grad, idx[0], idx[1], idx[2], vol_weight * seg)
-                idx[axis] = idx[axis] + step_dir[axis]
-                inside = idx[axis] >= 0 and idx[axis] < vol.shape[axis]
+                        wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
+                inside = bool(True)
+                if axis == 0:
+                    ix += step_dir[0]
+                    offset += off_x
+                    nxa += dxa
+                    inside = ix >= 0 and ix < shape[0]
+                elif axis == 1:
+                    iy += step_dir[1]
+                    offset += off_y
+                    nya += dya
+                    inside = iy >= 0 and iy < shape[1]
+                else:
+                    iz += step_dir[2]
+                    offset += off_z
+                    nza += dza
+                    inside = iz >= 0 and iz < shape[2]
                 after = scalar(0.0)
                 if inside:
-                    after = scalar(vol[idx[0], idx[1], idx[2]])
+                    after = scalar(vol[offset])
                 if wp.static(with_grads):
-                    cs, ct = plane_param_grads(axis, a_next, d)
-                    gs += (value - after) * cs
-                    gt += (value - after) * ct
+                    jump = value - after
+                    if axis == 0:
+                        cx_s += jump * (a_next - scalar(1.0))
+                        cx_t -= jump * a_next
+                    elif axis == 1:
+                        cy_s += jump * (a_next - scalar(1.0))
+                        cy_t -= jump * a_next
+                    else:
+                        cz_s += jump * (a_next - scalar(1.0))
+                        cz_t -= jump * a_next
                 if not inside:
                     # Left through a face a rounding error away from a_exit: that crossing was the exit.
                     break
                 value = after
                 a = wp.max(a, a_next)
-                next_a[axis] = next_a[axis] + delta_a[axis]
+            if wp.static(with_grads):
+                # Axes with no crossings have zero accumulators; guard the division for parallel axes.
+                if wp.abs(d[0]) > tiny:
+                    gs[0] += cx_s / d[0]
+                    gt[0] += cx_t / d[0]
+                if wp.abs(d[1]) > tiny:
+                    gs[1] += cy_s / d[1]
+                    gt[1] += cy_t / d[1]
+                if wp.abs(d[2]) > tiny:
+                    gs[2] += cz_s / d[2]
+                    gt[2] += cz_t / d[2]
             return total, gs, gt
 
         return traverse
@@ -131,7 +184,9 @@ def make_siddon(scalar, storage):
 
     @wp.kernel(enable_backward=False, module="unique")
     def forward(
-        vol: wp.array3d(dtype=storage),
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
         inv_affine: wp.array2d(dtype=scalar),
         src: wp.array2d(dtype=scalar),
         src_rep: int,
@@ -154,13 +209,15 @@ def make_siddon(scalar, storage):
         if length > scalar(0.0):
             s = to_index(inv_affine, s_w)
             d = to_index(inv_affine, t_w) - s
-            total, gs, gt = traverse_value(vol, s, d, dummy_grad, scalar(0.0), 0)
+            total, gs, gt = traverse_value(vol, shape, strides, s, d, dummy_grad, scalar(0.0), 0)
             result = length * total
         out[ray] = result
 
     @wp.kernel(enable_backward=False, module="unique")
     def backward(
-        vol: wp.array3d(dtype=storage),
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
         inv_affine: wp.array2d(dtype=scalar),
         src: wp.array2d(dtype=scalar),
         src_rep: int,
@@ -190,7 +247,7 @@ def make_siddon(scalar, storage):
         if length > scalar(0.0):
             s = to_index(inv_affine, s_w)
             d = to_index(inv_affine, t_w) - s
-            total, gs, gt = traverse_grads(vol, s, d, grad_vol, g * length, want_vol)
+            total, gs, gt = traverse_grads(vol, shape, strides, s, d, grad_vol, g * length, want_vol)
             # I = |t - s| S:  dI/ds = -S u + |t - s| M^T dS/ds_index,  u = (t - s) / |t - s|
             u = diff / length
             ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))

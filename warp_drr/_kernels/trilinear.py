@@ -44,13 +44,15 @@ def make_trilinear(scalar, storage):
         return i0, i1, frac, slope
 
     @wp.func
-    def corner(vol: wp.array3d(dtype=storage), i: int, j: int, k: int):
-        return scalar(vol[i, j, k])
+    def corner(vol: wp.array(dtype=storage), strides: wp.vec3i, i: int, j: int, k: int):
+        return scalar(vol[i * strides[0] + j * strides[1] + k * strides[2]])
 
     def make_march(with_grads: bool):
         @wp.func
         def march(
-            vol: wp.array3d(dtype=storage),
+            vol: wp.array(dtype=storage),
+            shape: wp.vec3i,
+            strides: wp.vec3i,
             s: vec3,
             d: vec3,
             samples_per_voxel: scalar,
@@ -59,7 +61,7 @@ def make_trilinear(scalar, storage):
             want_vol: int,
         ):
             """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * h * weights if asked."""
-            size = vec3(scalar(vol.shape[0]), scalar(vol.shape[1]), scalar(vol.shape[2]))
+            size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
             zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
             a_s, a_e, axis_s, axis_e = clip_to_box(s, d, size)
             if a_s >= a_e:
@@ -77,17 +79,17 @@ def make_trilinear(scalar, storage):
                 u = (scalar(m) + half) / scalar(count)
                 a = a_s + (scalar(m) + half) * h
                 c = s + a * d - vec3(half, half, half)
-                i0, i1, fx, sx = cell(c[0], vol.shape[0])
-                j0, j1, fy, sy = cell(c[1], vol.shape[1])
-                k0, k1, fz, sz = cell(c[2], vol.shape[2])
-                v000 = corner(vol, i0, j0, k0)
-                v100 = corner(vol, i1, j0, k0)
-                v010 = corner(vol, i0, j1, k0)
-                v110 = corner(vol, i1, j1, k0)
-                v001 = corner(vol, i0, j0, k1)
-                v101 = corner(vol, i1, j0, k1)
-                v011 = corner(vol, i0, j1, k1)
-                v111 = corner(vol, i1, j1, k1)
+                i0, i1, fx, sx = cell(c[0], shape[0])
+                j0, j1, fy, sy = cell(c[1], shape[1])
+                k0, k1, fz, sz = cell(c[2], shape[2])
+                v000 = corner(vol, strides, i0, j0, k0)
+                v100 = corner(vol, strides, i1, j0, k0)
+                v010 = corner(vol, strides, i0, j1, k0)
+                v110 = corner(vol, strides, i1, j1, k0)
+                v001 = corner(vol, strides, i0, j0, k1)
+                v101 = corner(vol, strides, i1, j0, k1)
+                v011 = corner(vol, strides, i0, j1, k1)
+                v111 = corner(vol, strides, i1, j1, k1)
                 one = scalar(1.0)
                 # Interpolate along x, then y, then z.
                 v00 = v000 + fx * (v100 - v000)
@@ -138,7 +140,9 @@ def make_trilinear(scalar, storage):
 
     @wp.kernel(enable_backward=False, module="unique")
     def forward(
-        vol: wp.array3d(dtype=storage),
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
         inv_affine: wp.array2d(dtype=scalar),
         src: wp.array2d(dtype=scalar),
         src_rep: int,
@@ -162,13 +166,15 @@ def make_trilinear(scalar, storage):
         if length > scalar(0.0):
             s = to_index(inv_affine, s_w)
             d = to_index(inv_affine, t_w) - s
-            total, gs, gt = march_value(vol, s, d, samples_per_voxel, dummy_grad, scalar(0.0), 0)
+            total, gs, gt = march_value(vol, shape, strides, s, d, samples_per_voxel, dummy_grad, scalar(0.0), 0)
             result = length * total
         out[ray] = result
 
     @wp.kernel(enable_backward=False, module="unique")
     def backward(
-        vol: wp.array3d(dtype=storage),
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
         inv_affine: wp.array2d(dtype=scalar),
         src: wp.array2d(dtype=scalar),
         src_rep: int,
@@ -199,7 +205,7 @@ def make_trilinear(scalar, storage):
         if length > scalar(0.0):
             s = to_index(inv_affine, s_w)
             d = to_index(inv_affine, t_w) - s
-            total, gs, gt = march_grads(vol, s, d, samples_per_voxel, grad_vol, g * length, want_vol)
+            total, gs, gt = march_grads(vol, shape, strides, s, d, samples_per_voxel, grad_vol, g * length, want_vol)
             u = diff / length
             ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))
             dt_w = g * (total * u + length * index_grad_to_world(inv_affine, gt))
