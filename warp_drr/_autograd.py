@@ -91,7 +91,7 @@ def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok:
     if device.type == "cuda":
         # Same stream as the surrounding torch work: no race and no host synchronisation.
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=num, inputs=inputs + [0], device=wp_device, stream=stream)
+        wp.launch(kernel, dim=num, inputs=inputs + [0], device=wp_device, stream=stream, block_dim=CUDA_BLOCK_DIM)
         return
     threads = _cpu_threads() if threads_ok else 1
     if threads == 1 or num < _CPU_CHUNK_MIN_RAYS or kernel not in _loaded_cpu_kernels:
@@ -109,8 +109,15 @@ def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok:
         f.result()
 
 
+# Launch tuning, read at each launch (benchmarks/kernel_tuning.py compares the settings).
+ADAPTIVE_LANES = True  # map lanes along the image axis aligned with the volume's fastest memory axis
+CUDA_BLOCK_DIM = 256
+
+
 def _fast_axis(volume: torch.Tensor) -> int:
-    """The volume axis with the smallest memory stride (ignoring axes of size 1)."""
+    """The volume axis with the smallest memory stride (ignoring axes of size 1); -1 disables lane mapping."""
+    if not ADAPTIVE_LANES:
+        return -1
     strides = [st if n > 1 else float("inf") for st, n in zip(volume.stride(), volume.shape)]
     return int(min(range(3), key=lambda a: strides[a]))
 

@@ -56,14 +56,15 @@ def make_geometry(scalar):
         Rays form groups of ``grid_h x grid_w`` pixels (an image). Within a group, threads run along whichever
         image axis (columns or rows) is better aligned with the volume's fastest-varying memory axis: adjacent
         lanes then read adjacent addresses (coalesced on CUDA, cache-line reuse on CPU). The choice is made from
-        the group's own corner pixels, so it follows each pose without a host round trip.
+        the group's own corner pixels, so it follows each pose without a host round trip. ``fast_axis < 0``
+        keeps the plain row-major order.
         """
         per_group = grid_h * grid_w
         group = tid // per_group
         local = tid - group * per_group
         base = group * per_group
         ray = tid
-        if grid_h > 1 and grid_w > 1:
+        if grid_h > 1 and grid_w > 1 and fast_axis >= 0:
             t00 = to_index(inv_affine, load_point(tgt, base, tgt_rep, tgt_count))
             t01 = to_index(inv_affine, load_point(tgt, base + grid_w - 1, tgt_rep, tgt_count))
             t10 = to_index(inv_affine, load_point(tgt, base + (grid_h - 1) * grid_w, tgt_rep, tgt_count))
