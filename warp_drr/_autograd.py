@@ -1,8 +1,9 @@
-"""torch.autograd.Function around the Warp kernels: launches on torch's current stream, honours needs_input_grad.
+"""torch.autograd.Functions around the Warp kernels: launch on torch's current stream, honour needs_input_grad.
 
-Inputs arrive validated and in kernel layout (see ``functional.project``): a volume ``(X, Y, Z)``, a ``(4, 4)``
-world -> index matrix, and source/target *rows* ``(M, 3)`` with a broadcast rule ``(rep, count)``: ray ``n`` reads
-row ``(n // rep) % count``. The output is one line integral per ray, ``(N,)``.
+Inputs arrive validated and in kernel layout: a volume ``(X, Y, Z)`` (any strides) and a ``(4, 4)`` index <- world
+matrix, plus either source/target *rows* ``(M, 3)`` with a broadcast rule ``(rep, count)`` — ray ``n`` reads row
+``(n // rep) % count`` (``ProjectFunction``, see ``functional.project``) — or poses and intrinsics from which the
+kernel makes each pixel's ray (``RenderFunction``, see ``module.DRR``). Outputs are one line integral per ray.
 """
 
 import threading
@@ -135,13 +136,35 @@ def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
     return per_ray.view(outer, count, rep, 3).sum(dim=(0, 2))
 
 
+def _kernels(method: str, dtype: torch.dtype, volume: torch.Tensor) -> dict:
+    return get_kernels(method, _WP_SCALAR[dtype], _WP_STORAGE[volume.dtype])
+
+
+def _grad_buffers(num_rays: int, volume: torch.Tensor, dtype: torch.dtype, want_rays: bool, want_vol: bool):
+    """Per-ray source/target gradient buffers and the volume gradient, or dummies for what is not wanted."""
+    device = volume.device
+    grads = {"src": None, "tgt": None, "vol": None}
+    if want_rays:
+        grads["src"] = torch.empty((num_rays, 3), device=device, dtype=dtype)
+        grads["tgt"] = torch.empty((num_rays, 3), device=device, dtype=dtype)
+        wp_src, wp_tgt = _wp(grads["src"]), _wp(grads["tgt"])
+    else:
+        wp_src = wp_tgt = _dummy2d(device, dtype)
+    if want_vol:
+        grads["vol"] = torch.zeros(volume.shape, device=device, dtype=dtype)
+        wp_vol = _wp(grads["vol"])
+    else:
+        wp_vol = _dummy3d(device, dtype)
+    return grads, [int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
+
+
 class ProjectFunction(torch.autograd.Function):
+    """Line integrals along segments: ``(volume, index_from_world, src_rows, tgt_rows, plan) -> (N,)``."""
+
     @staticmethod
     def forward(ctx, volume, inv_affine, src_rows, tgt_rows, plan: RayPlan):
-        scalar = _WP_SCALAR[src_rows.dtype]
-        forward_kernel, _ = get_kernels(plan.method, scalar, _WP_STORAGE[volume.dtype])
-        device = volume.device
-        out = torch.empty(plan.num_rays, device=device, dtype=src_rows.dtype)
+        device, dtype = volume.device, src_rows.dtype
+        out = torch.empty(plan.num_rays, device=device, dtype=dtype)
         inputs = _volume_args(volume) + [
             _wp(inv_affine),
             _wp(src_rows),
@@ -150,11 +173,14 @@ class ProjectFunction(torch.autograd.Function):
             _wp(tgt_rows),
             plan.tgt_rep,
             plan.tgt_count,
+            plan.samples_per_voxel,
+            _dummy3d(device, dtype),
+            _wp(out),
+            plan.grid_h,
+            plan.grid_w,
+            _fast_axis(volume),
         ]
-        if plan.method == "trilinear":
-            inputs.append(plan.samples_per_voxel)
-        inputs += [_dummy3d(device, src_rows.dtype), _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume)]
-        _launch(forward_kernel, plan.num_rays, inputs, device)
+        _launch(_kernels(plan.method, dtype, volume)["project_forward"], plan.num_rays, inputs, device)
         ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows)
         ctx.plan = plan
         return out
@@ -165,23 +191,11 @@ class ProjectFunction(torch.autograd.Function):
         plan: RayPlan = ctx.plan
         want_vol = ctx.needs_input_grad[0]
         want_src, want_tgt = ctx.needs_input_grad[2], ctx.needs_input_grad[3]
-        want_rays = want_src or want_tgt
-        if not (want_vol or want_rays):
+        if not (want_vol or want_src or want_tgt):
             return None, None, None, None, None
-        dtype, device = src_rows.dtype, volume.device
-        _, backward_kernel = get_kernels(plan.method, _WP_SCALAR[dtype], _WP_STORAGE[volume.dtype])
+        dtype = src_rows.dtype
         grad_out = grad_out.to(dtype).contiguous()  # an expanded grad (e.g. of .sum()) has stride 0
-        if want_rays:
-            grad_src = torch.empty((plan.num_rays, 3), device=device, dtype=dtype)
-            grad_tgt = torch.empty((plan.num_rays, 3), device=device, dtype=dtype)
-            wp_src, wp_tgt = _wp(grad_src), _wp(grad_tgt)
-        else:
-            wp_src = wp_tgt = _dummy2d(device, dtype)
-        if want_vol:
-            grad_vol = torch.zeros(volume.shape, device=device, dtype=dtype)
-            wp_vol = _wp(grad_vol)
-        else:
-            wp_vol = _dummy3d(device, dtype)
+        grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
         inputs = _volume_args(volume) + [
             _wp(inv_affine),
             _wp(src_rows),
@@ -190,13 +204,104 @@ class ProjectFunction(torch.autograd.Function):
             _wp(tgt_rows),
             plan.tgt_rep,
             plan.tgt_count,
+            plan.samples_per_voxel,
+            _wp(grad_out),
+            *grad_args,
+            plan.grid_h,
+            plan.grid_w,
+            _fast_axis(volume),
         ]
-        if plan.method == "trilinear":
-            inputs.append(plan.samples_per_voxel)
-        inputs += [_wp(grad_out), int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
-        inputs += [plan.grid_h, plan.grid_w, _fast_axis(volume)]
-        _launch(backward_kernel, plan.num_rays, inputs, device, threads_ok=not want_vol)
-        d_volume = grad_vol.to(volume.dtype) if want_vol else None
-        d_src = _sum_rows(grad_src, plan.src_rep, plan.src_count) if want_src else None
-        d_tgt = _sum_rows(grad_tgt, plan.tgt_rep, plan.tgt_count) if want_tgt else None
+        kernel = _kernels(plan.method, dtype, volume)["project_backward"]
+        _launch(kernel, plan.num_rays, inputs, volume.device, threads_ok=not want_vol)
+        d_volume = grads["vol"].to(volume.dtype) if want_vol else None
+        d_src = _sum_rows(grads["src"], plan.src_rep, plan.src_count) if want_src else None
+        d_tgt = _sum_rows(grads["tgt"], plan.tgt_rep, plan.tgt_count) if want_tgt else None
         return d_volume, None, d_src, d_tgt, None
+
+
+@dataclass(frozen=True)
+class ImagePlan:
+    """What a detector render needs besides tensors."""
+
+    height: int
+    width: int
+    sdd: float
+    method: str
+    samples_per_voxel: float
+
+
+def camera_points(intrinsics: torch.Tensor, height: int, width: int, sdd: float) -> torch.Tensor:
+    """(K, H*W, 3) camera-frame pixel centres for intrinsics rows ``[fx, fy, cx, cy]`` (K, 4); as the kernel."""
+    rows = torch.arange(height, device=intrinsics.device, dtype=intrinsics.dtype)
+    cols = torch.arange(width, device=intrinsics.device, dtype=intrinsics.dtype)
+    fx, fy, cx, cy = (intrinsics[:, i, None, None] for i in range(4))
+    x = (cols[None, None, :] - cx) * sdd / fx
+    y = (rows[None, :, None] - cy) * sdd / fy
+    x, y = torch.broadcast_tensors(x, y)
+    return torch.stack([x, y, torch.full_like(x, sdd)], dim=-1).reshape(intrinsics.shape[0], -1, 3)
+
+
+class RenderFunction(torch.autograd.Function):
+    """Detector images: ``(volume, index_from_world, poses (B,4,4), intrinsics (1|B,4), plan) -> (B*H*W,)``.
+
+    Rays are generated in the kernel; the pose gradient comes from per-ray source/target gradients:
+    ``s = o``, ``t = R p + o``  =>  ``dL/do = sum(ds + dt)``, ``dL/dR = sum(dt p^T)`` over each image's pixels.
+    """
+
+    @staticmethod
+    def forward(ctx, volume, inv_affine, poses, intrinsics, plan: ImagePlan):
+        device, dtype = volume.device, poses.dtype
+        num = poses.shape[0] * plan.height * plan.width
+        out = torch.empty(num, device=device, dtype=dtype)
+        inputs = _volume_args(volume) + [
+            _wp(inv_affine),
+            _wp(poses),
+            _wp(intrinsics),
+            plan.height,
+            plan.width,
+            plan.sdd,
+            plan.samples_per_voxel,
+            _dummy3d(device, dtype),
+            _wp(out),
+            _fast_axis(volume),
+        ]
+        _launch(_kernels(plan.method, dtype, volume)["render_forward"], num, inputs, device)
+        ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
+        ctx.plan = plan
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        volume, inv_affine, poses, intrinsics = ctx.saved_tensors
+        plan: ImagePlan = ctx.plan
+        want_vol, want_pose = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
+        if not (want_vol or want_pose):
+            return None, None, None, None, None
+        dtype, batch = poses.dtype, poses.shape[0]
+        num = batch * plan.height * plan.width
+        grad_out = grad_out.to(dtype).contiguous()
+        grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
+        inputs = _volume_args(volume) + [
+            _wp(inv_affine),
+            _wp(poses),
+            _wp(intrinsics),
+            plan.height,
+            plan.width,
+            plan.sdd,
+            plan.samples_per_voxel,
+            _wp(grad_out),
+            *grad_args,
+            _fast_axis(volume),
+        ]
+        kernel = _kernels(plan.method, dtype, volume)["render_backward"]
+        _launch(kernel, num, inputs, volume.device, threads_ok=not want_vol)
+        d_pose = None
+        if want_pose:
+            d_src = grads["src"].view(batch, -1, 3)
+            d_tgt = grads["tgt"].view(batch, -1, 3)
+            points = camera_points(intrinsics, plan.height, plan.width, plan.sdd)  # (1|B, HW, 3)
+            d_pose = torch.zeros_like(poses)
+            d_pose[:, :3, :3] = d_tgt.transpose(1, 2) @ points.expand(batch, -1, -1)
+            d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1)
+        d_volume = grads["vol"].to(volume.dtype) if want_vol else None
+        return d_volume, None, d_pose, None, None

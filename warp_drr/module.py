@@ -4,8 +4,9 @@ import torch
 from torch import nn
 
 from . import _checks
+from ._autograd import ImagePlan, RenderFunction
 from .camera import Detector, pixel_points_from_K
-from .functional import METHODS, project, world_to_index
+from .functional import METHODS, world_to_index
 
 __all__ = ["DRR"]
 
@@ -58,6 +59,9 @@ class DRR(nn.Module):
         pixels = detector.pixel_points(dtype=torch.float64).reshape(1, -1, 3)
         self.register_buffer("_pixels64", pixels, persistent=False)
         self.register_buffer("_pixels32", pixels.float(), persistent=False)
+        intrinsics = torch.tensor([[detector.fx, detector.fy, detector.cx, detector.cy]], dtype=torch.float64)
+        self.register_buffer("_intrinsics64", intrinsics, persistent=False)
+        self.register_buffer("_intrinsics32", intrinsics.float(), persistent=False)
         self.to(volume.device)  # the module lives where its volume was given
 
     def set_volume(self, volume: torch.Tensor) -> None:
@@ -81,6 +85,8 @@ class DRR(nn.Module):
             raise TypeError(f"{name} must be float32 or float64, got {T.dtype}")
         if T.device != self.volume.device:
             raise ValueError(f"{name} is on {T.device} but the DRR's volume is on {self.volume.device}")
+        if self.volume.dtype.itemsize > T.dtype.itemsize:
+            raise TypeError(f"{name} is {T.dtype} but the volume is {self.volume.dtype}: pass float64 poses")
         if self.check:
             problem = _checks.rigid_problem(T, name)
             if problem:
@@ -94,6 +100,8 @@ class DRR(nn.Module):
             raise ValueError(f"K is on {K.device} but the DRR's volume is on {self.volume.device}")
         if self.check:
             _checks.raise_if_nonfinite({"K": K})
+            if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
+                raise ValueError("K's focal lengths must be positive (see docs/conventions.md)")
 
     def rays(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None):
         """World-frame sources ``(B, 1, 1, 3)`` and pixel targets ``(B, H, W, 3)`` (mm) for a batch of poses."""
@@ -111,23 +119,24 @@ class DRR(nn.Module):
         """Render ``(B, 1, H, W)`` DRRs for poses ``T_world_from_cam`` ``(B, 4, 4)`` (mm), in one launch.
 
         ``K`` ``(B, 3, 3)``: optional per-pose intrinsics (pixels); the detector plane stays at ``z = sdd``.
-        Differentiable w.r.t. the poses (and ``K`` and the volume).
+        Differentiable w.r.t. the poses and the volume (not ``K``). Rays are made in the kernel: a render
+        allocates its image and nothing else.
         """
-        self._check_pose(T_world_from_cam)
-        if K is not None:
-            self._check_K(K, T_world_from_cam.shape[0])
-        sources, targets = self.rays(T_world_from_cam, K)
-        image = project(
-            self.volume,
-            None,
-            sources,
-            targets,
-            method=self.method,
-            samples_per_voxel=self.samples_per_voxel,
-            check=False,
-            _inv_affine=self._index_from_world(T_world_from_cam.dtype),
+        T = T_world_from_cam
+        self._check_pose(T)
+        dtype = T.dtype
+        if K is None:
+            intrinsics = self._intrinsics64 if dtype == torch.float64 else self._intrinsics32
+        else:
+            self._check_K(K, T.shape[0])
+            K = K.detach().to(dtype)
+            intrinsics = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1)
+        det = self.detector
+        plan = ImagePlan(det.height, det.width, det.sdd, self.method, self.samples_per_voxel)
+        flat = RenderFunction.apply(
+            self.volume, self._index_from_world(dtype), T.contiguous(), intrinsics, plan
         )
-        return image[:, None]
+        return flat.view(T.shape[0], 1, det.height, det.width)
 
     def project_points(
         self, T_world_from_cam: torch.Tensor, points: torch.Tensor, K: torch.Tensor | None = None

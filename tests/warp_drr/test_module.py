@@ -128,3 +128,39 @@ def test_pose_gradient_flows_to_the_pose_tensor():
     T = _pose(0.2)[None].clone().requires_grad_()
     drr(T).mean().backward()
     assert T.grad is not None and torch.isfinite(T.grad).all() and T.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("method", ["siddon", "trilinear"])
+def test_render_pose_gradient_matches_project_path_and_finite_differences(method):
+    """The in-kernel ray generation's pose gradient equals autograd through rays() + project(), and FD."""
+    vol = smooth_volume((12, 14, 10), torch.float64)
+    affine = torch.diag(torch.tensor([2.0, 1.5, 2.5, 1.0], dtype=torch.float64))
+    affine[:3, 3] = torch.tensor([-11.0, -9.75, -11.25], dtype=torch.float64)
+    det = warp_drr.Detector(6, 5, sdd=300.0, row_spacing=6.0, col_spacing=7.0, cx=2.2, cy=2.6)
+    drr = warp_drr.DRR(vol, affine, det, method=method, check=False)
+    T = torch.stack([_pose(0.2, dtype=torch.float64, source=(1.0, -2.0, -150.0)),
+                     _pose(-0.1, dtype=torch.float64, source=(-3.0, 1.0, -140.0))]).requires_grad_()
+    w = torch.rand(2, 1, 6, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    (drr(T) * w).sum().backward()
+    T2 = T.detach().clone().requires_grad_()
+    sources, targets = drr.rays(T2)
+    image = warp_drr.project(vol, affine, sources, targets, method=method)
+    (image[:, None] * w).sum().backward()
+    torch.testing.assert_close(T.grad, T2.grad, rtol=1e-9, atol=1e-9)
+    assert torch.autograd.gradcheck(lambda P: drr(P), (T.detach().clone().requires_grad_(),), eps=1e-6,
+                                    atol=1e-5, rtol=1e-4)
+
+
+def test_render_volume_gradient_matches_project_path():
+    vol = smooth_volume((12, 14, 10), torch.float64)
+    affine = torch.diag(torch.tensor([2.0, 1.5, 2.5, 1.0], dtype=torch.float64))
+    affine[:3, 3] = -10.0
+    det = warp_drr.Detector(8, 7, sdd=300.0, row_spacing=5.0, col_spacing=5.0)
+    drr = warp_drr.DRR(vol, affine, det)
+    T = _pose(0.2, dtype=torch.float64, source=(1.0, -2.0, -150.0))[None]
+    drr.volume.requires_grad_()
+    drr(T).square().sum().backward()
+    v = vol.detach().clone().requires_grad_()
+    s, t = drr.rays(T)
+    warp_drr.project(v, affine, s, t).square().sum().backward()
+    torch.testing.assert_close(drr.volume.grad, v.grad)

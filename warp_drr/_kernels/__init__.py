@@ -3,18 +3,18 @@ Warp's own kernel cache keeps the compiled code across processes."""
 
 import functools
 
-import warp as wp
-
+from .rays import make_kernels
 from .siddon import make_siddon
 from .trilinear import make_trilinear
 
-_BUILDERS = {"siddon": make_siddon, "trilinear": make_trilinear}
+_TRAVERSALS = {"siddon": make_siddon, "trilinear": make_trilinear}
 
 
 @functools.lru_cache(maxsize=None)
-def get_kernels(method: str, scalar, storage):
-    """(forward, backward) kernels of ``method`` for compute dtype ``scalar`` and volume dtype ``storage``."""
-    return _BUILDERS[method](scalar, storage)
+def get_kernels(method: str, scalar, storage) -> dict:
+    """``{project,render}_{forward,backward}`` kernels of ``method`` for compute dtype ``scalar`` and volume dtype
+    ``storage``."""
+    return make_kernels(_TRAVERSALS[method](scalar, storage), scalar, storage)
 
 
 __all__ = ["get_kernels"]

@@ -32,6 +32,15 @@ def make_geometry(scalar):
         )
 
     @wp.func
+    def index_direction(inv_affine: wp.array2d(dtype=scalar), v: vec3):
+        """A world direction (no translation) in index space: M v."""
+        return vec3(
+            inv_affine[0, 0] * v[0] + inv_affine[0, 1] * v[1] + inv_affine[0, 2] * v[2],
+            inv_affine[1, 0] * v[0] + inv_affine[1, 1] * v[1] + inv_affine[1, 2] * v[2],
+            inv_affine[2, 0] * v[0] + inv_affine[2, 1] * v[1] + inv_affine[2, 2] * v[2],
+        )
+
+    @wp.func
     def index_grad_to_world(inv_affine: wp.array2d(dtype=scalar), g: vec3):
         # q = M p + c  =>  dI/dp = M^T dI/dq
         return vec3(
@@ -124,6 +133,7 @@ def make_geometry(scalar):
         "to_index": to_index,
         "ray_for_thread": ray_for_thread,
         "index_grad_to_world": index_grad_to_world,
+        "index_direction": index_direction,
         "clip_to_box": clip_to_box,
         "plane_param_grads": plane_param_grads,
     }

@@ -19,13 +19,9 @@ from .geometry import make_geometry
 
 
 def make_trilinear(scalar, storage):
-    """Build (forward, backward) kernels for compute dtype ``scalar`` and volume storage dtype ``storage``."""
+    """Trilinear marches ``(value, with_grads)`` with the traversal signature shared by every method (rays.py)."""
     geo = make_geometry(scalar)
     vec3 = geo["vec3"]
-    load_point = geo["load_point"]
-    to_index = geo["to_index"]
-    ray_for_thread = geo["ray_for_thread"]
-    index_grad_to_world = geo["index_grad_to_world"]
     clip_to_box = geo["clip_to_box"]
     plane_param_grads = geo["plane_param_grads"]
 
@@ -135,83 +131,4 @@ def make_trilinear(scalar, storage):
 
         return march
 
-    march_value = make_march(False)
-    march_grads = make_march(True)
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def forward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        src: wp.array2d(dtype=scalar),
-        src_rep: int,
-        src_count: int,
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
-        samples_per_voxel: scalar,
-        dummy_grad: wp.array3d(dtype=scalar),
-        out: wp.array(dtype=scalar),
-        grid_h: int,
-        grid_w: int,
-        fast_axis: int,
-        ray_offset: int,
-    ):
-        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
-        s_w = load_point(src, ray, src_rep, src_count)
-        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
-        length = wp.length(t_w - s_w)
-        result = scalar(0.0)
-        if length > scalar(0.0):
-            s = to_index(inv_affine, s_w)
-            d = to_index(inv_affine, t_w) - s
-            total, gs, gt = march_value(vol, shape, strides, s, d, samples_per_voxel, dummy_grad, scalar(0.0), 0)
-            result = length * total
-        out[ray] = result
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def backward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        src: wp.array2d(dtype=scalar),
-        src_rep: int,
-        src_count: int,
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
-        samples_per_voxel: scalar,
-        grad_out: wp.array(dtype=scalar),
-        want_rays: int,
-        want_vol: int,
-        grad_src: wp.array2d(dtype=scalar),
-        grad_tgt: wp.array2d(dtype=scalar),
-        grad_vol: wp.array3d(dtype=scalar),
-        grid_h: int,
-        grid_w: int,
-        fast_axis: int,
-        ray_offset: int,
-    ):
-        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
-        g = grad_out[ray]
-        s_w = load_point(src, ray, src_rep, src_count)
-        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
-        diff = t_w - s_w
-        length = wp.length(diff)
-        ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
-        dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
-        if length > scalar(0.0):
-            s = to_index(inv_affine, s_w)
-            d = to_index(inv_affine, t_w) - s
-            total, gs, gt = march_grads(vol, shape, strides, s, d, samples_per_voxel, grad_vol, g * length, want_vol)
-            u = diff / length
-            ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))
-            dt_w = g * (total * u + length * index_grad_to_world(inv_affine, gt))
-        if want_rays != 0:
-            for c in range(3):
-                grad_src[ray, c] = ds_w[c]
-                grad_tgt[ray, c] = dt_w[c]
-
-    return forward, backward
+    return make_march(False), make_march(True)

@@ -1,0 +1,273 @@
+"""Kernels built from a method's traversal: arbitrary segments (``project``) and detector images (``render``).
+
+Every method supplies ``(value, with_grads)`` traversals with one signature,
+``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol) -> (S, dS/ds, dS/dt)`` in
+shifted index space; this module turns them into world-space line integrals ``I = |t_w - s_w| S`` and their
+world-space gradients, and launches them over rays.
+
+``render`` kernels generate each pixel's ray from the pose and intrinsics in the kernel, so a render allocates
+nothing but its image: pixel ``(row, col)`` of pose ``b`` runs from the source ``o = T[b, :3, 3]`` to
+``R ((col - cx) sdd / fx, (row - cy) sdd / fy, sdd) + o``.
+"""
+
+import warp as wp
+
+from .geometry import make_geometry
+
+
+def make_kernels(traversals, scalar, storage) -> dict:
+    traverse_value, traverse_grads = traversals
+    geo = make_geometry(scalar)
+    vec3 = geo["vec3"]
+    mat33 = wp.types.matrix(shape=(3, 3), dtype=scalar)
+    tiny = geo["tiny"]
+    load_point = geo["load_point"]
+    to_index = geo["to_index"]
+    index_grad_to_world = geo["index_grad_to_world"]
+    ray_for_thread = geo["ray_for_thread"]
+    index_direction = geo["index_direction"]
+
+    @wp.func
+    def segment_value(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        s_w: vec3,
+        t_w: vec3,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+    ):
+        length = wp.length(t_w - s_w)
+        result = scalar(0.0)
+        if length > scalar(0.0):
+            s = to_index(inv_affine, s_w)
+            d = to_index(inv_affine, t_w) - s
+            total, gs, gt = traverse_value(vol, shape, strides, s, d, samples_per_voxel, dummy_grad, scalar(0.0), 0)
+            result = length * total
+        return result
+
+    @wp.func
+    def segment_grads(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        s_w: vec3,
+        t_w: vec3,
+        samples_per_voxel: scalar,
+        g: scalar,
+        grad_vol: wp.array3d(dtype=scalar),
+        want_vol: int,
+    ):
+        """g * (dI/ds_w, dI/dt_w); scatters g * dI/dV into grad_vol when want_vol."""
+        diff = t_w - s_w
+        length = wp.length(diff)
+        ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        if length > scalar(0.0):
+            s = to_index(inv_affine, s_w)
+            d = to_index(inv_affine, t_w) - s
+            total, gs, gt = traverse_grads(
+                vol, shape, strides, s, d, samples_per_voxel, grad_vol, g * length, want_vol
+            )
+            # I = |t - s| S:  dI/ds = -S u + |t - s| M^T dS/ds_index,  u = (t - s) / |t - s|
+            u = diff / length
+            ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))
+            dt_w = g * (total * u + length * index_grad_to_world(inv_affine, gt))
+        return ds_w, dt_w
+
+    @wp.func
+    def store3(out: wp.array2d(dtype=scalar), row: int, v: vec3):
+        out[row, 0] = v[0]
+        out[row, 1] = v[1]
+        out[row, 2] = v[2]
+
+    # ---- project: arbitrary segments --------------------------------------------------------------------
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_forward(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        src: wp.array2d(dtype=scalar),
+        src_rep: int,
+        src_count: int,
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+        out: wp.array(dtype=scalar),
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
+        ray_offset: int,
+    ):
+        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
+        s_w = load_point(src, ray, src_rep, src_count)
+        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
+        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_backward(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        src: wp.array2d(dtype=scalar),
+        src_rep: int,
+        src_count: int,
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        samples_per_voxel: scalar,
+        grad_out: wp.array(dtype=scalar),
+        want_rays: int,
+        want_vol: int,
+        grad_src: wp.array2d(dtype=scalar),
+        grad_tgt: wp.array2d(dtype=scalar),
+        grad_vol: wp.array3d(dtype=scalar),
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
+        ray_offset: int,
+    ):
+        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
+        s_w = load_point(src, ray, src_rep, src_count)
+        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
+        ds_w, dt_w = segment_grads(
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol
+        )
+        if want_rays != 0:
+            store3(grad_src, ray, ds_w)
+            store3(grad_tgt, ray, dt_w)
+
+    # ---- render: detector images from poses -------------------------------------------------------------
+
+    @wp.func
+    def pixel_for_thread(
+        tid: int,
+        height: int,
+        width: int,
+        fast_axis: int,
+        inv_affine: wp.array2d(dtype=scalar),
+        R: mat33,
+    ):
+        """(pose, row, col) of a thread; lanes run along the image axis best aligned with the fastest memory
+        axis of the volume (see geometry.ray_for_thread), judged from the camera axes in index space."""
+        per_image = height * width
+        b = tid // per_image
+        local = tid - b * per_image
+        row = local // width
+        col = local - row * width
+        if fast_axis >= 0 and height > 1 and width > 1:
+            cam_x = vec3(R[0, 0], R[1, 0], R[2, 0])
+            cam_y = vec3(R[0, 1], R[1, 1], R[2, 1])
+            ix = index_direction(inv_affine, cam_x)
+            iy = index_direction(inv_affine, cam_y)
+            col_align = wp.abs(ix[fast_axis]) / (wp.length(ix) + tiny)
+            row_align = wp.abs(iy[fast_axis]) / (wp.length(iy) + tiny)
+            if row_align > col_align:
+                row = local % height
+                col = local // height
+        return b, row, col
+
+    @wp.func
+    def camera_ray(
+        poses: wp.array3d(dtype=scalar),
+        intrinsics: wp.array2d(dtype=scalar),
+        b: int,
+        row: int,
+        col: int,
+        sdd: scalar,
+    ):
+        """World source, world target and camera-frame pixel point of pixel (row, col) of pose b."""
+        k = b
+        if intrinsics.shape[0] == 1:
+            k = 0
+        pc = vec3(
+            (scalar(col) - intrinsics[k, 2]) * sdd / intrinsics[k, 0],
+            (scalar(row) - intrinsics[k, 3]) * sdd / intrinsics[k, 1],
+            sdd,
+        )
+        o = vec3(poses[b, 0, 3], poses[b, 1, 3], poses[b, 2, 3])
+        t = vec3(
+            poses[b, 0, 0] * pc[0] + poses[b, 0, 1] * pc[1] + poses[b, 0, 2] * pc[2] + o[0],
+            poses[b, 1, 0] * pc[0] + poses[b, 1, 1] * pc[1] + poses[b, 1, 2] * pc[2] + o[1],
+            poses[b, 2, 0] * pc[0] + poses[b, 2, 1] * pc[1] + poses[b, 2, 2] * pc[2] + o[2],
+        )
+        return o, t
+
+    @wp.func
+    def rotation_of(poses: wp.array3d(dtype=scalar), b: int):
+        return mat33(
+            poses[b, 0, 0], poses[b, 0, 1], poses[b, 0, 2],
+            poses[b, 1, 0], poses[b, 1, 1], poses[b, 1, 2],
+            poses[b, 2, 0], poses[b, 2, 1], poses[b, 2, 2],
+        )
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def render_forward(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        poses: wp.array3d(dtype=scalar),
+        intrinsics: wp.array2d(dtype=scalar),
+        height: int,
+        width: int,
+        sdd: scalar,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+        out: wp.array(dtype=scalar),
+        fast_axis: int,
+        ray_offset: int,
+    ):
+        tid = wp.tid() + ray_offset
+        b = tid // (height * width)
+        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
+        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        ray = (b * height + row) * width + col
+        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def render_backward(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        poses: wp.array3d(dtype=scalar),
+        intrinsics: wp.array2d(dtype=scalar),
+        height: int,
+        width: int,
+        sdd: scalar,
+        samples_per_voxel: scalar,
+        grad_out: wp.array(dtype=scalar),
+        want_rays: int,
+        want_vol: int,
+        grad_src: wp.array2d(dtype=scalar),
+        grad_tgt: wp.array2d(dtype=scalar),
+        grad_vol: wp.array3d(dtype=scalar),
+        fast_axis: int,
+        ray_offset: int,
+    ):
+        tid = wp.tid() + ray_offset
+        b = tid // (height * width)
+        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
+        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        ray = (b * height + row) * width + col
+        ds_w, dt_w = segment_grads(
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol
+        )
+        if want_rays != 0:
+            store3(grad_src, ray, ds_w)
+            store3(grad_tgt, ray, dt_w)
+
+    return {
+        "project_forward": project_forward,
+        "project_backward": project_backward,
+        "render_forward": render_forward,
+        "render_backward": render_backward,
+    }
