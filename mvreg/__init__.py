@@ -8,8 +8,10 @@ Sub-modules are imported on demand so that ``import mvreg`` stays cheap and neve
 - :mod:`mvreg.model` — the ResNet18 + MLP pose regressor
 - :mod:`mvreg.losses` — NCC and the local / cross-view training losses
 - :mod:`mvreg.metrics` — 3D mTRE, rotation / translation errors
+- :mod:`mvreg.scene` — one CT, its landmarks, the detector, the reference view and the renderer
 - :mod:`mvreg.config` — dataclass configuration, TOML / YAML loading
 - :mod:`mvreg.train` — ``python -m mvreg.train``
+- :mod:`mvreg.report` — ``python -m mvreg.report``: validation curves of runs as Markdown
 """
 
 __version__ = "0.1.0"

@@ -64,10 +64,15 @@ class DRR(nn.Module):
         self.register_buffer("_intrinsics32", intrinsics.float(), persistent=False)
         self.to(volume.device)  # the module lives where its volume was given
 
-    def set_volume(self, volume: torch.Tensor) -> None:
-        """Replace the volume (same frame: the affine stays). Validated (finite, non-empty, 3-D)."""
+    def set_volume(self, volume: torch.Tensor, *, check: bool = True) -> None:
+        """Replace the volume ``(X, Y, Z)`` (same frame: the affine stays), e.g. with a new contrast.
+
+        Shape, dtype and emptiness are always checked; ``check=True`` also scans for NaN/Inf, which costs one
+        host synchronisation on CUDA — pass ``False`` for volumes computed from an already validated one.
+        """
         volume = _checks.check_volume(volume)
-        _checks.raise_if_nonfinite({"volume": volume})
+        if check:
+            _checks.raise_if_nonfinite({"volume": volume})
         device = self.volume.device if self.volume.numel() else volume.device
         self.volume = volume.to(device)
 

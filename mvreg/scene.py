@@ -1,0 +1,227 @@
+"""A training scene: one CT (HU), its landmarks, the detector, the PA reference view and the renderer.
+
+The CT is kept in HU on the training device; each batch converts it to the renderer's intensity with that
+batch's bone-contrast multiplier (:meth:`Scene.set_contrast`), so all renders of a batch — targets,
+predicted and cross-view poses — see the same contrast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from . import sampling
+from .data.landmarks import DEEPFLUORO_LANDMARKS, load_landmarks, validate_landmarks
+from .metrics import box_points
+
+__all__ = ["BONE_HU", "ContrastVolume", "Scene", "build_scene", "intensity_volume"]
+
+#: HU above which a voxel counts as bone for the contrast multiplier (DiffDRR's threshold).
+BONE_HU = 350.0
+
+
+def intensity_volume(hu: torch.Tensor, kind: str, bone_multiplier: float) -> torch.Tensor:
+    """What the renderer integrates, from a HU volume ``(X, Y, Z)``.
+
+    Args:
+        hu: HU volume.
+        kind: ``"diffdrr"`` — ``warp_drr.hu_to_diffdrr_density`` (DiffDRR / DiffPose's bone-weighted min-max
+            density, unitless); ``"mu"`` — ``warp_drr.hu_to_mu`` (mm⁻¹) with voxels above 350 HU multiplied.
+        bone_multiplier: the bone contrast multiplier (> 0).
+
+    Returns:
+        ``(X, Y, Z)`` float32 volume.
+    """
+    import warp_drr
+
+    if not bone_multiplier > 0:
+        raise ValueError(f"bone_multiplier must be positive, got {bone_multiplier}")
+    if kind == "diffdrr":
+        return warp_drr.hu_to_diffdrr_density(hu, bone_attenuation_multiplier=float(bone_multiplier)).float()
+    if kind == "mu":
+        mu = warp_drr.hu_to_mu(hu)
+        return torch.where(hu > BONE_HU, mu * float(bone_multiplier), mu).float()
+    raise ValueError(f"intensity must be 'diffdrr' or 'mu', got {kind!r}")
+
+
+class ContrastVolume:
+    """Per-batch intensity volumes from one HU volume, without host synchronisation.
+
+    Equal to :func:`intensity_volume` for every multiplier ``m > 0``, but the class masks and the extremes of
+    each class are computed once: DiffDRR's min-max normalisation of ``where(bone, hu·m, base)`` has
+    ``min = min(base_min, m·bone_min)`` and ``max = max(base_max, m·bone_max)`` (bone HU are positive), so a
+    batch costs two element-wise passes and no ``.item()`` — on a GPU the host can keep queuing work.
+
+    Args:
+        hu: ``(X, Y, Z)`` HU volume (on the training device).
+        kind: ``"diffdrr"`` or ``"mu"`` (see :func:`intensity_volume`).
+    """
+
+    def __init__(self, hu: torch.Tensor, kind: str):
+        import warp_drr
+
+        if kind not in ("diffdrr", "mu"):
+            raise ValueError(f"intensity must be 'diffdrr' or 'mu', got {kind!r}")
+        self.kind = kind
+        v = hu.float()
+        self.bone = v > BONE_HU
+        if kind == "mu":
+            self.base = warp_drr.hu_to_mu(v).float()
+            return
+        air = v <= -800
+        soft = ~air & ~self.bone
+        base = v.clone()
+        if bool(soft.any()):
+            base[air] = v[soft].min()
+        self.base = base
+        nonbone = base[~self.bone]
+        bone = v[self.bone]
+        # (min, max) of the non-bone voxels and of the bone voxels' HU; None where a class is empty
+        self.nonbone_range = (float(nonbone.min()), float(nonbone.max())) if nonbone.numel() else None
+        self.bone_range = (float(bone.min()), float(bone.max())) if bone.numel() else None
+
+    def __call__(self, bone_multiplier: float) -> torch.Tensor:
+        """The ``(X, Y, Z)`` float32 volume for this bone multiplier (> 0)."""
+        m = float(bone_multiplier)
+        if not m > 0:
+            raise ValueError(f"bone_multiplier must be positive, got {bone_multiplier}")
+        if self.kind == "mu":
+            return torch.where(self.bone, self.base * m, self.base)
+        lows, highs = [], []
+        if self.nonbone_range is not None:
+            lows.append(self.nonbone_range[0])
+            highs.append(self.nonbone_range[1])
+        if self.bone_range is not None:
+            lows.append(self.bone_range[0] * m)
+            highs.append(self.bone_range[1] * m)
+        lo, hi = min(lows), max(highs)
+        if hi <= lo:
+            raise ValueError("the CT is constant; its DiffDRR density is undefined")
+        scaled = torch.where(self.bone, self.base * m, self.base)
+        return (scaled - lo) / (hi - lo)
+
+
+@dataclass
+class Scene:
+    """Everything needed to render training and validation images of one CT.
+
+    Attributes:
+        hu: ``(X, Y, Z)`` HU volume on the device.
+        affine: ``(4, 4)`` float64 voxel → world (mm).
+        points: ``(P, 3)`` float64 world mm — the mTRE targets (landmarks, or box corners without them).
+        point_names: their names.
+        T_world_from_iso, T_iso_from_cam: ``(4, 4)`` float64 reference view (:func:`mvreg.sampling.pa_reference`).
+        detector: the ``warp_drr.Detector``.
+        drr: the ``warp_drr.DRR`` module (its volume is replaced per batch).
+        intensity: ``"diffdrr"`` or ``"mu"``.
+        source: a short description of where the CT came from.
+        contrast: the :class:`ContrastVolume` of ``hu``.
+    """
+
+    hu: torch.Tensor
+    affine: torch.Tensor
+    points: torch.Tensor
+    point_names: list[str]
+    T_world_from_iso: torch.Tensor
+    T_iso_from_cam: torch.Tensor
+    detector: object
+    drr: torch.nn.Module
+    intensity: str
+    source: str
+    contrast: ContrastVolume
+
+    @property
+    def device(self) -> torch.device:
+        return self.hu.device
+
+    def set_contrast(self, bone_multiplier: float) -> None:
+        """Render with this bone multiplier from now on."""
+        # The volume is computed from the validated HU volume by finite operations, so it skips the finiteness
+        # scan, which would synchronise the host with the GPU on every batch.
+        self.drr.set_volume(self.contrast(bone_multiplier), check=False)
+
+    def poses(self, eps: torch.Tensor) -> torch.Tensor:
+        """Twists ``(..., 6)`` (ω rad, v mm) → ``T_world_from_cam (..., 4, 4)`` (mm), in ``eps``'s dtype."""
+        return sampling.poses_from_twists(eps, self.T_world_from_iso, self.T_iso_from_cam)
+
+    def render(self, T_world_from_cam: torch.Tensor) -> torch.Tensor:
+        """``(M, 4, 4)`` poses → ``(M, 1, H, W)`` DRRs (float32, differentiable w.r.t. the poses)."""
+        return self.drr(T_world_from_cam.float())
+
+
+def build_scene(
+    *,
+    volume: str | None,
+    landmarks: str | None,
+    world: str,
+    phantom_shape,
+    phantom_fov_mm,
+    phantom_seed: int,
+    detector_size: int,
+    sdd: float,
+    detector_extent_mm: float,
+    sod: float,
+    intensity: str,
+    method: str,
+    device: torch.device,
+) -> Scene:
+    """Load or build the CT, validate it and its landmarks, and set up the renderer on ``device``.
+
+    Raises before any training: a missing / unreadable / NaN CT (``load_ct``), a landmarks file with unknown
+    names or points outside the volume, or an invalid detector.
+    """
+    import warp_drr
+
+    from .data.nifti import load_ct
+    from .data.phantom import make_phantom
+
+    if volume is None:
+        ph = make_phantom(
+            tuple(phantom_shape), fov_mm=tuple(phantom_fov_mm), seed=int(phantom_seed), device=device
+        )
+        hu, affine, marks, world, source = (
+            ph.hu,
+            ph.affine,
+            ph.landmarks,
+            ph.world,
+            f"phantom seed {phantom_seed}",
+        )
+        if landmarks is not None:
+            marks = load_landmarks(landmarks)
+    else:
+        hu, affine = load_ct(volume)
+        source = str(volume)
+        marks = load_landmarks(landmarks) if landmarks is not None else None
+    if marks is not None:
+        validate_landmarks(marks, tuple(hu.shape), affine, source=str(landmarks or "phantom landmarks"))
+        names = [n for n in DEEPFLUORO_LANDMARKS if n in marks] + [
+            n for n in marks if n not in DEEPFLUORO_LANDMARKS
+        ]
+        points = torch.stack([marks[n] for n in names])
+    else:
+        points = box_points(tuple(hu.shape), affine)
+        names = [f"box{i}" for i in range(points.shape[0])]
+    spacing = float(detector_extent_mm) / int(detector_size)
+    det = warp_drr.Detector(int(detector_size), int(detector_size), float(sdd), spacing, spacing)
+    T_world_from_iso, T_iso_from_cam = sampling.pa_reference(
+        tuple(hu.shape), affine, sod=float(sod), world=world
+    )
+    hu = hu.to(device)
+    # check=False: training poses come from Exp() and are rigid by construction; validating each call would
+    # cost a host synchronisation per render on CUDA.
+    contrast = ContrastVolume(hu, intensity)
+    drr = warp_drr.DRR(contrast(1.0), affine, det, method=method, check=False)
+    return Scene(
+        hu=hu,
+        affine=affine,
+        points=points,
+        point_names=names,
+        T_world_from_iso=T_world_from_iso.to(device),
+        T_iso_from_cam=T_iso_from_cam.to(device),
+        detector=det,
+        drr=drr,
+        intensity=intensity,
+        source=source,
+        contrast=contrast,
+    )
