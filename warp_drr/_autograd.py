@@ -45,10 +45,26 @@ def _ensure_warp() -> None:
         _initialized = True
 
 
-def _wp(t: torch.Tensor) -> wp.array:
-    # detach(): from_torch would otherwise allocate t.grad as a side effect when t requires grad.
-    _ensure_warp()
-    return wp.from_torch(t.detach())
+_descriptors: dict = {}
+_MAX_DESCRIPTORS = 256
+
+
+def _wp(t: torch.Tensor):
+    """A zero-copy kernel argument for ``t``: Warp's low-level array descriptor (cheaper to build than a
+    ``wp.array``; host cost matters for small renders). detach(): from_torch would otherwise allocate
+    ``t.grad`` as a side effect when ``t`` requires grad.
+
+    A descriptor holds nothing but the pointer, shape, strides and dtype, so descriptors are cached by exactly
+    those: the same key always describes the same memory layout, whichever tensor owns it now.
+    """
+    key = (t.data_ptr(), t.shape, t.stride(), t.dtype, t.device)
+    desc = _descriptors.get(key)
+    if desc is None:
+        _ensure_warp()
+        if len(_descriptors) >= _MAX_DESCRIPTORS:
+            _descriptors.clear()
+        desc = _descriptors[key] = wp.from_torch(t.detach(), return_ctype=True)
+    return desc
 
 
 def _dummy3d(device: torch.device, dtype: torch.dtype) -> wp.array:
