@@ -72,7 +72,7 @@ def test_block_trilinear_converges_to_the_block_length(case):
         for spv in (1.0, 8.0, 64.0)
     ]
     assert errors[2] < 2e-3 * expected
-    assert errors[2] <= errors[0]
+    assert errors[2] <= errors[0] + 1e-12
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

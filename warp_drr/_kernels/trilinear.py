@@ -39,10 +39,6 @@ def make_trilinear(scalar, storage):
             slope = scalar(1.0)
         return i0, i1, frac, slope
 
-    @wp.func
-    def corner(vol: wp.array(dtype=storage), strides: wp.vec3i, i: int, j: int, k: int):
-        return scalar(vol[i * strides[0] + j * strides[1] + k * strides[2]])
-
     def make_march(with_grads: bool):
         @wp.func
         def march(
@@ -71,21 +67,29 @@ def make_trilinear(scalar, storage):
             d_lo = scalar(0.0)  # sum (1 - u_m) grad f . d
             d_hi = scalar(0.0)  # sum u_m grad f . d
             half = scalar(0.5)
+            inv_count = scalar(1.0) / scalar(count)
+            # Sample m sits at c = c0 + m * dc in (unshifted) index coordinates.
+            c0 = s + (a_s + half * h) * d - vec3(half, half, half)
+            dc = h * d
             for m in range(count):
-                u = (scalar(m) + half) / scalar(count)
+                u = (scalar(m) + half) * inv_count
                 a = a_s + (scalar(m) + half) * h
-                c = s + a * d - vec3(half, half, half)
+                c = c0 + scalar(m) * dc
                 i0, i1, fx, sx = cell(c[0], shape[0])
                 j0, j1, fy, sy = cell(c[1], shape[1])
                 k0, k1, fz, sz = cell(c[2], shape[2])
-                v000 = corner(vol, strides, i0, j0, k0)
-                v100 = corner(vol, strides, i1, j0, k0)
-                v010 = corner(vol, strides, i0, j1, k0)
-                v110 = corner(vol, strides, i1, j1, k0)
-                v001 = corner(vol, strides, i0, j0, k1)
-                v101 = corner(vol, strides, i1, j0, k1)
-                v011 = corner(vol, strides, i0, j1, k1)
-                v111 = corner(vol, strides, i1, j1, k1)
+                base = i0 * strides[0] + j0 * strides[1] + k0 * strides[2]
+                ox = (i1 - i0) * strides[0]
+                oy = (j1 - j0) * strides[1]
+                oz = (k1 - k0) * strides[2]
+                v000 = scalar(vol[base])
+                v100 = scalar(vol[base + ox])
+                v010 = scalar(vol[base + oy])
+                v110 = scalar(vol[base + ox + oy])
+                v001 = scalar(vol[base + oz])
+                v101 = scalar(vol[base + ox + oz])
+                v011 = scalar(vol[base + oy + oz])
+                v111 = scalar(vol[base + ox + oy + oz])
                 one = scalar(1.0)
                 # Interpolate along x, then y, then z.
                 v00 = v000 + fx * (v100 - v000)
@@ -124,7 +128,6 @@ def make_trilinear(scalar, storage):
             if wp.static(with_grads):
                 es, et = plane_param_grads(axis_s, a_s, d)
                 xs, xt = plane_param_grads(axis_e, a_e, d)
-                inv_count = scalar(1.0) / scalar(count)
                 gs = (xs - es) * inv_count * total + h * (g_s + d_lo * es + d_hi * xs)
                 gt = (xt - et) * inv_count * total + h * (g_t + d_lo * et + d_hi * xt)
             return h * total, gs, gt
