@@ -174,6 +174,18 @@ def _grad_buffers(num_rays: int, volume: torch.Tensor, dtype: torch.dtype, want_
     return grads, [int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
 
 
+def _segment_args(volume, inv_affine, src_rows, tgt_rows, plan: RayPlan) -> list:
+    """The leading kernel arguments shared by project_forward and project_backward."""
+    rows = [_wp(src_rows), plan.src_rep, plan.src_count, _wp(tgt_rows), plan.tgt_rep, plan.tgt_count]
+    return _volume_args(volume) + [_wp(inv_affine), *rows, plan.samples_per_voxel]
+
+
+def _image_args(volume, inv_affine, poses, intrinsics, plan) -> list:
+    """The leading kernel arguments shared by render_forward and render_backward."""
+    camera = [_wp(poses), _wp(intrinsics), plan.height, plan.width, plan.sdd]
+    return _volume_args(volume) + [_wp(inv_affine), *camera, plan.samples_per_voxel]
+
+
 class ProjectFunction(torch.autograd.Function):
     """Line integrals along segments: ``(volume, index_from_world, src_rows, tgt_rows, plan) -> (N,)``."""
 
@@ -181,21 +193,8 @@ class ProjectFunction(torch.autograd.Function):
     def forward(ctx, volume, inv_affine, src_rows, tgt_rows, plan: RayPlan):
         device, dtype = volume.device, src_rows.dtype
         out = torch.empty(plan.num_rays, device=device, dtype=dtype)
-        inputs = _volume_args(volume) + [
-            _wp(inv_affine),
-            _wp(src_rows),
-            plan.src_rep,
-            plan.src_count,
-            _wp(tgt_rows),
-            plan.tgt_rep,
-            plan.tgt_count,
-            plan.samples_per_voxel,
-            _dummy3d(device, dtype),
-            _wp(out),
-            plan.grid_h,
-            plan.grid_w,
-            _fast_axis(volume),
-        ]
+        inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
+        inputs += [_dummy3d(device, dtype), _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume)]
         _launch(_kernels(plan.method, dtype, volume)["project_forward"], plan.num_rays, inputs, device)
         ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows)
         ctx.plan = plan
@@ -212,21 +211,8 @@ class ProjectFunction(torch.autograd.Function):
         dtype = src_rows.dtype
         grad_out = grad_out.to(dtype).contiguous()  # an expanded grad (e.g. of .sum()) has stride 0
         grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
-        inputs = _volume_args(volume) + [
-            _wp(inv_affine),
-            _wp(src_rows),
-            plan.src_rep,
-            plan.src_count,
-            _wp(tgt_rows),
-            plan.tgt_rep,
-            plan.tgt_count,
-            plan.samples_per_voxel,
-            _wp(grad_out),
-            *grad_args,
-            plan.grid_h,
-            plan.grid_w,
-            _fast_axis(volume),
-        ]
+        inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
+        inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(volume)]
         kernel = _kernels(plan.method, dtype, volume)["project_backward"]
         _launch(kernel, plan.num_rays, inputs, volume.device, threads_ok=not want_vol)
         d_volume = grads["vol"].to(volume.dtype) if want_vol else None
@@ -269,18 +255,8 @@ class RenderFunction(torch.autograd.Function):
         device, dtype = volume.device, poses.dtype
         num = poses.shape[0] * plan.height * plan.width
         out = torch.empty(num, device=device, dtype=dtype)
-        inputs = _volume_args(volume) + [
-            _wp(inv_affine),
-            _wp(poses),
-            _wp(intrinsics),
-            plan.height,
-            plan.width,
-            plan.sdd,
-            plan.samples_per_voxel,
-            _dummy3d(device, dtype),
-            _wp(out),
-            _fast_axis(volume),
-        ]
+        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        inputs += [_dummy3d(device, dtype), _wp(out), _fast_axis(volume)]
         _launch(_kernels(plan.method, dtype, volume)["render_forward"], num, inputs, device)
         ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
         ctx.plan = plan
@@ -297,18 +273,8 @@ class RenderFunction(torch.autograd.Function):
         num = batch * plan.height * plan.width
         grad_out = grad_out.to(dtype).contiguous()
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
-        inputs = _volume_args(volume) + [
-            _wp(inv_affine),
-            _wp(poses),
-            _wp(intrinsics),
-            plan.height,
-            plan.width,
-            plan.sdd,
-            plan.samples_per_voxel,
-            _wp(grad_out),
-            *grad_args,
-            _fast_axis(volume),
-        ]
+        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        inputs += [_wp(grad_out), *grad_args, _fast_axis(volume)]
         kernel = _kernels(plan.method, dtype, volume)["render_backward"]
         _launch(kernel, num, inputs, volume.device, threads_ok=not want_vol)
         d_pose = None
