@@ -77,7 +77,8 @@ class DRR(nn.Module):
         self.volume = volume.to(device)
 
     def _index_from_world(self, dtype: torch.dtype) -> torch.Tensor:
-        return self._index_from_world64 if dtype == torch.float64 else self._index_from_world32
+        m = self._index_from_world64 if dtype == torch.float64 else self._index_from_world32
+        return m if m.dtype == dtype else m.to(dtype)  # after module.to(dtype) the cached copies changed type
 
     def _check_pose(self, T: torch.Tensor, name: str = "T_world_from_cam") -> None:
         if not isinstance(T, torch.Tensor):
@@ -114,7 +115,7 @@ class DRR(nn.Module):
         R, origin = T[:, :3, :3], T[:, :3, 3]
         det = self.detector
         if K is None:
-            pixels = self._pixels64 if T.dtype == torch.float64 else self._pixels32
+            pixels = (self._pixels64 if T.dtype == torch.float64 else self._pixels32).to(T.dtype)
         else:
             pixels = pixel_points_from_K(K.to(T.dtype), det.height, det.width, det.sdd).reshape(T.shape[0], -1, 3)
         targets = pixels @ R.transpose(-1, -2) + origin[:, None, :]
@@ -132,6 +133,7 @@ class DRR(nn.Module):
         dtype = T.dtype
         if K is None:
             intrinsics = self._intrinsics64 if dtype == torch.float64 else self._intrinsics32
+            intrinsics = intrinsics if intrinsics.dtype == dtype else intrinsics.to(dtype)
         else:
             self._check_K(K, T.shape[0])
             K = K.detach().to(dtype)

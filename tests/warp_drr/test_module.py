@@ -164,3 +164,13 @@ def test_render_volume_gradient_matches_project_path():
     s, t = drr.rays(T)
     warp_drr.project(v, affine, s, t).square().sum().backward()
     torch.testing.assert_close(drr.volume.grad, v.grad)
+
+
+def test_module_dtype_casts_keep_rendering():
+    drr, *_ = _scene()
+    T = _pose(0.2)[None]
+    expected = drr(T)
+    drr.double()  # casts the volume and cached buffers to float64
+    torch.testing.assert_close(drr(T.double()).float(), expected, rtol=1e-5, atol=1e-4)
+    drr.float()
+    torch.testing.assert_close(drr(T), expected)
