@@ -108,6 +108,8 @@ class DRR(nn.Module):
             _checks.raise_if_nonfinite({"K": K})
             if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
                 raise ValueError("K's focal lengths must be positive (see docs/conventions.md)")
+            if (K[:, 0, 1] != 0).any() or (K[:, 1, 0] != 0).any() or (K[:, 2] != K.new_tensor([0, 0, 1])).any():
+                raise ValueError("K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] per pose (no skew)")
 
     def rays(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None):
         """World-frame sources ``(B, 1, 1, 3)`` and pixel targets ``(B, H, W, 3)`` (mm) for a batch of poses."""

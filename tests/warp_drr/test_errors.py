@@ -82,6 +82,14 @@ def test_drr_rejects_bad_poses():
         drr(P.to("meta"))
     with pytest.raises(ValueError, match=r"K must be a \(1, 3, 3\)"):
         drr(P, K=torch.eye(3))
+    skewed = DET.K.float()[None].clone()
+    skewed[0, 0, 1] = 2.0
+    with pytest.raises(ValueError, match="no skew"):
+        drr(P, K=skewed)
+    mirrored = DET.K.float()[None].clone()
+    mirrored[0, 0, 0] *= -1
+    with pytest.raises(ValueError, match="focal lengths must be positive"):
+        drr(P, K=mirrored)
 
 
 def test_rotation_is_accepted_as_rigid():
