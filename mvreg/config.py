@@ -76,9 +76,12 @@ class DataConfig:
         noise_max: per image, Gaussian noise of standard deviation ``U(0, noise_max) × image std`` is added to
             the network's input (the loss compares with the clean image).
         method: renderer, ``"siddon"`` (exact) or ``"trilinear"``.
+        specimen: with ``volume`` a DeepFluoro HDF5 file (``.h5``), the specimen: paper number ``1``–``6`` or
+            group name (``"17-1882"``); its CT (HU, LPS), landmarks and ``world = "LPS"`` come from the file.
     """
 
     volume: str | None = None
+    specimen: str | None = None
     landmarks: str | None = None
     world: str = "RAS"
     phantom_shape: tuple[int, int, int] = (64, 64, 64)
@@ -91,6 +94,10 @@ class DataConfig:
     method: str = "siddon"
 
     def validate(self) -> None:
+        if self.volume is not None and self.volume.lower().endswith((".h5", ".hdf5")) and not self.specimen:
+            raise ConfigError(
+                f"data.volume {self.volume!r} is a DeepFluoro file: set data.specimen (1-6 or a name)"
+            )
         if self.world not in ("RAS", "LPS"):
             raise ConfigError(f"data.world must be 'RAS' or 'LPS', got {self.world!r}")
         if self.intensity not in ("diffdrr", "mu"):
@@ -139,12 +146,21 @@ class SamplingConfig:
 
     Attributes:
         views: views per training sample ``N`` (the paper: 2).
-        sod: source-to-isocentre distance of the PA reference view, mm.
+        mode: ``"temporal"`` — the paper's §3B: views near one reference, tied by sampled twists
+            (``ε_i = ε_1 + ε``); ``"fixed"`` — §3C: two fixed views (PA and LAT) related by a known rotation
+            ``fixed_theta`` about the patient's long axis through the CT centre, both seeing one shared patient
+            twist (``ΔT_ε = T_trans``, :mod:`mvreg.fixed_views`; needs ``views = 2``; the twist spread is 0).
+        fixed_theta: angle between the fixed views, rad (π/2: PA + LAT).
+        reference: the reference view, ``"pa"`` (source posterior) or ``"ap"`` (source anterior).
+        sod: source-to-isocentre distance of the reference view, mm.
         rot_mean, rot_std, trans_mean, trans_std, twist_variance_factor: the distribution of ``ε_1`` and of the
             inter-view twists (defaults: DiffPose's).
     """
 
     views: int = 2
+    mode: str = "temporal"
+    fixed_theta: float = math.pi / 2
+    reference: str = "pa"
     sod: float = DIFFPOSE_SOD_MM
     rot_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rot_std: tuple[float, float, float] = (0.2, 0.1, 0.25)
@@ -157,9 +173,25 @@ class SamplingConfig:
             raise ConfigError(f"sampling.views must be an integer >= 1, got {self.views!r}")
         if not self.sod > 0:
             raise ConfigError(f"sampling.sod must be positive (mm), got {self.sod}")
+        if self.mode not in ("temporal", "fixed"):
+            raise ConfigError(f"sampling.mode must be 'temporal' or 'fixed', got {self.mode!r}")
+        if self.mode == "fixed" and self.views != 2:
+            raise ConfigError(
+                f"sampling.mode = 'fixed' needs sampling.views = 2 (PA + LAT), got {self.views}"
+            )
+        if not (math.isfinite(self.fixed_theta) and abs(self.fixed_theta) <= math.pi):
+            raise ConfigError(f"sampling.fixed_theta must be in [-pi, pi] rad, got {self.fixed_theta}")
+        if self.reference not in ("pa", "ap"):
+            raise ConfigError(f"sampling.reference must be 'pa' or 'ap', got {self.reference!r}")
         self.distribution()  # validates the numbers
 
+    def view_angles(self) -> tuple[float, ...] | None:
+        """Per-view rig angles (rad) in ``"fixed"`` mode (``(0, fixed_theta)``); ``None`` in ``"temporal"``."""
+        return (0.0, float(self.fixed_theta)) if self.mode == "fixed" else None
+
     def distribution(self):
+        """The :class:`~mvreg.sampling.PoseDistribution`; in ``"fixed"`` mode the views share one twist (the
+        inter-view twist spread is 0: their relation is the known rotation, not a sampled twist)."""
         from .sampling import PoseDistribution
 
         try:
@@ -168,7 +200,7 @@ class SamplingConfig:
                 rot_std=self.rot_std,
                 trans_mean=self.trans_mean,
                 trans_std=self.trans_std,
-                twist_variance_factor=self.twist_variance_factor,
+                twist_variance_factor=0.0 if self.mode == "fixed" else self.twist_variance_factor,
             )
         except ValueError as exc:
             raise ConfigError(f"sampling: {exc}") from exc
@@ -389,6 +421,8 @@ def _coerce(value: Any, default: Any, annotation: str, where: str) -> Any:
             raise ConfigError(f"{where} must be a number, got {value!r}") from None
     if isinstance(value, (str, Path)):
         return str(value)
+    if "str" in annotation and isinstance(value, int) and not isinstance(value, bool):
+        return str(value)  # e.g. `specimen = 1` in a TOML file
     raise ConfigError(f"{where} must be a string, got {value!r}")
 
 

@@ -2,6 +2,13 @@
 
 Named as ``method.md`` §5 asks: **3D mTRE** (landmarks moved by both poses, mm) is the headline here; the
 reprojection error on the detector (mRPE, mm) is the quantity the paper's "mTRE" scales by 0.194.
+
+The paper-compatible figure: the paper's formula multiplies a reprojection error by a "pixel spacing factor"
+λ = 0.194, and DiffPose's evaluator applies that factor to an error already in mm (its maintainers acknowledged
+this), so the published numbers are very likely ``mRPE (mm) × 0.194``. :func:`paper_compatible_mtre` computes
+exactly that, **labelled as such**, only so results can be set beside the published tables; it is not a
+distance. SMRSR (sub-millimetre registration success rate) is the percentage of images under 1 mm of a named
+metric (:func:`smrsr`).
 """
 
 from __future__ import annotations
@@ -13,11 +20,16 @@ import torch
 from . import se3
 
 __all__ = [
+    "PAPER_SPACING_FACTOR",
     "box_points",
     "mtre_3d",
+    "paper_compatible_mtre",
+    "pose_errors",
     "project_points",
     "reprojection_error_mm",
     "rotation_error_deg",
+    "smrsr",
+    "summarize",
     "translation_error_mm",
 ]
 
@@ -91,3 +103,59 @@ def box_points(shape, affine: torch.Tensor) -> torch.Tensor:
     )
     idx = c + signs * half
     return idx @ affine[:3, :3].T + affine[:3, 3]
+
+
+#: The paper's "pixel spacing factor" λ (DeepFluoro's 0.194 mm pixels), applied to an error already in mm.
+PAPER_SPACING_FACTOR = 0.194
+
+
+def paper_compatible_mtre(mrpe_mm, factor: float = PAPER_SPACING_FACTOR):
+    """The paper- (and DiffPose-) compatible "mTRE": the mean reprojection error in mm × 0.194 (module docstring).
+    Not a distance; report it only beside the published tables, labelled so."""
+    return mrpe_mm * factor
+
+
+def smrsr(errors_mm, threshold_mm: float = 1.0) -> float:
+    """Sub-millimetre registration success rate: the percentage (0–100) of ``errors_mm`` (one per image)
+    strictly below ``threshold_mm``; NaN for no images."""
+    e = torch.as_tensor(errors_mm, dtype=torch.float64).reshape(-1)
+    if e.numel() == 0:
+        return float("nan")
+    return float((e < threshold_mm).double().mean() * 100.0)
+
+
+def summarize(values) -> dict[str, float]:
+    """``{"n", "mean", "std", "median", "min", "max"}`` of a 1-D collection (population std, as ``numpy.std``;
+    NaN entries for an empty one)."""
+    v = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
+    if v.numel() == 0:
+        nan = float("nan")
+        return {"n": 0, "mean": nan, "std": nan, "median": nan, "min": nan, "max": nan}
+    return {
+        "n": int(v.numel()),
+        "mean": float(v.mean()),
+        "std": float(v.std(unbiased=False)),
+        "median": float(torch.quantile(v, 0.5)),  # the mean of the middle two for an even count
+        "min": float(v.min()),
+        "max": float(v.max()),
+    }
+
+
+def pose_errors(T: torch.Tensor, T_hat: torch.Tensor, points: torch.Tensor, K: torch.Tensor, spacing) -> dict:
+    """All per-view errors between true and estimated poses ``(..., 4, 4)`` for world points ``(P, 3)`` mm seen
+    through intrinsics ``K (3, 3)`` with pixel ``spacing = (row, col)`` mm.
+
+    Returns:
+        ``{"mtre_3d_mm", "mrpe_mm", "paper_mtre", "rot_deg", "trans_mm"}``, each a ``(...)`` float64 tensor;
+        ``paper_mtre`` is :func:`paper_compatible_mtre` of ``mrpe_mm`` (mRPE × 0.194, labelled as such).
+    """
+    T = torch.as_tensor(T, dtype=torch.float64)
+    T_hat = torch.as_tensor(T_hat, dtype=torch.float64).to(T.device)
+    mrpe = reprojection_error_mm(T, T_hat, points, K, spacing)
+    return {
+        "mtre_3d_mm": mtre_3d(T, T_hat, points),
+        "mrpe_mm": mrpe,
+        "paper_mtre": paper_compatible_mtre(mrpe),
+        "rot_deg": rotation_error_deg(T, T_hat),
+        "trans_mm": translation_error_mm(T, T_hat),
+    }

@@ -32,10 +32,12 @@ from . import se3
 
 __all__ = [
     "DIFFPOSE_SOD_MM",
+    "REFERENCE_VIEWS",
     "PoseDistribution",
     "pa_reference",
     "pairwise_twists",
     "poses_from_twists",
+    "reference_view",
     "sample_twists",
     "views_from_twists",
     "volume_center",
@@ -184,6 +186,40 @@ _DIRECTIONS = {
     "RAS": {"right": (1.0, 0.0, 0.0), "anterior": (0.0, 1.0, 0.0), "superior": (0.0, 0.0, 1.0)},
     "LPS": {"right": (-1.0, 0.0, 0.0), "anterior": (0.0, -1.0, 0.0), "superior": (0.0, 0.0, 1.0)},
 }
+
+
+#: Reference views :func:`reference_view` builds.
+REFERENCE_VIEWS = ("pa", "ap")
+
+
+def reference_view(
+    shape,
+    affine: torch.Tensor,
+    view: str = "pa",
+    *,
+    sod: float = DIFFPOSE_SOD_MM,
+    world: str = "RAS",
+    center: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A reference view of a volume: ``"pa"`` (:func:`pa_reference`) or ``"ap"``.
+
+    ``"ap"`` is the PA view turned by π about the patient's long axis through the centre: the source ``sod`` mm
+    *anterior* of the centre, the beam posterior, rows toward the feet, columns toward the patient's left
+    (``+x = y × z``). Which one a data set needs depends on where its C-arm source sits; the training
+    distribution must cover the real views (see docs/registration.md).
+
+    Returns:
+        ``(T_world_from_iso, T_iso_from_cam_ref)`` as :func:`pa_reference`.
+    """
+    if view not in REFERENCE_VIEWS:
+        raise ValueError(f"reference view must be one of {REFERENCE_VIEWS}, got {view!r}")
+    T_world_from_iso, T_iso_from_cam = pa_reference(shape, affine, sod=sod, world=world, center=center)
+    if view == "pa":
+        return T_world_from_iso, T_iso_from_cam
+    # A half-turn about the iso frame's y axis (the patient's long axis, since iso y = inferior) through the
+    # centre: source and beam direction reverse, rows still run toward the feet.
+    half_turn = torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0], dtype=torch.float64))
+    return T_world_from_iso, half_turn @ T_iso_from_cam
 
 
 def pa_reference(

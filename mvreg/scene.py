@@ -15,7 +15,15 @@ from . import sampling
 from .data.landmarks import DEEPFLUORO_LANDMARKS, load_landmarks, validate_landmarks
 from .metrics import box_points
 
-__all__ = ["BONE_HU", "ContrastVolume", "Scene", "build_scene", "intensity_volume"]
+__all__ = [
+    "BONE_HU",
+    "ContrastVolume",
+    "Scene",
+    "build_scene",
+    "build_scene_from_config",
+    "intensity_volume",
+    "is_deepfluoro_path",
+]
 
 #: HU above which a voxel counts as bone for the contrast multiplier (DiffDRR's threshold).
 BONE_HU = 350.0
@@ -117,6 +125,10 @@ class Scene:
         intensity: ``"diffdrr"`` or ``"mu"``.
         source: a short description of where the CT came from.
         contrast: the :class:`ContrastVolume` of ``hu``.
+        view_refs: ``None`` (temporal views: every view uses ``T_iso_from_cam``) or ``(N, 4, 4)`` float64
+            per-view references ``T_iso_from_cam_ref_i`` of a fixed-view rig (:mod:`mvreg.fixed_views`); then
+            :meth:`poses` needs twists with the view on axis 1.
+        world: ``"RAS"`` or ``"LPS"``, the CT's world axes.
     """
 
     hu: torch.Tensor
@@ -130,6 +142,8 @@ class Scene:
     intensity: str
     source: str
     contrast: ContrastVolume
+    view_refs: torch.Tensor | None = None
+    world: str = "RAS"
 
     @property
     def device(self) -> torch.device:
@@ -141,13 +155,43 @@ class Scene:
         # scan, which would synchronise the host with the GPU on every batch.
         self.drr.set_volume(self.contrast(bone_multiplier), check=False)
 
+    @property
+    def n_fixed_views(self) -> int | None:
+        """Number of views of the fixed rig, or ``None`` for temporal views."""
+        return None if self.view_refs is None else int(self.view_refs.shape[0])
+
+    def view_references(self, n_views: int) -> torch.Tensor:
+        """``(n_views, 4, 4)`` per-view ``T_iso_from_cam_ref_i`` (the same reference repeated for temporal views)."""
+        if self.view_refs is None:
+            return self.T_iso_from_cam.expand(n_views, 4, 4)
+        if n_views != self.view_refs.shape[0]:
+            raise ValueError(f"this scene's fixed rig has {self.view_refs.shape[0]} views, not {n_views}")
+        return self.view_refs
+
     def poses(self, eps: torch.Tensor) -> torch.Tensor:
-        """Twists ``(..., 6)`` (ω rad, v mm) → ``T_world_from_cam (..., 4, 4)`` (mm), in ``eps``'s dtype."""
-        return sampling.poses_from_twists(eps, self.T_world_from_iso, self.T_iso_from_cam)
+        """Twists ``(..., 6)`` (ω rad, v mm) → ``T_world_from_cam (..., 4, 4)`` (mm), in ``eps``'s dtype.
+
+        Temporal views: ``T_world_from_iso · Exp(ε) · T_iso_from_cam``. Fixed views: ``eps`` is ``(B, N, ..., 6)``
+        with view ``i`` on axis 1 and ``T_world_from_iso · Exp(ε) · T_iso_from_cam_ref_i``.
+        """
+        if self.view_refs is None:
+            return sampling.poses_from_twists(eps, self.T_world_from_iso, self.T_iso_from_cam)
+        N = self.view_refs.shape[0]
+        if eps.ndim < 3 or eps.shape[1] != N:
+            raise ValueError(
+                f"fixed views: twists must be (B, {N}, ..., 6) with the view on axis 1, got {tuple(eps.shape)}"
+            )
+        refs = self.view_refs.to(eps).reshape(1, N, *([1] * (eps.ndim - 3)), 4, 4)
+        return sampling.poses_from_twists(eps, self.T_world_from_iso, refs)
 
     def render(self, T_world_from_cam: torch.Tensor) -> torch.Tensor:
         """``(M, 4, 4)`` poses → ``(M, 1, H, W)`` DRRs (float32, differentiable w.r.t. the poses)."""
         return self.drr(T_world_from_cam.float())
+
+
+def is_deepfluoro_path(volume) -> bool:
+    """Whether a ``data.volume`` path names a DeepFluoro HDF5 file (by its extension)."""
+    return volume is not None and str(volume).lower().endswith((".h5", ".hdf5"))
 
 
 def build_scene(
@@ -165,8 +209,16 @@ def build_scene(
     intensity: str,
     method: str,
     device: torch.device,
+    specimen: str | None = None,
+    reference: str = "pa",
+    view_angles=None,
 ) -> Scene:
     """Load or build the CT, validate it and its landmarks, and set up the renderer on ``device``.
+
+    ``volume``: ``None`` (the built-in phantom), a NIfTI CT, or a DeepFluoro ``.h5`` file with ``specimen``
+    (its CT in HU, LPS world, and its 14 landmarks). ``reference``: ``"pa"`` or ``"ap"``
+    (:func:`mvreg.sampling.reference_view`). ``view_angles``: ``None`` for temporal views, or the per-view rig
+    angles (rad) of fixed views about the patient's long axis through the CT centre (:mod:`mvreg.fixed_views`).
 
     Raises before any training: a missing / unreadable / NaN CT (``load_ct``), a landmarks file with unknown
     names or points outside the volume, or an invalid detector.
@@ -176,7 +228,17 @@ def build_scene(
     from .data.nifti import load_ct
     from .data.phantom import make_phantom
 
-    if volume is None:
+    if is_deepfluoro_path(volume):
+        from .data.deepfluoro import load_specimen
+
+        if specimen is None:
+            raise ValueError(f"{volume} is a DeepFluoro file: name the specimen (1-6 or its group name)")
+        spec = load_specimen(volume, specimen)
+        hu, affine, marks, world = spec.hu, spec.affine, spec.landmarks, "LPS"
+        source = f"DeepFluoro {spec.name} (specimen {spec.number})"
+        if landmarks is not None:
+            marks = load_landmarks(landmarks)
+    elif volume is None:
         ph = make_phantom(
             tuple(phantom_shape), fov_mm=tuple(phantom_fov_mm), seed=int(phantom_seed), device=device
         )
@@ -204,9 +266,14 @@ def build_scene(
         names = [f"box{i}" for i in range(points.shape[0])]
     spacing = float(detector_extent_mm) / int(detector_size)
     det = warp_drr.Detector(int(detector_size), int(detector_size), float(sdd), spacing, spacing)
-    T_world_from_iso, T_iso_from_cam = sampling.pa_reference(
-        tuple(hu.shape), affine, sod=float(sod), world=world
+    T_world_from_iso, T_iso_from_cam = sampling.reference_view(
+        tuple(hu.shape), affine, reference, sod=float(sod), world=world
     )
+    view_refs = None
+    if view_angles is not None:
+        from .fixed_views import fixed_view_references
+
+        view_refs = fixed_view_references(T_world_from_iso, T_iso_from_cam, tuple(view_angles)).to(device)
     hu = hu.to(device)
     # check=False: training poses come from Exp() and are rigid by construction; validating each call would
     # cost a host synchronisation per render on CUDA.
@@ -224,4 +291,28 @@ def build_scene(
         intensity=intensity,
         source=source,
         contrast=contrast,
+        view_refs=view_refs,
+        world=world,
+    )
+
+
+def build_scene_from_config(cfg, device: torch.device) -> Scene:
+    """:func:`build_scene` from a :class:`mvreg.config.Config` (its data, detector and sampling sections)."""
+    return build_scene(
+        volume=cfg.data.volume,
+        landmarks=cfg.data.landmarks,
+        world=cfg.data.world,
+        phantom_shape=cfg.data.phantom_shape,
+        phantom_fov_mm=cfg.data.phantom_fov_mm,
+        phantom_seed=cfg.data.phantom_seed,
+        detector_size=cfg.detector.size,
+        sdd=cfg.detector.sdd,
+        detector_extent_mm=cfg.detector.extent_mm,
+        sod=cfg.sampling.sod,
+        intensity=cfg.data.intensity,
+        method=cfg.data.method,
+        device=device,
+        specimen=cfg.data.specimen,
+        reference=cfg.sampling.reference,
+        view_angles=cfg.sampling.view_angles(),
     )

@@ -113,6 +113,8 @@ _CLI_FIELDS = {
     "steps_per_epoch": ("train", "steps_per_epoch"),
     "batch_size": ("train", "batch_size"),
     "views": ("sampling", "views"),
+    "mode": ("sampling", "mode"),
+    "specimen": ("data", "specimen"),
     "device": ("train", "device"),
     "volume": ("data", "volume"),
     "landmarks": ("data", "landmarks"),
@@ -169,9 +171,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--views", type=int, metavar="N", help="views per sample (the paper: 2; the cross term needs >= 2)"
     )
+    p.add_argument(
+        "--mode",
+        choices=("temporal", "fixed"),
+        help="'temporal': views near one reference tied by sampled twists (the paper's 3B); 'fixed': PA + LAT "
+        "views rotated by sampling.fixed_theta about the patient's long axis, one shared patient pose (3C)",
+    )
     p.add_argument("--device", metavar="DEV", help="'auto' (CUDA if available), 'cpu', 'cuda' or 'cuda:K'")
     p.add_argument(
-        "--volume", metavar="PATH", help="NIfTI CT in HU to train on instead of the built-in phantom"
+        "--volume",
+        metavar="PATH",
+        help="NIfTI CT in HU (or a DeepFluoro .h5 file with --specimen) to train on instead of the built-in phantom",
+    )
+    p.add_argument(
+        "--specimen",
+        metavar="ID",
+        help="with --volume a DeepFluoro .h5 file: the specimen, paper number 1-6 or group name (17-1882)",
     )
     p.add_argument(
         "--landmarks",
@@ -467,7 +482,7 @@ def _validation_set(cfg: C.Config, scene, dist_: Dist):
     with torch.no_grad():
         for start in range(0, B, 16):
             chunk = eps_shard[start : start + 16]
-            rendered = scene.render(scene.poses(chunk.reshape(-1, 6)))
+            rendered = scene.render(scene.poses(chunk).reshape(-1, 4, 4))
             images[start : start + chunk.shape[0]] = rendered.reshape(chunk.shape[0], N, 1, H, H)
     return idx, eps_shard, images
 
@@ -548,6 +563,11 @@ def _reference_info(scene) -> dict[str, Any]:
         "points": scene.points.cpu(),
         "point_names": list(scene.point_names),
         "source": scene.source,
+        # What registration checks a CT and images against (a checkpoint is patient- and geometry-specific).
+        "volume_shape": list(scene.hu.shape),
+        "affine": scene.affine.cpu(),
+        "world": scene.world,
+        "view_refs": None if scene.view_refs is None else scene.view_refs.cpu(),
     }
 
 
@@ -655,7 +675,7 @@ def training_step(
     multiplier = lo + (hi - lo) * float(torch.rand((), generator=gen))
     scene.set_contrast(multiplier)
     with torch.no_grad():
-        images = scene.render(scene.poses(eps.reshape(B * N, 6))).reshape(B, N, 1, H, H)
+        images = scene.render(scene.poses(eps).reshape(B * N, 4, 4)).reshape(B, N, 1, H, H)
     inputs = _noisy(images.reshape(B * N, 1, H, H), cfg.data.noise_max, dev_gen)
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
         pred = model(inputs).reshape(B, N, 6)
@@ -710,7 +730,7 @@ def train(
 
 
 def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -> dict[str, Any]:
-    from .scene import build_scene
+    from .scene import build_scene_from_config
 
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
@@ -718,21 +738,7 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
         torch.backends.cudnn.benchmark = True  # fixed input size: let cuDNN pick the fastest convolutions
     out = Path(cfg.train.out)
     t_setup = time.perf_counter()
-    scene = build_scene(
-        volume=cfg.data.volume,
-        landmarks=cfg.data.landmarks,
-        world=cfg.data.world,
-        phantom_shape=cfg.data.phantom_shape,
-        phantom_fov_mm=cfg.data.phantom_fov_mm,
-        phantom_seed=cfg.data.phantom_seed,
-        detector_size=cfg.detector.size,
-        sdd=cfg.detector.sdd,
-        detector_extent_mm=cfg.detector.extent_mm,
-        sod=cfg.sampling.sod,
-        intensity=cfg.data.intensity,
-        method=cfg.data.method,
-        device=device,
-    )
+    scene = build_scene_from_config(cfg, device)
     distribution = cfg.sampling.distribution()
     torch.manual_seed(cfg.train.seed)  # identical initial weights on every process
     scale = distribution.std() if cfg.model.standardize_outputs else None
@@ -785,7 +791,8 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
     _say(
         dist_,
         f"[mvreg.train] {scene.source} {tuple(scene.hu.shape)} | {H}x{H} DRRs, {N} views x {B} samples x "
-        f"{dist_.world} process(es) per step | {'single-view baseline' if cfg.loss.single_view else 'cross-view loss'} | "
+        f"{dist_.world} process(es) per step | {'single-view baseline' if cfg.loss.single_view else 'cross-view loss'}"
+        f"{' | fixed PA+LAT views' if cfg.sampling.mode == 'fixed' else ''} | "
         f"device {device} | steps {start_step}->{total} | setup {time.perf_counter() - t_setup:.1f}s | out {out}",
     )
     if start_step == 0 and not history:

@@ -54,3 +54,31 @@ def test_box_points_and_bad_input():
     assert ((pts - 8.0).abs() == 4.5).all()
     with pytest.raises(ValueError, match=r"\(P, 3\)"):
         metrics.mtre_3d(_pose(), _pose(), torch.zeros(0, 3))
+
+
+def test_paper_compatible_figure_smrsr_and_summary_by_hand():
+    # mRPE 2 mm → the paper-compatible figure is 2 × 0.194 = 0.388 (not a distance)
+    assert metrics.paper_compatible_mtre(torch.tensor(2.0)).item() == pytest.approx(0.388)
+    assert metrics.PAPER_SPACING_FACTOR == 0.194
+    # SMRSR: strictly under 1 mm, in percent of images
+    assert metrics.smrsr([0.2, 0.99, 1.0, 3.0]) == 50.0
+    assert metrics.smrsr([0.5], threshold_mm=0.4) == 0.0
+    assert math.isnan(metrics.smrsr([]))
+    s = metrics.summarize([1.0, 2.0, 3.0, 10.0])
+    assert (s["n"], s["mean"], s["median"], s["min"], s["max"]) == (4, 4.0, 2.5, 1.0, 10.0)
+    assert s["std"] == pytest.approx(math.sqrt((9 + 4 + 1 + 36) / 4))  # population std
+    assert metrics.summarize([])["n"] == 0
+
+
+def test_pose_errors_by_hand():
+    # camera at the origin looking along +z, K with 1000 px focal length, 0.5 mm pixels (sdd 500 mm)
+    K = torch.tensor([[1000.0, 0, 10], [0, 1000.0, 10], [0, 0, 1]], dtype=torch.float64)
+    pts = torch.tensor([[0.0, 0.0, 250.0], [20.0, 0.0, 250.0]], dtype=torch.float64)
+    T_hat = _pose(t=(1.0, 0.0, 0.0))  # the camera 1 mm to the right: the points 1 mm to the left
+    e = metrics.pose_errors(_pose(), T_hat, pts, K, (0.5, 0.5))
+    assert e["mtre_3d_mm"].item() == pytest.approx(1.0)
+    # on the detector: 1 mm at 250 mm from the source → 4 px at 1000 px focal length → 2 mm at 0.5 mm pixels
+    assert e["mrpe_mm"].item() == pytest.approx(2.0)
+    assert e["paper_mtre"].item() == pytest.approx(2.0 * 0.194)
+    assert e["rot_deg"].item() == pytest.approx(0.0, abs=1e-9)
+    assert e["trans_mm"].item() == pytest.approx(1.0)

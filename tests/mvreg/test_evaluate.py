@@ -1,0 +1,131 @@
+"""The evaluation: pair sampling, simulation, aggregation into the paper's tables, and a tiny end-to-end run."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from mvreg import evaluate as E
+from mvreg import se3
+from mvreg.register import _volume_box
+
+
+def test_aggregate_and_tables_by_hand():
+    rows = []
+    for ct, vals in (("CT1", [0.5, 1.5]), ("CT2", [0.2, 0.4, 3.0, 0.9])):
+        for v in vals:
+            for method in ("single-view (baseline)", "cross-view"):
+                k = 2.0 if method.startswith("single") else 1.0
+                for stage, f in (("coarse", 10.0), ("fine", 1.0)):
+                    x = v * k * f
+                    rows.append(
+                        {"ct": ct, "method": method, "stage": stage, "counted": True, "status": "ok",
+                         "mtre_3d_mm": x, "mrpe_mm": x / 2, "paper_mtre": x / 2 * 0.194, "rot_deg": 0.1, "trans_mm": x}
+                    )  # fmt: skip
+    rows.append({**rows[0], "counted": False, "mtre_3d_mm": 1e6})  # an uncounted duplicate must not count
+    s = E.aggregate(rows)
+    fine = s["per_ct"]["CT2"]["cross-view"]["fine"]
+    assert fine["n"] == 4 and fine["mtre_3d_mm"]["mean"] == pytest.approx(1.125)
+    assert fine["smrsr_3d"] == 75.0  # 0.2, 0.4, 0.9 of 0.2, 0.4, 3.0, 0.9 are under 1 mm
+    tot = s["total"]["single-view (baseline)"]["fine"]
+    vals = [1.0, 3.0, 0.4, 0.8, 6.0, 1.8]
+    assert tot["mtre_3d_mm"]["mean"] == pytest.approx(sum(vals) / 6)
+    assert tot["mtre_3d_mm"]["std"] == pytest.approx(torch.tensor(vals).std(unbiased=False).item())
+    assert tot["smrsr_3d"] == pytest.approx(100 * 2 / 6)
+    md = E.markdown_tables(s)
+    assert "Table I — 3D mTRE (mm) and SMRSR" in md and "Table II" in md and "after fine registration" in md
+    assert "| **Total** |" in md and "mRPE × 0.194" in md and "not a distance" in md
+    assert "1.12 ± 1.11" in md  # CT2 cross-view after: mean 1.125, population std 1.1122
+
+
+def test_sampled_pairs_and_simulated_images():
+    from mvreg import config as C
+    from mvreg.scene import build_scene_from_config
+    from mvreg.simulate import Degradation
+
+    cfg = C.preset("cpu")
+    cfg.data.phantom_shape, cfg.detector.size = (24, 24, 24), 24
+    scene = build_scene_from_config(cfg.validate(), torch.device("cpu"))
+    eps, T = E.sample_pairs(scene, cfg.sampling, 3, torch.Generator().manual_seed(0))
+    assert eps.shape == (3, 2, 6) and T.shape == (3, 2, 4, 4)
+    se3.check_transform(T)
+    torch.testing.assert_close(T, scene.poses(eps))
+    clean = E.simulate_images(scene, T, Degradation.none(), generator=torch.Generator().manual_seed(0))
+    import warp_drr
+
+    want = warp_drr.DRR(warp_drr.hu_to_mu(scene.hu), scene.affine, scene.detector)(
+        T.reshape(-1, 4, 4).float()
+    )
+    torch.testing.assert_close(clean.reshape(-1, 1, 24, 24), want)
+    noisy = E.simulate_images(scene, T, Degradation(), generator=torch.Generator().manual_seed(0))
+    assert noisy.shape == (3, 2, 1, 24, 24) and torch.isfinite(noisy).all()
+    # perturbation about the centre with the requested spread
+    center = _volume_box(scene.hu.shape, scene.affine)[0]
+    many = T[:1, :1].expand(400, 1, 4, 4)
+    P = E.perturb_poses(many, center, 2.0, 10.0, torch.Generator().manual_seed(1))
+    ang = se3.geodesic_rotation(many, P).flatten() * 180 / math.pi
+    assert ang.mean().item() == pytest.approx(
+        2.0 * math.sqrt(8 / math.pi), rel=0.15
+    )  # chi with 3 dof, σ = 2°
+
+
+def test_evaluate_end_to_end_with_initial_poses(tmp_path):
+    out = tmp_path / "ev"
+    rc = E.main(
+        ["--init-noise", "1,5", "--pairs", "2", "--size", "24", "--phantom-shape", "24", "--phantom-seeds", "0,1",
+         "--iterations", "10", "--schedule", "step", "--device", "cpu", "--out", str(out), "--figures"]
+    )  # fmt: skip
+    assert rc == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["format"] == "mvreg-evaluation-v1" and set(doc["cts"]) == {"CT1", "CT2"}
+    assert len(doc["views"]) == 2 * 2 * 2 * 2  # CTs × pairs × views × stages
+    s = doc["summary"]["total"]["perturbed truth"]
+    assert s["initial"]["n"] == 8 and s["fine"]["n"] == 8
+    assert 0 <= s["fine"]["smrsr_3d"] <= 100
+    assert "Table II" in (out / "tables.md").read_text()
+
+
+def test_evaluate_coarse_then_fine_with_both_models(tmp_path, tiny_models):
+    out = tmp_path / "ev2"
+    rc = E.main(
+        ["--cross", str(tiny_models["cross"]), "--single", str(tiny_models["single"]), "--pairs", "2",
+         "--iterations", "4", "--device", "cpu", "--out", str(out)]
+    )  # fmt: skip
+    assert rc == 0
+    doc = json.loads((out / "results.json").read_text())
+    tot = doc["summary"]["total"]
+    assert set(tot) == {"single-view (baseline)", "cross-view"}
+    assert set(tot["cross-view"]) == {"coarse", "fine"}
+    md = (out / "tables.md").read_text()
+    assert "single-view (baseline): 3D mTRE (mm)" in md and "cross-view: SMRSR" in md
+
+
+def test_evaluate_fixed_views_and_errors(tmp_path, tiny_models, capsys):
+    out = tmp_path / "ev3"
+    assert E.main(["--cross", str(tiny_models["fixed"]), "--pairs", "1", "--iterations", "3", "--mode", "joint",
+                   "--device", "cpu", "--out", str(out)]) == 0  # fmt: skip
+    assert E.main(["--cross", str(tiny_models["cross"]), "--single", str(tiny_models["fixed"]), "--pairs", "1",
+                   "--iterations", "1", "--device", "cpu", "--out", str(out)]) == 2  # fmt: skip
+    assert "views" in capsys.readouterr().err
+    assert E.main(["--cross", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert E.main(["--init-noise", "1", "--out", str(out)]) == 2
+    assert "DEG,MM" in capsys.readouterr().err
+
+
+def test_evaluate_on_deepfluoro_layout(tmp_path):
+    from tests.mvreg import deepfluoro_fixture as fx
+
+    h5 = tmp_path / "df.h5"
+    fx.write_deepfluoro(h5, specimens=("17-1882", "18-1109"))
+    out = tmp_path / "ev4"
+    rc = E.main(["--deepfluoro", str(h5), "--specimens", "1,2", "--init-noise", "0.5,2", "--size", "32",
+                 "--iterations", "2", "--device", "cpu", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    doc = json.loads((out / "results.json").read_text())
+    views = [v for v in doc["views"] if v["stage"] == "fine"]
+    # 3 projections per specimen: one pair plus the odd one paired again, counted once
+    assert len(views) == 2 * 4 and sum(v["counted"] for v in views) == 2 * 3
+    assert doc["summary"]["total"]["perturbed truth"]["fine"]["n"] == 6
+    assert views[0]["image"].startswith("17-1882/")

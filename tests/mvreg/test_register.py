@@ -1,0 +1,518 @@
+"""Fine registration: its pieces against references, recovery of known poses, failure reports, the CLI."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mvreg import metrics as M
+from mvreg import register as R
+from mvreg import se3
+from mvreg.losses import ncc
+from mvreg.sampling import PoseDistribution, sample_twists
+from mvreg.scene import build_scene
+
+
+def _scene(size=32, vox=32, view_angles=None):
+    return build_scene(
+        volume=None,
+        landmarks=None,
+        world="RAS",
+        phantom_shape=(vox,) * 3,
+        phantom_fov_mm=(360.0, 280.0, 320.0),
+        phantom_seed=0,
+        detector_size=size,
+        sdd=1020.0,
+        detector_extent_mm=278.6,
+        sod=760.0,
+        intensity="diffdrr",
+        method="siddon",
+        device=torch.device("cpu"),
+        view_angles=view_angles,
+    )
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """Two pairs of clean targets at known poses (32² DRRs of a 32³ phantom) and perturbed starts."""
+    scene = _scene()
+    gen = torch.Generator().manual_seed(1)
+    eps = sample_twists(2, 2, PoseDistribution(), generator=gen, dtype=torch.float64)
+    T = scene.poses(eps)
+    vol = scene.contrast(2.5)
+    scene.drr.set_volume(vol, check=False)
+    with torch.no_grad():
+        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(2, 2, 1, 32, 32)
+    noise = torch.tensor([0.02, -0.03, 0.02, 6.0, -5.0, 8.0], dtype=torch.float64)
+    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    T0 = R.PoseModel.independent(T, center).poses(noise.expand(2, 2, 6))
+    return scene, vol, eps, T, targets, T0, center
+
+
+def test_similarities_against_references():
+    torch.manual_seed(0)
+    a, b = torch.rand(3, 1, 20, 18), torch.rand(3, 1, 20, 18)
+    torch.testing.assert_close(R.similarity_target(a, "ncc")(b), ncc(a, b), atol=1e-6, rtol=0)
+    assert torch.allclose(R.similarity_target(a, "ncc")(a * 3 + 1), torch.ones(3), atol=1e-5)
+    # multiscale NCC: 0.5 global + 0.5 mean over every 5x5 window (stride 1) of the window's NCC, brute force
+    sim = R.similarity_target(a, "mncc", patch_size=5, patch_weight=0.5)(b)
+    za = (a - a.mean((2, 3), keepdim=True)) / a.std((2, 3), unbiased=False, keepdim=True)
+    zb = (b - b.mean((2, 3), keepdim=True)) / b.std((2, 3), unbiased=False, keepdim=True)
+    pa = F.unfold(za, 5).transpose(1, 2)  # (3, windows, 25)
+    pb = F.unfold(zb, 5).transpose(1, 2)
+    ca, cb = pa - pa.mean(-1, keepdim=True), pb - pb.mean(-1, keepdim=True)
+    local = (ca * cb).mean(-1) / torch.sqrt((ca.pow(2).mean(-1) + 1e-5) * (cb.pow(2).mean(-1) + 1e-5))
+    want = 0.5 * (za * zb).flatten(1).mean(1) + 0.5 * local.mean(1)
+    torch.testing.assert_close(sim, want, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="patch size"):
+        R.similarity_target(a, "mncc", patch_size=30)
+    # with a border mask only the inner pixels (and the windows wholly inside them) count
+    from mvreg.preprocess import border_mask
+
+    mask = border_mask(20, 18, 0.1)
+    assert mask.sum() == (20 - 4) * (18 - 4)
+    inner = (slice(None), slice(None), slice(2, 18), slice(2, 16))
+    torch.testing.assert_close(
+        R.similarity_target(a, "ncc", mask=mask)(b), ncc(a[inner], b[inner]), atol=1e-6, rtol=0
+    )
+    junk = b.clone()
+    junk[..., :2, :] = 1e3  # a collimator band the mask hides
+    torch.testing.assert_close(
+        R.similarity_target(a, "mncc", patch_size=5, mask=mask)(junk),
+        R.similarity_target(a[inner].contiguous(), "mncc", patch_size=5)(b[inner].contiguous()),
+        atol=1e-5,
+        rtol=0,
+    )
+    with pytest.raises(ValueError, match="no pixel"):
+        R.similarity_target(a, "ncc", mask=torch.zeros(20, 18, dtype=torch.bool))
+
+
+def test_view_weights_by_hand():
+    s = torch.tensor([[0.5, 0.7], [0.9, 0.1]])
+    torch.testing.assert_close(R.view_weights(s), torch.tensor([[0.8, 0.2], [0.2, 0.8]]))
+    torch.testing.assert_close(R.view_weights(s, "equal"), torch.full((2, 2), 0.5))
+    three = R.view_weights(torch.tensor([[0.3, 0.2, 0.9]]))
+    torch.testing.assert_close(three, torch.tensor([[0.1, 0.8, 0.1]]))
+    torch.testing.assert_close(R.view_weights(torch.tensor([[0.3]])), torch.tensor([[1.0]]))
+
+
+def test_adam_update_equals_torch_adam():
+    torch.manual_seed(1)
+    x_ref = torch.randn(2, 3, 6, dtype=torch.float64, requires_grad=True)
+    lr = torch.tensor([7e-3] * 3 + [7.0] * 3, dtype=torch.float64)
+    opt = torch.optim.Adam([{"params": [x_ref], "lr": 1.0}])
+    x = x_ref.detach().clone()
+    m, v = torch.zeros_like(x), torch.zeros_like(x)
+    for step in range(1, 6):
+        g = torch.randn_like(x)
+        x_ref.grad = g * lr  # Adam is invariant to a gradient scale, not to lr: emulate per-entry lr below
+        # reference: per-entry learning rates through one Adam per entry scale
+        R.adam_update(x, g, m, v, step, lr)
+    # compare with torch.optim.Adam run entry by entry (two parameter groups: rotation and translation lr)
+    x2 = x_ref.detach().clone()
+    rot = x2[..., :3].clone().requires_grad_(True)
+    tra = x2[..., 3:].clone().requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [rot], "lr": 7e-3}, {"params": [tra], "lr": 7.0}])
+    torch.manual_seed(1)
+    torch.randn(2, 3, 6, dtype=torch.float64)
+    for _ in range(5):
+        g = torch.randn(2, 3, 6, dtype=torch.float64)
+        rot.grad, tra.grad = g[..., :3].clone(), g[..., 3:].clone()
+        opt.step()
+    torch.testing.assert_close(x, torch.cat([rot, tra], -1).detach(), atol=1e-12, rtol=1e-10)
+    # an inactive entry does not move
+    y, m0, v0 = (
+        torch.ones(2, 6, dtype=torch.float64),
+        torch.zeros(2, 6, dtype=torch.float64),
+        torch.zeros(2, 6, dtype=torch.float64),
+    )
+    R.adam_update(
+        y, torch.ones(2, 6, dtype=torch.float64), m0, v0, 1, lr, active=torch.tensor([[True], [False]])
+    )
+    assert (y[1] == 1).all() and (y[0] < 1).all() and (m0[1] == 0).all()
+
+
+def test_exp_step_and_the_analytic_tangent_gradient():
+    xi = torch.randn(4, 6, dtype=torch.float64) * torch.tensor([0.3] * 3 + [20.0] * 3, dtype=torch.float64)
+    torch.testing.assert_close(R.exp_step(xi), se3.se3_exp(xi), atol=1e-12, rtol=0)
+    torch.testing.assert_close(R.exp_step(xi * 1e-4), se3.se3_exp(xi * 1e-4), atol=1e-15, rtol=0)
+    # the local gradient equals autograd through T(δ) = C · Exp(δ) · C⁻¹ · T at δ = 0
+    T = se3.se3_exp(
+        torch.randn(1, 2, 6, dtype=torch.float64) * torch.tensor([0.5] * 3 + [300.0] * 3, dtype=torch.float64)
+    )
+    c = torch.tensor([3.0, -20.0, 11.0], dtype=torch.float64)
+    W = torch.randn(4, 4, dtype=torch.float64)
+
+    def loss(Tm):
+        return (torch.tanh(Tm / 100) * W).sum()
+
+    steps = R._LocalSteps(T, c, "cpu")
+    leaf = steps.state.clone().requires_grad_(True)
+    g_fast = steps.grad(loss(leaf), leaf)
+    pm = R.PoseModel.independent(T, c)
+    x = torch.zeros(1, 2, 6, dtype=torch.float64, requires_grad=True)
+    (g_auto,) = torch.autograd.grad(loss(pm.poses(x)), x)
+    torch.testing.assert_close(g_fast, g_auto, atol=1e-9, rtol=1e-7)
+    # and the step is the model's: T ← C · Exp(δ) · C⁻¹ · T
+    d = torch.randn(1, 2, 6, dtype=torch.float64) * 0.05
+    steps.apply(d)
+    torch.testing.assert_close(steps.state, pm.poses(d), atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("sim, schedule", [("ncc", "step"), ("mncc", "none")])
+def test_register_recovers_known_poses(problem, sim, schedule):
+    scene, vol, _eps, T, targets, T0, _ = problem
+    pm = R.PoseModel.independent(T0, R._volume_box(scene.hu.shape, scene.affine)[0])
+    cfg = R.RegisterConfig(iterations=120, similarity=sim, schedule=schedule, patch_size=7)
+    res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
+    before = M.mtre_3d(T, T0, scene.points)
+    after = M.mtre_3d(T, res.T_world_from_cam, scene.points)
+    # 32² pixels of 8.7 mm: a few mm from 12 mm is the recovery to expect at this resolution
+    assert (before > 8).all() and (after < 0.3 * before).all() and after.median() < 3.0, (before, after)
+    assert (res.similarity > res.similarity_initial).all()
+    assert res.status == [["ok", "ok"], ["ok", "ok"]] and res.iterations == [120, 120]
+    tr = res.trajectory
+    assert tr["similarity"].shape == (120, 2, 2) and tr["T_world_from_cam"].shape == (120, 2, 2, 4, 4)
+    se3.check_transform(res.T_world_from_cam)
+    torch.testing.assert_close(res.T_initial, T0)
+    doc = res.group_json(1, ["a", "b"])
+    assert (
+        doc["status"] == "ok"
+        and doc["views"][0]["name"] == "a"
+        and len(doc["trajectory"]["similarity"]) == 120
+    )
+    json.dumps(doc)
+
+
+def test_coarse_to_fine_and_plateau_stop(problem):
+    scene, vol, _eps, T, targets, T0, center = problem
+    pm = R.PoseModel.independent(T0, center)
+    cfg = R.RegisterConfig(
+        iterations=90, scales=(2, 1), schedule="plateau", plateau_patience=3, max_plateaus=2, check_every=5
+    )
+    res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
+    scales = res.trajectory["scale"].tolist()
+    assert scales[0] == 2 and scales[-1] == 1 and set(scales) == {1, 2}
+    assert max(res.iterations) < 90  # early stopping ended the groups before the budget
+    assert (M.mtre_3d(T, res.T_world_from_cam, scene.points) < M.mtre_3d(T, T0, scene.points)).all()
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_joint_modes(fixed):
+    scene = _scene(view_angles=(0.0, math.pi / 2) if fixed else None)
+    gen = torch.Generator().manual_seed(3)
+    eps = sample_twists(
+        1,
+        2,
+        PoseDistribution(twist_variance_factor=0.0 if fixed else 2.0),
+        generator=gen,
+        dtype=torch.float64,
+    )
+    T = scene.poses(eps)
+    vol = scene.contrast(2.5)
+    scene.drr.set_volume(vol, check=False)
+    with torch.no_grad():
+        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(1, 2, 1, 32, 32)
+    eps_hat = eps + torch.tensor(
+        [[0.03, -0.02, 0.02, 8.0, -6.0, 5.0], [-0.01, 0.03, -0.02, -5.0, 7.0, -4.0]], dtype=torch.float64
+    )
+    d = None if fixed else eps - eps[:, :1]
+    pm = R.PoseModel.tied_from_twists(eps_hat, scene.T_world_from_iso, scene.view_references(2), d)
+    assert pm.tied and pm.x0.shape == (1, 1, 6)
+    res = R.register(
+        vol,
+        scene.affine,
+        scene.detector,
+        targets,
+        pm,
+        R.RegisterConfig(iterations=100, schedule="step", mode="joint"),
+    )
+    after = M.mtre_3d(T, res.T_world_from_cam, scene.points)
+    assert (after < 0.3 * M.mtre_3d(T, pm.initial_poses(), scene.points)).all()
+    # the views stay tied: their relative pose is the known one
+    rel = se3.inverse(res.T_world_from_cam[0, 0]) @ res.T_world_from_cam[0, 1]
+    if fixed:
+        torch.testing.assert_close(rel, se3.inverse(T[0, 0]) @ T[0, 1], atol=1e-6, rtol=0)
+    # tied_from_poses recovers the shared twist from consistent poses
+    back = R.PoseModel.tied_from_poses(T, scene.T_world_from_iso, scene.view_references(2), d)
+    torch.testing.assert_close(back.x0[:, 0], eps[:, 0], atol=1e-9, rtol=0)
+
+
+def test_divergence_and_leaving_the_volume_are_reported(problem):
+    scene, vol, _eps, T, targets, T0, center = problem
+    # an absurd learning rate and no best-pose fallback: the similarity falls, the pose flies off
+    pm = R.PoseModel.independent(T0[:1], center)
+    cfg = R.RegisterConfig(iterations=15, lr_rot=0.5, lr_trans=400.0, return_best=False)
+    res = R.register(vol, scene.affine, scene.detector, targets[:1], pm, cfg)
+    assert res.status[0] == ["failed", "failed"]
+    assert all(r for r in res.reasons[0])
+    assert res.group_json(0)["status"] == "failed"
+    # the checks themselves
+    K = scene.detector.K
+    img = torch.ones(32, 32)
+    inside = T[0, 0].clone()
+    inside[:3, 3] = center
+    assert "inside the CT" in "; ".join(
+        R._pose_problems(inside, img, scene.detector, K, scene.hu.shape, scene.affine)
+    )
+    away = T[0, 0].clone()
+    away[:3, 3] += 900.0 * away[:3, 0]  # 900 mm sideways: the whole CT projects off the detector
+    assert "entirely outside the detector" in "; ".join(
+        R._pose_problems(away, img, scene.detector, K, scene.hu.shape, scene.affine)
+    )
+    assert "empty" in "; ".join(
+        R._pose_problems(T[0, 0], torch.zeros(32, 32), scene.detector, K, scene.hu.shape, scene.affine)
+    )
+    assert R._pose_problems(T[0, 0], img, scene.detector, K, scene.hu.shape, scene.affine) == []
+
+
+def test_bad_targets(problem):
+    scene, vol, _eps, _T, targets, T0, center = problem
+    pm = R.PoseModel.independent(T0, center)
+    bad = targets.clone()
+    bad[0, 1, 0, 3, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        R.register(vol, scene.affine, scene.detector, bad, pm, R.RegisterConfig(iterations=2))
+    with pytest.raises(ValueError, match="detector"):
+        R.register(
+            vol, scene.affine, scene.detector, targets[..., :30, :], pm, R.RegisterConfig(iterations=2)
+        )
+    with pytest.raises(ValueError, match="schedule"):
+        R.RegisterConfig(schedule="cosine")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the command line
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _simulate(out, size, vox):
+    """Two simulated views (mvreg.simulate) and an initial guess 2°-ish / 9 mm away from the truth."""
+    from mvreg import simulate
+
+    argv = ["--out", str(out), "--size", str(size), "--phantom-shape", str(vox), "--seed", "2", "--png"]
+    assert simulate.main(argv) == 0
+    truth = json.loads((out / "truth.json").read_text())
+    T = torch.tensor(truth["T_world_from_cam"], dtype=torch.float64)
+    scene = _scene(size, vox)
+    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    T0 = R.PoseModel.independent(T[None], center).poses(
+        torch.tensor([0.02, -0.02, 0.01, 5.0, -6.0, 4.0], dtype=torch.float64).expand(1, 2, 6)
+    )[0]
+    (out / "init.json").write_text(json.dumps({"T_world_from_cam": T0.tolist()}))
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    """Two simulated views at 32² of the 32³ phantom (the tiny checkpoints' geometry)."""
+    return _simulate(tmp_path_factory.mktemp("sim"), 32, 32)
+
+
+def test_cli_register_from_given_poses(tmp_path, capsys):
+    sim = _simulate(tmp_path / "sim64", 64, 48)  # 64² (4.4 mm pixels): enough detail to refine 9 mm errors
+    out = tmp_path / "r.json"
+    args = [
+        "--images", str(sim / "view0.npy"), str(sim / "view1.png"),
+        "--detector", str(sim / "detector.json"),
+        "--init-poses", str(sim / "init.json"),
+        "--true-poses", str(sim / "truth.json"),
+        "--phantom-shape", "48", "--iterations", "80", "--schedule", "step", "--device", "cpu",
+        # the simulation's physics: μ DRRs, bone × 1, shutters within 6 % of each side
+        "--drr-intensity", "mu", "--bone-multiplier", "1", "--border", "0.06",
+        "--out", str(out),
+    ]  # fmt: skip
+    rc = R.main(args)
+    doc = json.loads(out.read_text())
+    assert rc == (0 if doc["status"] == "ok" else 1)
+    assert doc["format"] == "mvreg-registration-v1" and len(doc["views"]) == 2
+    v = doc["views"][0]
+    assert np.array(v["T_world_from_cam"]).shape == (4, 4) and v["errors"]["mtre_3d_mm"] >= 0
+    assert "paper_mtre" in v["errors"] and len(doc["trajectory"]["similarity"]) == 80
+    assert np.mean([w["errors"]["mrpe_mm"] for w in doc["views"]]) < np.mean(
+        [w["errors_initial"]["mrpe_mm"] for w in doc["views"]]
+    )
+    assert "3D mTRE" in capsys.readouterr().out
+
+
+def test_cli_register_from_a_checkpoint(sim_dir, tiny_models, tmp_path):
+    out = tmp_path / "c.json"
+    args = [
+        "--checkpoint", str(tiny_models["cross"]),
+        "--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"),
+        "--true-poses", str(sim_dir / "truth.json"),
+        "--iterations", "5", "--device", "cpu", "--out", str(out), "--figures", str(tmp_path / "fig"),
+    ]  # fmt: skip
+    assert R.main(args) in (0, 1)
+    doc = json.loads(out.read_text())
+    assert doc["initialisation"].startswith("regressor") and "twist_regressor" in doc["views"][0]
+    # fixed PA + LAT checkpoint, joint mode: both views share one pose
+    out2 = tmp_path / "f.json"
+    args = [
+        "--checkpoint", str(tiny_models["fixed"]), "--mode", "joint",
+        "--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"),
+        "--iterations", "3", "--device", "cpu", "--out", str(out2),
+    ]  # fmt: skip
+    assert R.main(args) in (0, 1)
+    doc = json.loads(out2.read_text())
+    assert doc["views_relation"] == "fixed PA+LAT rig"
+
+
+def test_cli_errors(sim_dir, tiny_models, tmp_path, capsys):
+    base = [
+        "--images",
+        str(sim_dir / "view0.npy"),
+        str(sim_dir / "view1.npy"),
+        "--device",
+        "cpu",
+        "--iterations",
+        "2",
+    ]
+    # no initialisation
+    assert R.main(base + ["--detector", str(sim_dir / "detector.json")]) == 2
+    assert "initial poses" in capsys.readouterr().err
+    # a detector that disagrees with the images
+    det = json.loads((sim_dir / "detector.json").read_text())
+    det["height"] = 40
+    (tmp_path / "d40.json").write_text(json.dumps(det))
+    assert (
+        R.main(base + ["--detector", str(tmp_path / "d40.json"), "--init-poses", str(sim_dir / "init.json")])
+        == 2
+    )
+    assert "32x32 pixels but the detector is 40x32" in capsys.readouterr().err
+    # a checkpoint trained on another geometry
+    det = json.loads((sim_dir / "detector.json").read_text())
+    det["sdd"] = 900.0
+    (tmp_path / "d900.json").write_text(json.dumps(det))
+    assert (
+        R.main(base + ["--checkpoint", str(tiny_models["cross"]), "--detector", str(tmp_path / "d900.json")])
+        == 2
+    )
+    assert "another geometry" in capsys.readouterr().err
+    # a checkpoint trained on another CT
+    assert (
+        R.main(
+            base
+            + [
+                "--checkpoint",
+                str(tiny_models["cross"]),
+                "--phantom-shape",
+                "32",
+                "--volume",
+                str(tmp_path / "none.nii.gz"),
+            ]
+        )
+        == 2
+    )
+    assert "not found" in capsys.readouterr().err
+    # a NaN image, a missing image
+    bad = np.load(sim_dir / "view0.npy")
+    bad[2, 2] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    nan_args = ["--images", str(tmp_path / "nan.npy"), str(sim_dir / "view1.npy"), "--device", "cpu"]
+    assert (
+        R.main(
+            nan_args
+            + ["--detector", str(sim_dir / "detector.json"), "--init-poses", str(sim_dir / "init.json")]
+        )
+        == 2
+    )
+    assert "NaN" in capsys.readouterr().err
+    assert (
+        R.main(
+            [
+                "--images",
+                str(tmp_path / "missing.npy"),
+                "--init-poses",
+                str(sim_dir / "init.json"),
+                "--detector",
+                str(sim_dir / "detector.json"),
+            ]
+        )
+        == 2
+    )
+    assert "image not found" in capsys.readouterr().err
+    # joint temporal views without their twists
+    assert (
+        R.main(
+            base
+            + [
+                "--detector",
+                str(sim_dir / "detector.json"),
+                "--init-poses",
+                str(sim_dir / "init.json"),
+                "--mode",
+                "joint",
+            ]
+        )
+        == 2
+    )
+    assert "--twists" in capsys.readouterr().err
+
+
+def test_cli_checkpoint_on_another_ct(sim_dir, tiny_models, tmp_path, capsys):
+    import nibabel as nib
+
+    from mvreg.data.phantom import make_phantom
+
+    ph = make_phantom((24, 24, 24), seed=3)
+    nib.save(nib.Nifti1Image(ph.hu.numpy(), ph.affine.numpy()), tmp_path / "ct.nii.gz")
+    args = ["--checkpoint", str(tiny_models["cross"]), "--volume", str(tmp_path / "ct.nii.gz")]
+    args += ["--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"), "--device", "cpu"]
+    assert R.main(args) == 2
+    assert "patient-specific" in capsys.readouterr().err
+
+
+def test_cli_deepfluoro_projections(tmp_path):
+    from mvreg.data.deepfluoro import DeepFluoroFile
+    from tests.mvreg import deepfluoro_fixture as fx
+
+    h5 = tmp_path / "df.h5"
+    fx.write_deepfluoro(h5, specimens=("17-1882",))
+    with DeepFluoroFile(h5) as f:
+        truth = torch.stack([f.projection(1, i).T_world_from_cam for i in (0, 2)])
+    spec_center = torch.from_numpy(fx.volume_center())
+    T0 = R.PoseModel.independent(truth[None], spec_center).poses(
+        torch.tensor([0.01, 0.0, -0.01, 2.0, -2.0, 1.0], dtype=torch.float64).expand(1, 2, 6)
+    )[0]
+    (tmp_path / "init.json").write_text(json.dumps({"T_world_from_cam": T0.tolist()}))
+    out = tmp_path / "df.json"
+    args = [
+        "--volume",
+        str(h5),
+        "--specimen",
+        "1",
+        "--projections",
+        "0,2",
+        "--init-poses",
+        str(tmp_path / "init.json"),
+    ]
+    args += ["--size", "64", "--iterations", "3", "--device", "cpu", "--out", str(out)]
+    assert R.main(args) in (0, 1)
+    doc = json.loads(out.read_text())
+    assert doc["world"] == "LPS" and doc["images"] == ["17-1882/000", "17-1882/002"]
+    assert "centre crop 1436" in doc["preprocess"] and doc["detector"]["height"] == 64
+    assert doc["views"][0]["errors_initial"]["mtre_3d_mm"] > 0  # truth from the file
+
+
+def test_register_speed_benchmark_smoke(tmp_path):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "register_speed.py"
+    spec = importlib.util.spec_from_file_location("_bench_register_speed", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    out = tmp_path / "speed.json"
+    argv = ["--device", "cpu", "--sizes", "16", "--volume-size", "16", "--iterations", "5", "--repeats", "2"]
+    assert mod.main(argv + ["--warmup", "0", "--similarities", "ncc,mncc", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["schema"] == "register_speed/1" and len(data["rows"]) == 2
+    for r in data["rows"]:
+        assert r["n"] == 2 and r["iterations"] == 5 and r["ms_per_iteration"] > 0
+        assert len(r["mtre_final_mm"]) == 2 and r["image_size"] == 16
