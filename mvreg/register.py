@@ -516,6 +516,18 @@ _BASIS[2, 1, 0], _BASIS[2, 0, 1] = 1.0, -1.0
 _BASIS[3, 0, 3] = _BASIS[4, 1, 3] = _BASIS[5, 2, 3] = 1.0
 
 
+_CONSTANTS: dict = {}
+
+
+def _constants(device, dtype):
+    """The se(3) generators ``(6, 4, 4)`` and ``I₃`` on a device, made once (a per-iteration host → device copy
+    would cost a transfer on every step)."""
+    key = (str(device), dtype)
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = (_BASIS.to(device=device, dtype=dtype), torch.eye(3, dtype=dtype, device=device))
+    return _CONSTANTS[key]
+
+
 def exp_step(xi: torch.Tensor) -> torch.Tensor:
     """``Exp`` of twists ``(..., 6)`` → ``(..., 4, 4)``, equal to :func:`mvreg.se3.se3_exp` but without gradient
     support and with fewer operations (it runs once per iteration; launch overhead dominates on a GPU).
@@ -530,9 +542,9 @@ def exp_step(xi: torch.Tensor) -> torch.Tensor:
     a = sin / t
     b = (1 - cos) / t2
     c = (t - sin) / (t2 * t)
-    W = torch.einsum("...k,kij->...ij", w, _BASIS[:3, :3, :3].to(xi))
+    basis, eye = _constants(xi.device, xi.dtype)
+    W = torch.einsum("...k,kij->...ij", w, basis[:3, :3, :3])
     W2 = W @ W
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
     out = torch.zeros(*xi.shape[:-1], 4, 4, dtype=xi.dtype, device=xi.device)
     out[..., :3, :3] = eye + a * W + b * W2
     out[..., :3, 3] = ((eye + b * W + c * W2) @ v[..., None])[..., 0]
@@ -550,7 +562,7 @@ class _LocalSteps:
     def __init__(self, T0: torch.Tensor, center: torch.Tensor, device):
         self.state = T0.to(device=device, dtype=torch.float64).clone()
         self.c = torch.as_tensor(center, dtype=torch.float64, device=device)
-        self.basis = _BASIS.to(device)
+        self.basis, self.eye = _constants(device, torch.float64)
         self.shape = tuple(T0.shape[:2]) + (6,)
         self.rows_are_views = True
 
@@ -566,7 +578,7 @@ class _LocalSteps:
         C[..., :3, 3] = self.c
         b = (R.transpose(-1, -2) @ (t - self.c)[..., None])[..., 0]
         B = torch.zeros_like(self.state)
-        B[..., :3, :3] = torch.eye(3, dtype=B.dtype, device=B.device)
+        B[..., :3, :3] = self.eye
         B[..., :3, 3] = b
         B[..., 3, 3] = 1.0
         return C, b, B
@@ -1211,8 +1223,6 @@ def _scene_config(args, ckpt):
     if args.volume is not None:
         cfg.data.volume = args.volume
         cfg.data.specimen = args.specimen
-        if not str(args.volume).lower().endswith((".h5", ".hdf5")):
-            cfg.data.phantom_seed = 0
     elif args.specimen is not None:
         raise ValueError("--specimen needs --volume FILE.h5 (the DeepFluoro file)")
     if args.landmarks is not None:
