@@ -522,6 +522,31 @@ def write_json(path: str | os.PathLike, obj: dict) -> Path:
     return path
 
 
+def write_run_record(path, *, schema: str, t_start: float, device, machine, gpu, args, rows, table: str) -> Path:
+    """The JSON record shared by the training and registration benchmarks: schema, time, command, machine,
+    GPU, versions, commit, options, rows and the printed table."""
+    import sys
+    import time
+
+    return write_json(
+        path,
+        {
+            "schema": schema,
+            "created": utc_now(),
+            "command": " ".join(sys.argv),
+            "wall_s": time.perf_counter() - t_start,
+            "device": device.type,
+            "machine": machine,
+            "gpu": gpu,
+            "versions": package_versions(["torch", "torchvision", "warp-lang", "numpy"]),
+            "git": git_info(),
+            "config": vars(args),
+            "rows": rows,
+            "table": table,
+        },
+    )
+
+
 def fmt_bytes(n: int | None) -> str:
     if n is None:
         return "-"

@@ -15,10 +15,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import _common  # noqa: E402
+import _common
 
-import warp_drr  # noqa: E402
-from warp_drr import _autograd  # noqa: E402
+import warp_drr
+from warp_drr import _autograd
 
 
 def chest_like_volume(device, dtype, seed=0):
@@ -55,11 +55,11 @@ def run(args):
                         _autograd.ADAPTIVE_LANES = lanes == "adaptive"
                         _autograd.CUDA_BLOCK_DIM = block
 
-                        def forward():
+                        def forward(drr=drr, T=T):
                             with torch.no_grad():
                                 return drr(T)
 
-                        def forward_backward():
+                        def forward_backward(drr=drr, T=T):
                             pose = T.clone().requires_grad_()
                             drr(pose).mean().backward()
                             return pose.grad

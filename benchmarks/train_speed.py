@@ -193,22 +193,9 @@ def main(argv=None) -> int:
     )
     print(table)
     out = args.json or str(B.REPO_ROOT / "runs" / f"train_speed_{device.type}.json")
-    B.write_json(
-        out,
-        {
-            "schema": SCHEMA,
-            "created": B.utc_now(),
-            "command": " ".join(sys.argv),
-            "wall_s": time.perf_counter() - t_start,
-            "device": device.type,
-            "machine": machine,
-            "gpu": gpu,
-            "versions": B.package_versions(["torch", "torchvision", "warp-lang", "numpy"]),
-            "git": B.git_info(),
-            "config": vars(args),
-            "rows": rows,
-            "table": table,
-        },
+    B.write_run_record(
+        out, schema=SCHEMA, t_start=t_start, device=device, machine=machine, gpu=gpu, args=args, rows=rows,
+        table=table,
     )
     print(f"wrote {out}")
     return 0
