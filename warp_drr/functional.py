@@ -64,7 +64,6 @@ def project(
     method: str = "siddon",
     samples_per_voxel: float = 2.0,
     check: bool = True,
-    _inv_affine: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Integrate ``volume`` along the segments from ``sources`` to ``targets``.
 
@@ -102,15 +101,12 @@ def project(
     if num_rays == 0:
         raise ValueError(f"no rays: the broadcast shape {tuple(shape)} is empty")
 
-    if _inv_affine is None:
-        affine_t = _checks.check_affine_shape(_checks.as_tensor(affine, "affine"))
-        if check:
-            problem = _checks.affine_problem(affine_t)
-            if problem:
-                raise ValueError(problem)
-        inv_affine = world_to_index(affine_t, volume.device, sources.dtype)
-    else:
-        inv_affine = _inv_affine
+    affine_t = _checks.check_affine_shape(_checks.as_tensor(affine, "affine"))
+    if check:
+        problem = _checks.affine_problem(affine_t)
+        if problem:
+            raise ValueError(problem)
+    inv_affine = world_to_index(affine_t, volume.device, sources.dtype)
     if check:
         _checks.raise_if_nonfinite({"volume": volume, "sources": sources, "targets": targets})
 
