@@ -185,15 +185,7 @@ def _save_png16_atomic(path: Path, image: torch.Tensor) -> None:
 
 def detector_dict(det) -> dict:
     """A ``warp_drr.Detector`` as the JSON object ``mvreg.register --detector`` reads."""
-    return {
-        "height": det.height,
-        "width": det.width,
-        "sdd": det.sdd,
-        "row_spacing": det.row_spacing,
-        "col_spacing": det.col_spacing,
-        "cx": det.cx,
-        "cy": det.cy,
-    }
+    return asdict(det)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -16,7 +16,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -551,15 +551,7 @@ def _reference_info(scene) -> dict[str, Any]:
     return {
         "T_world_from_iso": scene.T_world_from_iso.cpu(),
         "T_iso_from_cam": scene.T_iso_from_cam.cpu(),
-        "detector": {
-            "height": det.height,
-            "width": det.width,
-            "sdd": det.sdd,
-            "row_spacing": det.row_spacing,
-            "col_spacing": det.col_spacing,
-            "cx": det.cx,
-            "cy": det.cy,
-        },
+        "detector": asdict(det),
         "points": scene.points.cpu(),
         "point_names": list(scene.point_names),
         "source": scene.source,

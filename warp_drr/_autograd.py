@@ -14,6 +14,7 @@ import torch
 import warp as wp
 
 from ._kernels import get_kernels
+from .camera import camera_points
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 _WP_STORAGE = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
@@ -230,17 +231,6 @@ class ImagePlan:
     sdd: float
     method: str
     samples_per_voxel: float
-
-
-def camera_points(intrinsics: torch.Tensor, height: int, width: int, sdd: float) -> torch.Tensor:
-    """(K, H*W, 3) camera-frame pixel centres for intrinsics rows ``[fx, fy, cx, cy]`` (K, 4); as the kernel."""
-    rows = torch.arange(height, device=intrinsics.device, dtype=intrinsics.dtype)
-    cols = torch.arange(width, device=intrinsics.device, dtype=intrinsics.dtype)
-    fx, fy, cx, cy = (intrinsics[:, i, None, None] for i in range(4))
-    x = (cols[None, None, :] - cx) * sdd / fx
-    y = (rows[None, :, None] - cy) * sdd / fy
-    x, y = torch.broadcast_tensors(x, y)
-    return torch.stack([x, y, torch.full_like(x, sdd)], dim=-1).reshape(intrinsics.shape[0], -1, 3)
 
 
 class RenderFunction(torch.autograd.Function):

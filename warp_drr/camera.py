@@ -102,18 +102,17 @@ class Detector:
 
     def pixel_points(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """(H, W, 3) camera-frame points (mm) of the pixel centres on the detector plane."""
-        return pixel_points_from_K(self.K.to(dtype)[None], self.height, self.width, self.sdd, device)[0]
+        intrinsics = torch.tensor([[self.fx, self.fy, self.cx, self.cy]], dtype=dtype, device=device)
+        return camera_points(intrinsics, self.height, self.width, self.sdd)[0].reshape(self.height, self.width, 3)
 
 
-def pixel_points_from_K(K: torch.Tensor, height: int, width: int, sdd: float, device=None) -> torch.Tensor:
-    """(B, H, W, 3) camera-frame pixel centres at ``z = sdd`` for intrinsics ``K`` (B, 3, 3), in K's dtype."""
-    K = K.to(device) if device is not None else K
-    rows = torch.arange(height, device=K.device, dtype=K.dtype)
-    cols = torch.arange(width, device=K.device, dtype=K.dtype)
-    fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]
-    cx, cy = K[:, 0, 2, None, None], K[:, 1, 2, None, None]
-    x = (cols[None, None, :] - cx) * (sdd / fx)
-    y = (rows[None, :, None] - cy) * (sdd / fy)
+def camera_points(intrinsics: torch.Tensor, height: int, width: int, sdd: float) -> torch.Tensor:
+    """(K, H*W, 3) camera-frame pixel centres (mm) at ``z = sdd`` for intrinsics rows ``[fx, fy, cx, cy]``
+    ``(K, 4)`` (pixels), in their dtype and device; the formula the render kernels use."""
+    rows = torch.arange(height, device=intrinsics.device, dtype=intrinsics.dtype)
+    cols = torch.arange(width, device=intrinsics.device, dtype=intrinsics.dtype)
+    fx, fy, cx, cy = (intrinsics[:, i, None, None] for i in range(4))
+    x = (cols[None, None, :] - cx) * sdd / fx
+    y = (rows[None, :, None] - cy) * sdd / fy
     x, y = torch.broadcast_tensors(x, y)
-    z = torch.full_like(x, sdd)
-    return torch.stack([x, y, z], dim=-1)
+    return torch.stack([x, y, torch.full_like(x, sdd)], dim=-1).reshape(intrinsics.shape[0], -1, 3)

@@ -5,7 +5,7 @@ from torch import nn
 
 from . import _checks
 from ._autograd import ImagePlan, RenderFunction
-from .camera import Detector, pixel_points_from_K
+from .camera import Detector, camera_points
 from .functional import METHODS, world_to_index
 
 __all__ = ["DRR"]
@@ -56,9 +56,6 @@ class DRR(nn.Module):
         self.register_buffer("_index_from_world64", inv, persistent=False)
         self.register_buffer("_index_from_world32", inv.float(), persistent=False)
         self.register_buffer("K", detector.K, persistent=False)
-        pixels = detector.pixel_points(dtype=torch.float64).reshape(1, -1, 3)
-        self.register_buffer("_pixels64", pixels, persistent=False)
-        self.register_buffer("_pixels32", pixels.float(), persistent=False)
         intrinsics = torch.tensor([[detector.fx, detector.fy, detector.cx, detector.cy]], dtype=torch.float64)
         self.register_buffer("_intrinsics64", intrinsics, persistent=False)
         self.register_buffer("_intrinsics32", intrinsics.float(), persistent=False)
@@ -112,16 +109,22 @@ class DRR(nn.Module):
                 raise ValueError("K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] per pose (no skew)")
 
     def rays(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None):
-        """World-frame sources ``(B, 1, 1, 3)`` and pixel targets ``(B, H, W, 3)`` (mm) for a batch of poses."""
+        """World-frame sources ``(B, 1, 1, 3)`` and pixel targets ``(B, H, W, 3)`` (mm) for a batch of poses:
+        the rays ``forward`` traces (it makes them in the kernel instead)."""
         T = T_world_from_cam
         R, origin = T[:, :3, :3], T[:, :3, 3]
         det = self.detector
-        if K is None:
-            pixels = (self._pixels64 if T.dtype == torch.float64 else self._pixels32).to(T.dtype)
-        else:
-            pixels = pixel_points_from_K(K.to(T.dtype), det.height, det.width, det.sdd).reshape(T.shape[0], -1, 3)
+        pixels = camera_points(self._intrinsics(T.dtype, K), det.height, det.width, det.sdd)  # (1|B, H*W, 3)
         targets = pixels @ R.transpose(-1, -2) + origin[:, None, :]
         return origin[:, None, None, :], targets.reshape(T.shape[0], det.height, det.width, 3)
+
+    def _intrinsics(self, dtype: torch.dtype, K: torch.Tensor | None) -> torch.Tensor:
+        """``[fx, fy, cx, cy]`` rows, ``(1, 4)`` for the detector or ``(B, 4)`` from per-pose ``K``."""
+        if K is None:
+            intrinsics = self._intrinsics64 if dtype == torch.float64 else self._intrinsics32
+            return intrinsics if intrinsics.dtype == dtype else intrinsics.to(dtype)
+        K = K.detach().to(dtype)
+        return torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1)
 
     def forward(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
         """Render ``(B, 1, H, W)`` DRRs for poses ``T_world_from_cam`` ``(B, 4, 4)`` (mm), in one launch.
@@ -133,13 +136,9 @@ class DRR(nn.Module):
         T = T_world_from_cam
         self._check_pose(T)
         dtype = T.dtype
-        if K is None:
-            intrinsics = self._intrinsics64 if dtype == torch.float64 else self._intrinsics32
-            intrinsics = intrinsics if intrinsics.dtype == dtype else intrinsics.to(dtype)
-        else:
+        if K is not None:
             self._check_K(K, T.shape[0])
-            K = K.detach().to(dtype)
-            intrinsics = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1)
+        intrinsics = self._intrinsics(dtype, K)
         det = self.detector
         plan = ImagePlan(det.height, det.width, det.sdd, self.method, self.samples_per_voxel)
         flat = RenderFunction.apply(
