@@ -236,6 +236,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint and stop after N steps in this session (for time-limited jobs; continue with --resume)",
     )
     p.add_argument(
+        "--time-budget",
+        type=float,
+        metavar="S",
+        help="wall-clock budget of this session in seconds, setup included: training stops early enough to "
+        "validate and write last.pt and model.pt inside it, and summary.json records that the budget ended "
+        "the run (continue with --resume)",
+    )
+    p.add_argument(
         "--print-config", action="store_const", const=True, help="print the resolved config as TOML and exit"
     )
     return p
@@ -694,6 +702,7 @@ def train(
     *,
     resume: str | None = None,
     stop_after: int | None = None,
+    time_budget: float | None = None,
     overrides: dict | None = None,
     file_data: dict | None = None,
 ) -> dict[str, Any]:
@@ -703,9 +712,16 @@ def train(
         cfg: the resolved config (ignored in favour of the checkpoint's when resuming).
         resume: a checkpoint path, or ``"auto"`` for ``<out>/last.pt``.
         stop_after: stop (with a checkpoint) after this many steps in this session.
+        time_budget: wall-clock seconds this call may take, counted from its start (setup, validation and
+            checkpoints included). Training stops at the last step that leaves time for a final validation and
+            the checkpoints (``last.pt`` and ``model.pt``); the summary's ``stopped_by`` is then
+            ``"time_budget"``. ``None``: no limit.
         overrides, file_data: the command line's and config file's settings, checked against the
             checkpoint's config when resuming.
     """
+    t_start = time.perf_counter()
+    if time_budget is not None and not (math.isfinite(time_budget) and time_budget > 0):
+        raise C.ConfigError(f"--time-budget must be a positive number of seconds, got {time_budget!r}")
     ckpt = None
     if resume is not None:
         path = Path(cfg.train.out) / "last.pt" if resume == "auto" else Path(resume)
@@ -713,7 +729,8 @@ def train(
         cfg = _resume_config(ckpt["config"], overrides or {}, file_data or {})
     dist_, device = _setup_distributed(cfg.train.device)
     try:
-        return _train(cfg, ckpt, stop_after, dist_, device)
+        budget = None if time_budget is None else _Budget(t_start, time_budget, dist_.enabled)
+        return _train(cfg, ckpt, stop_after, dist_, device, budget)
     finally:
         if dist_.enabled:
             import torch.distributed as dist
@@ -721,7 +738,40 @@ def train(
             dist.destroy_process_group()
 
 
-def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -> dict[str, Any]:
+class _Budget:
+    """A wall-clock budget for one training call. ``exhausted()`` says whether one more step would leave too
+    little time for what must follow it: a validation and the checkpoints, each estimated by its last measured
+    duration, plus the steps until the next point where processes can agree to stop (every step for one process;
+    every ``log_every`` steps under DDP, where the decision costs a collective)."""
+
+    def __init__(self, t_start: float, seconds: float, distributed: bool):
+        self.t_start, self.seconds, self.distributed = t_start, float(seconds), distributed
+        self.validation_s = 0.0
+        self.save_s = 0.0
+        self.step_s = 0.0  # moving average of one step's wall time
+        self._t_prev: float | None = None
+
+    def step_done(self, now: float) -> None:
+        if self._t_prev is not None:
+            dt = now - self._t_prev
+            self.step_s = dt if self.step_s == 0 else 0.8 * self.step_s + 0.2 * dt
+        self._t_prev = now
+
+    def paused(self, now: float) -> None:
+        """Validation or a checkpoint ran: the next step's time starts afresh."""
+        self._t_prev = now
+
+    def exhausted(self, now: float, steps_to_decision: int) -> bool:
+        reserve = self.validation_s + self.save_s + (steps_to_decision + 1) * self.step_s
+        return now - self.t_start + reserve >= self.seconds
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t_start
+
+
+def _train(
+    cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device, budget: _Budget | None = None
+) -> dict[str, Any]:
     from .scene import build_scene_from_config
 
     if cfg.train.threads:
@@ -788,7 +838,10 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
         f"device {device} | steps {start_step}->{total} | setup {time.perf_counter() - t_setup:.1f}s | out {out}",
     )
     if start_step == 0 and not history:
+        t_val = time.perf_counter()
         metrics = validate(model, scene, cfg, val, dist_)
+        if budget is not None:
+            budget.validation_s = time.perf_counter() - t_val
         history.append({"step": 0, **metrics})
         log.write("val", {"step": 0, "epoch": 0, **metrics})
         _say(dist_, _val_line(0, metrics))
@@ -816,9 +869,19 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
     t_loop = _sync_time(device)
     t_last, steps_since, t_excluded = t_loop, 0, 0.0
     interrupted = False
+    stopped_by = "steps"
+    decide_every = cfg.train.log_every if dist_.enabled else 1
+    if budget is not None:
+        budget.paused(time.perf_counter())
     model.train()
     with _Interrupt() as stop:
         while step < total:
+            # Setup alone used the budget (one process only: under DDP the ranks' clocks could disagree here).
+            first = step == start_step and not dist_.enabled
+            if first and budget is not None and budget.exhausted(time.perf_counter(), 0):
+                _say(dist_, "[mvreg.train] the time budget ran out before the first step of this session")
+                stopped_by = "time_budget"
+                break
             out_loss, grad_norm, multiplier = training_step(
                 model,
                 scene,
@@ -835,8 +898,21 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
             step += 1
             session_steps += 1
             steps_since += 1
+            budget_hit = False
+            if budget is not None:
+                now = time.perf_counter()
+                budget.step_done(now)
+                if step < total and (step - start_step) % decide_every == 0:
+                    budget_hit = budget.exhausted(now, decide_every)
+                    if dist_.enabled:  # every process stops at the same step, or the others would hang
+                        import torch.distributed as dist
 
-            if step % cfg.train.log_every == 0 or step == total:
+                        flag = torch.tensor([1.0 if budget_hit else 0.0], device=device)
+                        dist.all_reduce(flag)
+                        budget_hit = bool(flag.item() > 0)
+            last = step == total or budget_hit
+
+            if step % cfg.train.log_every == 0 or last:
                 loss_v = float(out_loss.total.detach())  # host sync only at log points
                 if not math.isfinite(loss_v):
                     raise FloatingPointError(
@@ -865,7 +941,7 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
                 )
                 t_last, steps_since = time.perf_counter(), 0
 
-            if step % cfg.train.steps_per_epoch == 0 or step == total:
+            if step % cfg.train.steps_per_epoch == 0 or last:
                 t_pause = _sync_time(device)
                 metrics = validate(model, scene, cfg, val, dist_)
                 history.append({"step": step, **metrics})
@@ -873,6 +949,9 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
                 _say(dist_, _val_line(step, metrics))
                 t_last = time.perf_counter()
                 t_excluded += t_last - t_pause
+                if budget is not None:
+                    budget.validation_s = t_last - t_pause
+                    budget.paused(t_last)
 
             stop_now = stop.flag or (stop_after is not None and session_steps >= stop_after)
             if dist_.enabled:
@@ -886,12 +965,26 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
                     stop_now = bool(flag.item() > 0)
                 else:
                     stop_now = False
-            if step % cfg.train.ckpt_every == 0 or step == total or stop_now:
+            if step % cfg.train.ckpt_every == 0 or last or stop_now:
                 t_pause = _sync_time(device)
-                save(step, final=step == total)
-                t_excluded += time.perf_counter() - t_pause
+                save(step, final=last)
+                t_done = time.perf_counter()
+                t_excluded += t_done - t_pause
+                if budget is not None:
+                    budget.save_s = t_done - t_pause
+                    budget.paused(t_done)
+            if budget_hit:
+                stopped_by = "time_budget"
+                _say(
+                    dist_,
+                    f"[mvreg.train] time budget of {budget.seconds:.0f} s reached at step {step}/{total} "
+                    f"({budget.elapsed():.0f} s elapsed): wrote {out / 'model.pt'} and {out / 'last.pt'} "
+                    "(continue with --resume)",
+                )
+                break
             if stop_now and step < total:
                 interrupted = True
+                stopped_by = "signal" if stop.flag else "stop_after"
                 _say(
                     dist_,
                     f"[mvreg.train] stopped at step {step}; checkpoint {out / 'last.pt'} (continue with --resume)",
@@ -907,6 +1000,9 @@ def _train(cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device) -
         "step": step,
         "total_steps": total,
         "interrupted": interrupted,
+        "stopped_by": stopped_by,
+        "time_budget_s": None if budget is None else budget.seconds,
+        "elapsed_s": None if budget is None else budget.elapsed(),
         "views_per_s": rate,
         "val": final,
         "history": history,
@@ -973,6 +1069,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg,
             resume=given.get("resume"),
             stop_after=given.get("stop_after"),
+            time_budget=given.get("time_budget"),
             overrides=_cli_overrides(args),
             file_data=file_data,
         )

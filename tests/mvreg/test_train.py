@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from mvreg import config as C
-from mvreg.train import build_parser, config_from_args, lr_factor, main, step_seed, train
+from mvreg.train import _Budget, build_parser, config_from_args, lr_factor, main, step_seed, train
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -124,6 +124,38 @@ def test_train_checkpoint_and_exact_resume(tmp_path):
     assert "| full | cross-view (N=2) | 4 |" in final and "| split |" in final
     assert f"{float(full_val[-1]['mtre_mm']):.2f}" in final
     assert report.main([str(tmp_path / "nothing")]) == 2
+
+
+def test_budget_reserves_time_for_validation_checkpoint_and_pending_steps():
+    b = _Budget(t_start=100.0, seconds=60.0, distributed=False)
+    b.validation_s, b.save_s = 5.0, 1.0
+    b.paused(110.0)
+    for t in (112.0, 114.0, 116.0):  # steps of 2 s
+        b.step_done(t)
+    assert b.step_s == pytest.approx(2.0)
+    # 60 s budget: at t=150 (50 s used) a step (2 s) + validation (5) + checkpoint (1) = 8 s no longer fit
+    assert not b.exhausted(151.0 - 10.0, steps_to_decision=0)  # 41 s used: 49 s to go
+    assert not b.exhausted(151.0, steps_to_decision=0)  # 51 + 8 = 59 < 60
+    assert b.exhausted(152.0, steps_to_decision=0)  # 52 + 8 = 60
+    assert b.exhausted(148.0, steps_to_decision=2)  # under DDP, two more steps until the next decision
+
+
+def test_time_budget_ends_the_run_cleanly_and_resumes(tmp_path):
+    out = tmp_path / "budget"
+    budget = 15.0  # room for setup and a few steps even on a loaded 2-core machine
+    summary = train(_cfg(out, steps=100000), time_budget=budget)
+    assert summary["stopped_by"] == "time_budget" and not summary["interrupted"]
+    assert 1 <= summary["step"] < 100000
+    # stopped early enough to validate and checkpoint inside the budget (slack for a busy machine's jitter)
+    assert summary["elapsed_s"] <= budget + 2.0, summary["elapsed_s"]
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["stopped_by"] == "time_budget" and on_disk["time_budget_s"] == budget
+    assert _state(out / "model.pt")["step"] == summary["step"] == _state(out / "last.pt")["step"]
+    assert int(_rows(out / "val.csv")[-1]["step"]) == summary["step"]  # a validation of the final weights
+    more = summary["step"] + 2
+    rest = train(_cfg(out, steps=more), resume="auto", overrides={"train": {"steps": more}})
+    assert rest["step"] == more and rest["stopped_by"] == "steps"
+    assert main([*TINY, "--out", str(tmp_path / "bad"), "--time-budget", "0"]) == 2
 
 
 def test_resume_rejects_changed_settings(tmp_path):
