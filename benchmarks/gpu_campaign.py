@@ -1,0 +1,639 @@
+"""One command, one short GPU window: every GPU number this project claims, written step by step.
+
+    python benchmarks/gpu_campaign.py --out runs/campaign --budget-s 540
+    python benchmarks/gpu_campaign.py --out runs/campaign --only drr_speed,train_speed
+    python benchmarks/gpu_campaign.py --device cpu --rehearsal --out /tmp/campaign --budget-s 240   # CPU rehearsal
+
+Steps, in this order (``--only`` / ``--skip`` pick them):
+
+  cuda_tests      ``pytest -m cuda`` on the checkout, one result per test
+  drr_speed       ``benchmarks/drr_speed.py`` in chunks, the targeted rows first: Siddon and trilinear, 128² to
+                  1536², batches 1, 8, 32, forward and forward + backward, float32 and float16 storage, DiffDRR
+                  0.6.1 beside where it imports and fits (out of memory is recorded as OOM)
+  train_speed     ``benchmarks/train_speed.py`` at 256², 8 pairs per step, cross-view and single-view
+  register_speed  ``benchmarks/register_speed.py``: 500 iterations of a 2-view pair at 256²
+  train_eval      with what is left: ``python -m mvreg.train --preset gpu --time-budget S`` cross-view and
+                  single-view, then ``python -m mvreg.evaluate`` of both on simulated pairs (Tables I and II)
+
+Every step runs its commands as child processes (a crash or an out-of-memory in one cannot take the others down)
+under a deadline carved from ``--budget-s``: each step has a share of the budget, a step that finishes early
+passes its time on, and ``train_eval`` takes the rest. When a step ends, ``DIR/<step>.json`` is written
+atomically and its section is appended to ``DIR/summary.md``; ``DIR/campaign.json`` (the plan, the steps done,
+the targets met or not) is rewritten after every step. So a run cut off at any moment leaves everything it
+finished. DIR stays small (at most 7 files, each holding the tail of its commands' output); checkpoints, logs
+and raw benchmark JSON stay in ``--work``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+SCHEMA = "gpu_campaign/1"
+STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")
+# Shares of the budget; a step that ends early hands its remainder to the next one, train_eval takes what is left.
+SHARES = {"cuda_tests": 0.16, "drr_speed": 0.34, "train_speed": 0.09, "register_speed": 0.07}
+TAIL_CHARS = 4000  # output kept per command in DIR (the full log stays in --work)
+KILL_GRACE_S = 10.0  # after SIGTERM, before SIGKILL (mvreg.train checkpoints on SIGTERM)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# child processes under a deadline
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Command:
+    """One child process of a step: its argv, a label, and the most seconds it may take (``None``: until the
+    step's deadline)."""
+
+    label: str
+    argv: list[str]
+    cap_s: float | None = None
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def _env(extra: dict[str, str]) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    path = env.get("PYTHONPATH", "")
+    if str(ROOT) not in path.split(os.pathsep):
+        env["PYTHONPATH"] = str(ROOT) + (os.pathsep + path if path else "")
+    env.update(extra)
+    return env
+
+
+def _tail(path: Path, chars: int = TAIL_CHARS) -> str:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - chars))
+            return f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+
+
+def run_command(cmd: Command, deadline: float, log_dir: Path) -> dict:
+    """Run ``cmd`` until it exits or ``deadline`` (time.monotonic) passes; returns its record (rc, wall time,
+    whether it timed out, the tail of its output). The child gets its own process group, so a timeout ends its
+    children too."""
+    log = log_dir / f"{cmd.label}.log"
+    timeout = deadline - time.monotonic()
+    if cmd.cap_s is not None:
+        timeout = min(timeout, cmd.cap_s)
+    rec = {"label": cmd.label, "argv": cmd.argv, "log": str(log), "timeout_s": round(max(timeout, 0.0), 1)}
+    if timeout < 1.0:
+        return {**rec, "status": "not run", "reason": "no time left in the budget", "rc": None, "wall_s": 0.0}
+    print(f"[campaign]   $ {' '.join(cmd.argv)}   (up to {timeout:.0f} s)", flush=True)
+    t0 = time.monotonic()
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            cmd.argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=_env(cmd.env), start_new_session=True
+        )
+        timed_out = False
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            timed_out = True
+            _stop(proc)
+    wall = time.monotonic() - t0
+    status = "timeout" if timed_out else ("ok" if proc.returncode == 0 else "failed")
+    print(f"[campaign]     -> {status} (rc {proc.returncode}, {wall:.1f} s)", flush=True)
+    return {**rec, "status": status, "rc": proc.returncode, "wall_s": round(wall, 2), "tail": _tail(log)}
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    for sig, wait in ((signal.SIGTERM, KILL_GRACE_S), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+# ----------------------------------------------------------------------------------------------------------
+# atomic outputs
+# ----------------------------------------------------------------------------------------------------------
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1, default=str, allow_nan=True))
+    os.replace(tmp, path)
+
+
+def append_atomic(path: Path, text: str) -> None:
+    """Append by rewriting a temporary copy and renaming it: a reader never sees half a section."""
+    old = path.read_text() if path.exists() else ""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(old + text)
+    os.replace(tmp, path)
+
+
+def _load_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the steps: each builds its commands, then reads what they wrote
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Context:
+    device: str
+    rehearsal: bool
+    work: Path
+    python: str
+    pairs: int
+    results: dict = field(default_factory=dict)  # step name -> its record (later steps read earlier ones)
+
+    def bench(self, script: str, *args: str) -> list[str]:
+        return [self.python, str(HERE / script), *args]
+
+
+def step_cuda_tests(ctx: Context, deadline: float) -> dict:
+    xml = ctx.work / "cuda_tests.xml"
+    xml.unlink(missing_ok=True)
+    argv = [ctx.python, "-m", "pytest", "-m", "cuda", "-q", "-rA", "-p", "no:cacheprovider", f"--junitxml={xml}"]
+    argv.append(str(ROOT / "tests"))
+    cmds = [run_command(Command("cuda_tests", argv), deadline, ctx.work)]
+    tests = parse_junit(xml) if xml.exists() else []
+    counts: dict[str, int] = {}
+    for t in tests:
+        counts[t["outcome"]] = counts.get(t["outcome"], 0) + 1
+    return {"commands": cmds, "counts": counts, "tests": tests, "environment": _environment()}
+
+
+def parse_junit(path: Path) -> list[dict]:
+    """One ``{"test", "outcome", "time_s", "message"}`` per test case of a JUnit XML report (pytest's)."""
+    out = []
+    for case in ET.parse(path).getroot().iter("testcase"):
+        outcome, message = "passed", ""
+        for tag in ("failure", "error", "skipped"):
+            node = case.find(tag)
+            if node is not None:
+                outcome = {"failure": "failed", "error": "error", "skipped": "skipped"}[tag]
+                message = (node.get("message") or "") + ("\n" + node.text if node.text else "")
+                break
+        name = f"{case.get('classname', '')}::{case.get('name', '')}"
+        out.append(
+            {"test": name, "outcome": outcome, "time_s": float(case.get("time") or 0), "message": message[-1500:]}
+        )
+    return out
+
+
+def _environment() -> dict:
+    env: dict = {"python": platform.python_version()}
+    try:
+        import torch
+
+        env["torch"] = torch.__version__
+        env["cuda_available"] = torch.cuda.is_available()
+        if torch.cuda.is_available():
+            p = torch.cuda.get_device_properties(0)
+            env["gpu"] = p.name
+            env["gpu_memory_gib"] = round(p.total_memory / 2**30, 1)
+            env["sm_count"] = p.multi_processor_count
+            env["cuda_runtime"] = torch.version.cuda
+    except Exception as exc:  # pragma: no cover - depends on the machine
+        env["torch_error"] = repr(exc)
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+        wp.init()
+        env["warp"] = wp.__version__
+        env["warp_cpu_backend"] = wp.is_cpu_available()
+        env["warp_cuda"] = wp.is_cuda_available()
+    except Exception as exc:  # pragma: no cover
+        env["warp_error"] = repr(exc)
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=False)
+        env["commit"] = sha.stdout.strip() or None
+        env["dirty"] = bool(dirty.stdout.strip()) if sha.returncode == 0 else None
+    except OSError:
+        env["commit"] = None
+    return env
+
+
+# drr_speed runs as several invocations so that a cut leaves the chunks already done; the targeted rows first.
+DRR_CHUNKS_GPU = [
+    ("target", ["--methods", "siddon", "--sizes", "256", "--batches", "8"]),
+    ("large", ["--methods", "siddon", "--sizes", "512,1536", "--batches", "1,8"]),
+    ("siddon_small", ["--methods", "siddon", "--sizes", "128", "--batches", "1,8,32"]),
+    ("siddon_rest", ["--methods", "siddon", "--sizes", "256,512,1536", "--batches", "1,32"]),
+    ("trilinear", ["--methods", "trilinear", "--sizes", "128,256,512,1536", "--batches", "1,8,32"]),
+    ("float16", ["--methods", "siddon,trilinear", "--sizes", "128,256,512,1536", "--batches", "1,8,32",
+                 "--dtypes", "float16", "--renderers", "warp_drr"]),
+]
+DRR_CHUNKS_REHEARSAL = [
+    ("target", ["--methods", "siddon", "--sizes", "32", "--batches", "2"]),
+    ("trilinear", ["--methods", "trilinear", "--sizes", "32", "--batches", "1"]),
+    ("float16", ["--methods", "siddon", "--sizes", "32", "--batches", "1", "--dtypes", "float16",
+                 "--renderers", "warp_drr"]),
+]
+
+
+def step_drr_speed(ctx: Context, deadline: float) -> dict:
+    common = ["--device", ctx.device, "--synthetic"]
+    if ctx.rehearsal:
+        common += ["--volume-shape", "24,24,16", "--volume-spacing", "8,8,10", "--repeats", "2", "--warmup", "1"]
+    chunks = DRR_CHUNKS_REHEARSAL if ctx.rehearsal else DRR_CHUNKS_GPU
+    cmds, records = [], []
+    for name, args in chunks:
+        out = ctx.work / f"drr_speed_{name}.json"
+        out.unlink(missing_ok=True)
+        cmds.append(run_command(Command(f"drr_speed_{name}", ctx.bench("drr_speed.py", *common, *args,
+                                                                        "--json", str(out))), deadline, ctx.work))
+        rec = _load_json(out)
+        if rec is not None:
+            records.append({"chunk": name, **{k: rec.get(k) for k in (
+                "command", "wall_s", "gpu", "versions", "git", "workload", "bandwidth", "sanity", "comparisons",
+                "table")}})
+    return {"commands": cmds, "chunks": records}
+
+
+def step_train_speed(ctx: Context, deadline: float) -> dict:
+    size = "32" if ctx.rehearsal else "256"
+    extra = ["--volume-size", "32", "--steps", "2", "--warmup", "1"] if ctx.rehearsal else []
+    batch = "2" if ctx.rehearsal else "8"
+    cmds, records = [], []
+    for label, flags in (("train_speed", []), ("train_speed_amp", ["--amp"])):
+        if flags and ctx.device == "cpu":
+            continue  # bf16 autocast is a CUDA option
+        out = ctx.work / f"{label}.json"
+        out.unlink(missing_ok=True)
+        argv = ctx.bench("train_speed.py", "--device", ctx.device, "--sizes", size, "--batch-size", batch,
+                         "--views", "2", "--single-view", *extra, *flags, "--json", str(out))
+        cmds.append(run_command(Command(label, argv), deadline, ctx.work))
+        rec = _load_json(out)
+        if rec is not None:
+            records.append({"variant": label, "rows": rec.get("rows"), "table": rec.get("table"),
+                            "gpu": rec.get("gpu")})
+    return {"commands": cmds, "records": records}
+
+
+def step_register_speed(ctx: Context, deadline: float) -> dict:
+    if ctx.rehearsal:
+        sizes = ["--sizes", "32", "--volume-size", "32", "--iterations", "10", "--repeats", "1", "--warmup", "1"]
+    else:
+        sizes = ["--sizes", "256", "--volume-size", "256", "--iterations", "500", "--repeats", "5"]
+    out = ctx.work / "register_speed.json"
+    out.unlink(missing_ok=True)
+    argv = ctx.bench("register_speed.py", "--device", ctx.device, "--views", "2", *sizes,
+                     "--similarities", "ncc,mncc", "--json", str(out))
+    cmds = [run_command(Command("register_speed", argv), deadline, ctx.work)]
+    rec = _load_json(out) or {}
+    return {"commands": cmds, "rows": rec.get("rows"), "table": rec.get("table")}
+
+
+def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
+    """(steps, warm-up steps) that fit ``seconds`` of training at the rate train_speed measured (a paper-scale
+    run is 25,000 steps = 400,000 DRRs; a shorter window trains a complete, shorter cosine schedule)."""
+    if ctx.rehearsal:
+        return 12, 2
+    rate = None  # optimisation steps per second, from the cross-view row at 256²
+    for rec in ctx.results.get("train_speed", {}).get("records", []) or []:
+        for row in rec.get("rows") or []:
+            if row.get("loss") == "cross-view" and row.get("median_ms"):
+                r = 1e3 / row["median_ms"]
+                rate = r if rate is None else max(rate, r)
+    rate = rate or 5.0
+    # setup (256³ phantom, kernel cache), validations and checkpoints take roughly a third of a short window
+    steps = int(max(100, min(25_000, rate * seconds * 0.6)))
+    return steps, max(10, min(1000, steps // 10))
+
+
+def step_train_eval(ctx: Context, deadline: float) -> dict:
+    total = deadline - time.monotonic()
+    eval_s = max(30.0, 0.22 * total)
+    train_s = max(10.0, (total - eval_s) / 2 - 5.0)
+    steps, warmup = _train_plan(ctx, train_s)
+    if ctx.rehearsal:
+        base = ["--preset", "cpu", "--image-size", "32", "--batch-size", "2", "--val-samples", "4",
+                "--steps-per-epoch", "6", "--log-every", "3", "--set", "data.phantom_shape=32,32,32",
+                "--set", "model.hidden=32"]
+    else:
+        base = ["--preset", "gpu", "--steps-per-epoch", str(max(50, steps // 4)), "--val-samples", "64"]
+    cmds, runs = [], {}
+    for name, flags in (("cross", []), ("single", ["--single-view"])):
+        out = ctx.work / name
+        argv = [ctx.python, "-m", "mvreg.train", *base, "--device", ctx.device, "--out", str(out),
+                "--steps", str(steps), "--set", f"optim.warmup_steps={warmup}", "--time-budget", f"{train_s:.0f}",
+                *flags]
+        # the budget ends the run cleanly; the cap only guards a hang
+        cmds.append(run_command(Command(f"train_{name}", argv, cap_s=train_s + 60), deadline, ctx.work))
+        summary = _load_json(out / "summary.json")
+        if summary is not None and (out / "model.pt").exists():
+            runs[name] = {k: summary.get(k) for k in ("step", "total_steps", "stopped_by", "time_budget_s",
+                                                      "elapsed_s", "views_per_s", "val")}
+    evaluation = None
+    if runs:
+        out = ctx.work / "eval"
+        argv = [ctx.python, "-m", "mvreg.evaluate", "--device", ctx.device, "--out", str(out),
+                "--pairs", str(2 if ctx.rehearsal else ctx.pairs)]
+        for name in runs:
+            argv += [f"--{name}", str(ctx.work / name / "model.pt")]
+        if ctx.rehearsal:
+            argv += ["--iterations", "5"]
+        cmds.append(run_command(Command("evaluate", argv), deadline, ctx.work))
+        doc = _load_json(out / "results.json")
+        if doc is not None:
+            evaluation = {k: doc.get(k) for k in ("command", "wall_s", "machine", "pairs", "register", "summary",
+                                                  "tables_markdown")}
+    return {"commands": cmds, "planned_steps": steps, "train_budget_s": round(train_s), "runs": runs,
+            "evaluation": evaluation}
+
+
+STEP_FUNCS = {
+    "cuda_tests": step_cuda_tests,
+    "drr_speed": step_drr_speed,
+    "train_speed": step_train_speed,
+    "register_speed": step_register_speed,
+    "train_eval": step_train_eval,
+}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# targets: the issue's numbers, each measured value beside its threshold
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _comparisons(results: dict) -> list[dict]:
+    return [c for ch in results.get("drr_speed", {}).get("chunks", []) or [] for c in ch.get("comparisons") or []]
+
+
+def _find(comps, **key):
+    for c in comps:
+        if all(c.get(k) == v for k, v in key.items()):
+            return c
+    return None
+
+
+def _target(name: str, value, threshold: str, met: bool | None, note: str = "") -> dict:
+    return {"target": name, "measured": value, "threshold": threshold,
+            "verdict": "not measured" if met is None else ("met" if met else "NOT met"), "note": note}
+
+
+def targets(results: dict) -> list[dict]:
+    """The issue's targets with their measured values: met, NOT met, or not measured (never guessed)."""
+    out = []
+    comps = _comparisons(results)
+    size, batch = 256, 8
+    for mode, need in (("forward", 150.0), ("forward+backward", 100.0)):
+        c = _find(comps, method="siddon", size=size, batch=batch, mode=mode, dtype="float32")
+        sp = c.get("speedup") if c else None
+        out.append(_target(f"Siddon {size}² batch {batch} {mode}: DiffDRR time / warp_drr time",
+                           None if sp is None else round(sp, 1), f">= {need:g}x",
+                           None if sp is None else sp >= need,
+                           "" if c is None else f"warp {c.get('warp_median_ms')} ms, DiffDRR "
+                           f"{c.get('diffdrr_median_ms')} ms ({c.get('diffdrr_status')})"))
+        mr = c.get("memory_ratio") if c else None
+        out.append(_target(f"Siddon {size}² batch {batch} {mode}: DiffDRR peak / warp_drr peak",
+                           None if mr is None else round(mr, 1), ">= 50x", None if mr is None else mr >= 50))
+        ff = c.get("warp_floor_fraction") if c else None
+        out.append(_target(f"Siddon {size}² batch {batch} {mode}: time / bandwidth floor",
+                           None if not ff else round(1 / ff, 2), "<= 1.5", None if not ff else 1 / ff <= 1.5,
+                           "floor = batch x volume bytes / measured copy bandwidth"))
+    for s, b in ((512, 8), (1536, 1)):
+        c = _find(comps, method="siddon", size=s, batch=b, mode="forward+backward", dtype="float32")
+        st = c.get("warp_status") if c else None
+        out.append(_target(f"Siddon {s}² batch {b} forward+backward runs", st, "ok",
+                           None if st is None else st == "ok",
+                           "" if c is None else f"DiffDRR: {c.get('diffdrr_status')}"))
+    rows = [r for rec in results.get("train_speed", {}).get("records", []) or [] for r in rec.get("rows") or []]
+    cross = [r for r in rows if r.get("loss") == "cross-view" and r.get("image_size") == 256]
+    best = max(cross, key=lambda r: r.get("views_per_s") or 0, default=None)
+    v = best.get("views_per_s") if best else None
+    out.append(_target("training views/s at 256² (renders included), best of fp32 / bf16",
+                       None if v is None else round(v), ">= 1000", None if v is None else v >= 1000))
+    p = best.get("paper_schedule_s") if best else None
+    out.append(_target("the paper's 400,000 DRRs", None if p is None else f"{p / 60:.1f} min", "< 10 min",
+                       None if p is None else p < 600))
+    for row in results.get("register_speed", {}).get("rows") or []:
+        if row.get("iterations") != 500 or row.get("image_size") != 256 or row.get("views") != 2:
+            continue  # another configuration (a rehearsal): not the target's
+        ms = row.get("median_ms")
+        out.append(_target(f"fine registration, 500 iterations of a 2-view pair at 256² ({row.get('similarity')})",
+                           None if ms is None else f"{ms / 1e3:.3f} s", "<= 1 s",
+                           None if ms is None else ms <= 1000))
+    out += _registration_targets(results.get("train_eval", {}))
+    return out
+
+
+def _stage(summary: dict, method: str, stage: str) -> dict:
+    return ((summary or {}).get("total", {}).get(method, {}) or {}).get(stage, {}) or {}
+
+
+def _registration_targets(te: dict) -> list[dict]:
+    ev = (te or {}).get("evaluation") or {}
+    summary = ev.get("summary") or {}
+    methods = summary.get("methods", [])
+    out = []
+    cross = next((m for m in methods if "cross" in m), None)
+    single = next((m for m in methods if "single" in m), None)
+
+    def med(m, stage):
+        s = _stage(summary, m, stage).get("mtre_3d_mm") or {}
+        return s.get("median")
+
+    def smrsr(m, stage):
+        v = _stage(summary, m, stage).get("smrsr_3d")
+        return v.get("rate") if isinstance(v, dict) else v
+
+    c0, c1, sr = (med(cross, "coarse"), med(cross, "fine"), smrsr(cross, "fine")) if cross else (None,) * 3
+    out.append(_target("coarse (regressor) median 3D mTRE, cross-view", _r(c0), "<= 5 mm",
+                       None if c0 is None else c0 <= 5))
+    out.append(_target("fine median 3D mTRE, cross-view", _r(c1), "<= 0.5 mm", None if c1 is None else c1 <= 0.5))
+    out.append(_target("fine SMRSR (3D mTRE), cross-view", _r(sr), ">= 95 %",
+                       None if sr is None else (sr if sr > 1 else 100 * sr) >= 95))
+    for stage in ("coarse", "fine"):
+        a = med(cross, stage) if cross else None
+        b = med(single, stage) if single else None
+        out.append(_target(f"{stage}: cross-view median <= single-view median",
+                           None if a is None or b is None else f"{_r(a)} vs {_r(b)} mm", "cross <= single",
+                           None if a is None or b is None else a <= b))
+    runs = (te or {}).get("runs") or {}
+    for name, r in runs.items():
+        if r.get("stopped_by") == "time_budget" or (r.get("step") or 0) < 25_000:
+            out[-1]["note"] = (out[-1]["note"] + "; " if out[-1]["note"] else "") + (
+                f"{name}: {r.get('step')} of the paper's 25,000 steps ({r.get('stopped_by')})")
+    return out
+
+
+def _r(x, digits=3):
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else round(float(x), digits)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# summary.md sections
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _commands_md(rec: dict) -> str:
+    lines = ["| command | status | wall s |", "| --- | --- | --- |"]
+    for c in rec.get("commands", []):
+        lines.append(f"| `{c['label']}` | {c['status']} | {c.get('wall_s', 0):.1f} |")
+    return "\n".join(lines)
+
+
+def section(name: str, rec: dict) -> str:
+    parts = [f"\n## {name} — {rec['status']} ({rec['wall_s']:.0f} s)\n", _commands_md(rec)]
+    if name == "cuda_tests":
+        env = rec.get("environment", {})
+        parts.append(f"\nGPU {env.get('gpu')} · torch {env.get('torch')} (CUDA {env.get('cuda_runtime')}) · "
+                     f"warp {env.get('warp')} (CPU backend: {env.get('warp_cpu_backend')}) · commit "
+                     f"{env.get('commit')}{' (dirty)' if env.get('dirty') else ''}\n")
+        parts.append("counts: " + ", ".join(f"{k} {v}" for k, v in sorted(rec.get("counts", {}).items())))
+        bad = [t for t in rec.get("tests", []) if t["outcome"] in ("failed", "error")]
+        if bad:
+            parts.append("\n| test | outcome | message |\n| --- | --- | --- |")
+            for t in bad:
+                msg = " ".join(t["message"].split())[:300].replace("|", "\\|")
+                parts.append(f"| `{t['test']}` | {t['outcome']} | {msg} |")
+    elif name == "drr_speed":
+        for ch in rec.get("chunks", []):
+            bw = (ch.get("bandwidth") or {}).get("gbps")
+            parts.append(f"\n### {ch['chunk']}\n\n`{ch.get('command')}`" + (f" · copy bandwidth {bw:.0f} GB/s"
+                                                                               if bw else ""))
+            for s in ch.get("sanity") or []:
+                if s.get("status") == "ok":
+                    parts.append(f"\nsanity {s['method']}: warp_drr vs DiffDRR relative L2 {s['rel_l2']:.2e} "
+                                 f"({'OK' if s['passed'] else 'MISMATCH'})")
+            parts.append("\n```\n" + (ch.get("table") or "") + "\n```")
+    elif name in ("train_speed", "register_speed"):
+        tables = [r.get("table") for r in rec.get("records", [])] if name == "train_speed" else [rec.get("table")]
+        for t in tables:
+            if t:
+                parts.append("\n```\n" + t + "\n```")
+    elif name == "train_eval":
+        for run, r in (rec.get("runs") or {}).items():
+            val = r.get("val") or {}
+            parts.append(f"\n- {run}: step {r.get('step')}/{r.get('total_steps')} ({r.get('stopped_by')}), "
+                         f"{(r.get('views_per_s') or 0):.0f} views/s, held-out mTRE {val.get('mtre_mm')} mm "
+                         f"(median {val.get('mtre_median_mm')})")
+        ev = rec.get("evaluation") or {}
+        if ev.get("tables_markdown"):
+            parts.append(f"\n`{ev.get('command')}`\n\n" + ev["tables_markdown"])
+    return "\n".join(parts) + "\n"
+
+
+def targets_md(rows: list[dict]) -> str:
+    lines = ["\n## targets\n", "| target | measured | threshold | verdict | note |", "| --- | --- | --- | --- | --- |"]
+    for t in rows:
+        lines.append(f"| {t['target']} | {t['measured']} | {t['threshold']} | {t['verdict']} | {t['note']} |")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# main
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _csv(s: str) -> list[str]:
+    names = [x.strip() for x in s.split(",") if x.strip()]
+    bad = [n for n in names if n not in STEPS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown step(s) {bad}; the steps are {list(STEPS)}")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Steps: " + ", ".join(STEPS))
+    p.add_argument("--out", required=True, help="result folder: summary.md, campaign.json, <step>.json")
+    p.add_argument("--work", default=None, help="logs, raw JSON and checkpoints (default: runs/campaign_work)")
+    p.add_argument("--budget-s", type=float, default=540.0, help="wall-clock seconds for the whole campaign")
+    p.add_argument("--device", default="cuda", choices=("cuda", "cpu"), help="device of every step")
+    p.add_argument("--only", type=_csv, default=None, help="comma list of steps to run")
+    p.add_argument("--skip", type=_csv, default=[], help="comma list of steps to leave out")
+    p.add_argument("--pairs", type=int, default=50, help="simulated pairs for mvreg.evaluate")
+    p.add_argument("--rehearsal", action="store_true",
+                   help="tiny sizes everywhere (for a CPU rehearsal of the whole campaign in a minute or two)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if not (math.isfinite(args.budget_s) and args.budget_s > 0):
+        raise SystemExit("--budget-s must be a positive number of seconds")
+    t0 = time.monotonic()
+    end = t0 + args.budget_s
+    out = Path(args.out)
+    work = Path(args.work) if args.work else ROOT / "runs" / "campaign_work"
+    out.mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
+    steps = [s for s in (args.only or STEPS) if s not in args.skip]
+    ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs)
+    campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                "budget_s": args.budget_s, "device": args.device, "rehearsal": args.rehearsal, "steps": steps,
+                "done": {}, "targets": []}
+    summary = out / "summary.md"
+    summary.unlink(missing_ok=True)
+    append_atomic(summary, f"# GPU campaign\n\n`{campaign['command']}` · started {campaign['created']} · budget "
+                           f"{args.budget_s:.0f} s · steps {', '.join(steps)}\n")
+    write_json_atomic(out / "campaign.json", campaign)
+    carry = 0.0
+    for i, name in enumerate(steps):
+        now = time.monotonic()
+        left = end - now
+        later = steps[i + 1:]
+        if name in SHARES and later:
+            allot = min(left, SHARES[name] * args.budget_s + carry)
+        else:
+            allot = left
+        deadline = now + max(allot, 0.0)
+        print(f"[campaign] step {name}: up to {allot:.0f} s ({left:.0f} s of the budget left)", flush=True)
+        t_step = time.monotonic()
+        try:
+            rec = STEP_FUNCS[name](ctx, deadline)
+            statuses = {c["status"] for c in rec.get("commands", [])}
+            rec["status"] = "ok" if statuses <= {"ok"} and statuses else (
+                "not run" if statuses <= {"not run"} else "partial")
+        except Exception as exc:  # a bug in one step's bookkeeping must not lose the others
+            rec = {"status": "error", "error": f"{type(exc).__name__}: {exc}", "commands": []}
+        rec["step"] = name
+        rec["wall_s"] = time.monotonic() - t_step
+        carry = max(0.0, allot - rec["wall_s"]) if name in SHARES else 0.0
+        ctx.results[name] = rec
+        write_json_atomic(out / f"{name}.json", rec)
+        append_atomic(summary, section(name, rec))
+        campaign["done"][name] = {"status": rec["status"], "wall_s": round(rec["wall_s"], 1)}
+        campaign["targets"] = targets(ctx.results)
+        write_json_atomic(out / "campaign.json", campaign)
+    append_atomic(summary, targets_md(campaign["targets"]))
+    campaign["wall_s"] = time.monotonic() - t0
+    write_json_atomic(out / "campaign.json", campaign)
+    print(targets_md(campaign["targets"]))
+    print(f"[campaign] done in {campaign['wall_s']:.0f} s; results in {out}", flush=True)
+    return 0 if all(d["status"] == "ok" for d in campaign["done"].values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
