@@ -44,8 +44,9 @@ ROOT = HERE.parent
 
 SCHEMA = "gpu_campaign/1"
 STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")
-# Shares of the budget; a step that ends early hands its remainder to the next one, train_eval takes what is left.
-SHARES = {"cuda_tests": 0.16, "drr_speed": 0.34, "train_speed": 0.09, "register_speed": 0.07}
+# Shares of the budget among the steps run (renormalised when some are left out); a step that ends early hands
+# its remainder to the next one, and the last step takes whatever is left.
+SHARES = {"cuda_tests": 0.16, "drr_speed": 0.34, "train_speed": 0.09, "register_speed": 0.07, "train_eval": 0.34}
 TAIL_CHARS = 4000  # output kept per command in DIR (the full log stays in --work)
 KILL_GRACE_S = 10.0  # after SIGTERM, before SIGKILL (mvreg.train checkpoints on SIGTERM)
 
@@ -600,12 +601,12 @@ def main(argv=None) -> int:
                            f"{args.budget_s:.0f} s · steps {', '.join(steps)}\n")
     write_json_atomic(out / "campaign.json", campaign)
     carry = 0.0
+    share_sum = sum(SHARES[s] for s in steps) or 1.0
     for i, name in enumerate(steps):
         now = time.monotonic()
         left = end - now
-        later = steps[i + 1:]
-        if name in SHARES and later:
-            allot = min(left, SHARES[name] * args.budget_s + carry)
+        if i < len(steps) - 1:
+            allot = min(left, SHARES[name] / share_sum * args.budget_s + carry)
         else:
             allot = left
         deadline = now + max(allot, 0.0)
@@ -620,7 +621,7 @@ def main(argv=None) -> int:
             rec = {"status": "error", "error": f"{type(exc).__name__}: {exc}", "commands": []}
         rec["step"] = name
         rec["wall_s"] = time.monotonic() - t_step
-        carry = max(0.0, allot - rec["wall_s"]) if name in SHARES else 0.0
+        carry = max(0.0, allot - rec["wall_s"])
         ctx.results[name] = rec
         write_json_atomic(out / f"{name}.json", rec)
         append_atomic(summary, section(name, rec))
