@@ -318,7 +318,10 @@ def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
     if ctx.rehearsal:
         return 12, 2
     rate = None  # optimisation steps per second, from the cross-view row at 256²
-    for rec in ctx.results.get("train_speed", {}).get("records", []) or []:
+    records = ctx.results.get("train_speed", {}).get("records")
+    if records is None:  # measured by an earlier campaign call with the same --work
+        records = [r for r in (_load_json(ctx.work / f"{v}.json") for v in ("train_speed", "train_speed_amp")) if r]
+    for rec in records or []:
         for row in rec.get("rows") or []:
             if row.get("loss") == "cross-view" and row.get("median_ms"):
                 r = 1e3 / row["median_ms"]
@@ -589,7 +592,7 @@ def main(argv=None) -> int:
     work = Path(args.work) if args.work else ROOT / "runs" / "campaign_work"
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    steps = [s for s in (args.only or STEPS) if s not in args.skip]
+    steps = [s for s in STEPS if s in (args.only or STEPS) and s not in args.skip]
     ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs)
     campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
