@@ -320,8 +320,10 @@ def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
     rate = None  # optimisation steps per second, from the cross-view row at 256²
     records = ctx.results.get("train_speed", {}).get("records")
     if records is None:  # measured by an earlier campaign call with the same --work
-        records = [r for r in (_load_json(ctx.work / f"{v}.json") for v in ("train_speed", "train_speed_amp")) if r]
+        records = [dict(r, variant="train_speed") for r in [_load_json(ctx.work / "train_speed.json")] if r]
     for rec in records or []:
+        if rec.get("variant") != "train_speed":
+            continue  # the runs below train without --amp: plan with the fp32 rate
         for row in rec.get("rows") or []:
             if row.get("loss") == "cross-view" and row.get("median_ms"):
                 r = 1e3 / row["median_ms"]
