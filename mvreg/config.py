@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from .data.phantom import DEFAULT_FOV_MM
-from .sampling import DIFFPOSE_SOD_MM
+from .sampling import DIFFPOSE_SOD_MM, PoseDistribution
+
+_DIST = PoseDistribution()  # the sampling defaults (DiffPose's spreads in our axes)
 
 __all__ = [
     "PRESETS",
@@ -39,11 +41,15 @@ __all__ = [
     "OptimConfig",
     "SamplingConfig",
     "TrainConfig",
+    "DIFFPOSE_STEP_FACTOR",
+    "SINGLE_VIEW_RECIPES",
     "apply_overrides",
+    "apply_single_view_recipe",
     "dump_toml",
     "from_dict",
     "load_config_file",
     "preset",
+    "single_view_recipe",
     "to_dict",
 ]
 
@@ -154,7 +160,9 @@ class SamplingConfig:
         reference: the reference view, ``"pa"`` (source posterior) or ``"ap"`` (source anterior).
         sod: source-to-isocentre distance of the reference view, mm.
         rot_mean, rot_std, trans_mean, trans_std, twist_variance_factor: the distribution of ``ε_1`` and of the
-            inter-view twists (defaults: DiffPose's).
+            inter-view twists (defaults: DiffPose's, mapped to these axes by
+            :data:`mvreg.sampling.DIFFPOSE_AXES`: rotation σ 0.2 / 0.25 / 0.1 rad about columns / rows (the long
+            axis) / depth (the beam)).
     """
 
     views: int = 2
@@ -162,11 +170,11 @@ class SamplingConfig:
     fixed_theta: float = math.pi / 2
     reference: str = "pa"
     sod: float = DIFFPOSE_SOD_MM
-    rot_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rot_std: tuple[float, float, float] = (0.2, 0.1, 0.25)
-    trans_mean: tuple[float, float, float] = (10.0, 5.0, 0.0)
-    trans_std: tuple[float, float, float] = (70.0, 50.0, 90.0)
-    twist_variance_factor: float = 2.0
+    rot_mean: tuple[float, float, float] = _DIST.rot_mean
+    rot_std: tuple[float, float, float] = _DIST.rot_std
+    trans_mean: tuple[float, float, float] = _DIST.trans_mean
+    trans_std: tuple[float, float, float] = _DIST.trans_std
+    twist_variance_factor: float = _DIST.twist_variance_factor
 
     def validate(self) -> None:
         if not (isinstance(self.views, int) and self.views >= 1):
@@ -215,6 +223,8 @@ class ModelConfig:
         norm_groups: GroupNorm groups.
         hidden: MLP hidden width.
         standardize_outputs: predict twists in units of the sampling σ around μ (see the model docstring).
+
+    ``hidden = 0``: no hidden layer, one ``Linear(512, 6)`` (DiffPose's two linear heads).
     """
 
     norm: str = "group"
@@ -227,8 +237,8 @@ class ModelConfig:
 
         if self.norm not in NORMS:
             raise ConfigError(f"model.norm must be one of {NORMS}, got {self.norm!r}")
-        if not (isinstance(self.hidden, int) and self.hidden >= 1):
-            raise ConfigError(f"model.hidden must be a positive integer, got {self.hidden!r}")
+        if not (isinstance(self.hidden, int) and self.hidden >= 0):
+            raise ConfigError(f"model.hidden must be an integer >= 0 (0: one linear layer), got {self.hidden!r}")
 
 
 @dataclass
@@ -369,6 +379,51 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "optim": {"warmup_steps": 1000},
     },
 }
+
+
+#: The single-view baselines (``mvreg.train --single-view [RECIPE]``), applied over the preset:
+#:
+#: ``diffpose`` — DiffPose's recipe where it differs from ours: training samples one view around the reference
+#: (no twisted views: ``sampling.views = 1``); its heads, two linear layers on the 512 ResNet features (3 rotation
+#: + 3 translation = one ``Linear(512, 6)``, ``model.hidden = 0``) predicting raw log coordinates
+#: (``standardize_outputs = false``); its DRR budget, 8 images per step for 100 × 1000 steps = 800,000 DRRs, twice
+#: the paper's 400,000, i.e. :data:`DIFFPOSE_STEP_FACTOR` × the preset's steps at 8 single views (not 8 pairs) per
+#: step. Its loss is our local term alone (1 − NCC + γ·GEO). Its refinement is the ``diffpose`` registration
+#: preset (``mvreg.register``).
+#:
+#: ``ablation`` — ours with the cross-view term off and everything else equal (pairs with twists, our heads and
+#: budget).
+SINGLE_VIEW_RECIPES = ("diffpose", "ablation")
+
+#: DiffPose's steps relative to the paper's: 800,000 / 400,000 DRRs, at 8 instead of 16 target DRRs per step.
+DIFFPOSE_STEP_FACTOR = 4
+
+
+def apply_single_view_recipe(cfg: Config, recipe: str) -> Config:
+    """Turn ``cfg`` (a preset) into a single-view baseline: ``"diffpose"`` or ``"ablation"`` (see
+    :data:`SINGLE_VIEW_RECIPES`)."""
+    if recipe not in SINGLE_VIEW_RECIPES:
+        raise ConfigError(f"unknown single-view recipe {recipe!r}; choose one of {SINGLE_VIEW_RECIPES}")
+    cfg.loss.single_view = True
+    if recipe == "diffpose":
+        cfg.sampling.views = 1
+        cfg.model.hidden = 0
+        cfg.model.standardize_outputs = False
+        k = DIFFPOSE_STEP_FACTOR
+        cfg.train.steps *= k
+        cfg.train.steps_per_epoch *= k
+        cfg.train.ckpt_every *= k
+        cfg.optim.warmup_steps *= k
+    return cfg
+
+
+def single_view_recipe(cfg: Config) -> str | None:
+    """Which baseline a config trains: ``"diffpose"``, ``"ablation"`` or ``None`` (the cross-view model)."""
+    if not cfg.loss.single_view:
+        return None
+    if cfg.sampling.views == 1 and cfg.model.hidden == 0:
+        return "diffpose"
+    return "ablation"
 
 
 def preset(name: str) -> Config:

@@ -7,9 +7,10 @@ the coarse stage (a single inference of each regressor: the single-view baseline
 then fine registration (:mod:`mvreg.register`) on each pair, and report per X-ray image:
 
 - **3D mTRE** (mm): landmarks moved by the true and the estimated pose (the headline metric);
-- **mRPE** (mm): mean landmark reprojection error on the detector;
-- the **paper-compatible figure** ``mRPE × 0.194`` (how the paper's and DiffPose's "mTRE" is computed; labelled);
-- **SMRSR** (% of images under 1 mm) of 3D mTRE and of the paper-compatible figure;
+- **mean projection distance** (mm): the landmarks projected by both poses, distance on the detector;
+- **DiffPose evaluator (×0.194)**: the figure DiffPose's evaluator computes (:func:`mvreg.metrics.diffpose_error`),
+  the one the paper's and DiffPose's published "mTRE" are; not a distance;
+- **SMRSR** (% of images under 1) of each of the three, labelled;
 - rotation (deg) and translation (source position, mm) errors, and failures.
 
 With ``--deepfluoro FILE`` and checkpoints trained on its specimens (``mvreg.train --volume FILE --specimen N``)
@@ -52,6 +53,7 @@ from .register import (
     predict_twists,
     register,
     register_config_from_args,
+    register_preset,
     registration_volume,
 )
 from .simulate import Degradation, degrade, write_json_atomic
@@ -71,14 +73,18 @@ __all__ = [
 
 RESULTS_FORMAT = "mvreg-evaluation-v1"
 
+#: Method names in the tables: DiffPose's single-view recipe, and our own model without its cross-view term.
+DIFFPOSE_METHOD = "DiffPose (single-view)"
+ABLATION_METHOD = "single-view ablation (ours, no cross term)"
+
 #: Attenuation (mm⁻¹) given to DiffDRR's density 1 when X-rays are simulated from it (``--sim-intensity diffdrr``).
 DIFFDRR_MU_SCALE = 0.05
 
 #: Per-view metrics: key → (label, unit).
 METRICS = {
     "mtre_3d_mm": ("3D mTRE", "mm"),
-    "mrpe_mm": ("mRPE (detector)", "mm"),
-    "paper_mtre": ("paper-compatible mTRE = mRPE x 0.194", "(mm x 0.194)"),
+    "mrpe_mm": ("mean projection distance (detector)", "mm"),
+    "diffpose_error": ("DiffPose evaluator (x0.194)", "(mm x 0.194)"),
     "rot_deg": ("rotation error", "deg"),
     "trans_mm": ("translation error (source)", "mm"),
 }
@@ -153,10 +159,14 @@ def perturb_poses(T: torch.Tensor, center, rot_deg: float, trans_mm: float, gene
     return pm.poses(noise[None])[0].reshape(T.shape)
 
 
-def deepfluoro_pairs(path, specimen, detector_size: int, seed: int):
+def deepfluoro_pairs(path, specimen, detector_size: int, seed: int, pairs_per_image: int = 1):
     """All X-rays of a DeepFluoro specimen, preprocessed as DiffPose does (crop 1436, blur, log, min-max,
-    resize to ``detector_size``), paired at random as in the paper (each image once; with an odd count the last
-    image is paired with a random other one and only counted once).
+    resize to ``detector_size``), paired at random with other X-rays of the same specimen.
+
+    ``pairs_per_image = K ≥ 1`` (the paper's count, ``K = 1``: 366 pairs for DeepFluoro's 366 X-rays): every X-ray
+    is the first view of ``K`` pairs with distinct random partners and is counted in those pairs only (the
+    partner, registered with it, counts in its own pairs). ``K = 0``: disjoint random pairs, each X-ray in one
+    pair and counted there (with an odd count the last one is paired with a random other and counted once).
 
     Returns:
         ``(images (P, 2, 1, h, w), T (P, 2, 4, 4), detector, names (P, 2), counted (P, 2) bool)``.
@@ -182,17 +192,28 @@ def deepfluoro_pairs(path, specimen, detector_size: int, seed: int):
             names.append(f"{spec_name}/{i:03d}")
     if len(ids) < 2:
         raise ValueError(f"{spec_name}: pairs need at least 2 projections, the file has {len(ids)}")
+    n = len(ids)
+    if not (isinstance(pairs_per_image, int) and 0 <= pairs_per_image <= n - 1):
+        raise ValueError(f"{spec_name}: --pairs-per-image must be in 0..{n - 1} for {n} X-rays, got {pairs_per_image}")
     gen = torch.Generator().manual_seed(seed)
-    order = torch.randperm(len(ids), generator=gen).tolist()
     pairs, counted = [], []
-    for a in range(0, len(order) - 1, 2):
-        pairs.append((order[a], order[a + 1]))
-        counted.append((True, True))
-    if len(order) % 2:
-        last = order[-1]
-        other = order[int(torch.randint(0, len(order) - 1, (1,), generator=gen))]
-        pairs.append((last, other))
-        counted.append((True, False))
+    if pairs_per_image == 0:
+        order = torch.randperm(n, generator=gen).tolist()
+        for a in range(0, n - 1, 2):
+            pairs.append((order[a], order[a + 1]))
+            counted.append((True, True))
+        if n % 2:
+            last = order[-1]
+            other = order[int(torch.randint(0, n - 1, (1,), generator=gen))]
+            pairs.append((last, other))
+            counted.append((True, False))
+    else:
+        for a in range(n):
+            others = [b for b in range(n) if b != a]
+            pick = torch.randperm(n - 1, generator=gen)[:pairs_per_image].tolist()
+            for k in pick:
+                pairs.append((a, others[k]))
+                counted.append((True, False))
     images = torch.stack([torch.stack([imgs[a], imgs[b]]) for a, b in pairs])[:, :, None]
     T = torch.stack([torch.stack([poses[a], poses[b]]) for a, b in pairs])
     return images, T, det, [[names[a], names[b]] for a, b in pairs], torch.tensor(counted)
@@ -207,20 +228,15 @@ def view_metrics(
     T_true: torch.Tensor, T_est: torch.Tensor, points: torch.Tensor, detector
 ) -> dict[str, list]:
     """Per-view metrics (:data:`METRICS`) of poses ``(..., 4, 4)`` flattened to lists."""
-    e = M.pose_errors(
-        T_true.reshape(-1, 4, 4),
-        T_est.reshape(-1, 4, 4),
-        points,
-        detector.K,
-        (detector.row_spacing, detector.col_spacing),
-    )
+    e = M.pose_errors(T_true.reshape(-1, 4, 4), T_est.reshape(-1, 4, 4), points, detector)
     return {k: v.tolist() for k, v in e.items()}
 
 
 def _stage_summary(values: dict[str, list]) -> dict[str, Any]:
     out = {k: M.summarize(v) for k, v in values.items() if k in METRICS}
     out["smrsr_3d"] = M.smrsr(values["mtre_3d_mm"])
-    out["smrsr_paper"] = M.smrsr(values["paper_mtre"])
+    out["smrsr_mpd"] = M.smrsr(values["mrpe_mm"])
+    out["smrsr_diffpose"] = M.smrsr(values["diffpose_error"])
     return out
 
 
@@ -239,6 +255,9 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         summary = _stage_summary(vals)
         summary["failed"] = sum(r.get("status") == "failed" for r in rows)
         summary["n"] = len(rows)
+        # what a row rests on: the registered pairs with a counted view, and the distinct X-rays counted
+        summary["pairs"] = len({(r["ct"], r.get("pair")) for r in rows})
+        summary["images"] = len({(r["ct"], r.get("image", id(r))) for r in rows})
         return summary
 
     out: dict[str, Any] = {"cts": cts, "methods": methods, "stages": stages, "per_ct": {}, "total": {}}
@@ -256,8 +275,9 @@ def _pm(s: dict[str, float], digits: int = 2) -> str:
 
 def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = None) -> str:
     """Markdown tables shaped like the paper's Tables I (before) and II (after fine registration): per CT and
-    in total, for each method, 3D mTRE mean ± std (mm) and SMRSR; then the same shape for the paper-compatible
-    figure (with its SMRSR), mRPE, median 3D mTRE, rotation and translation errors and failures."""
+    in total, how many pairs and X-rays the row rests on, for each method 3D mTRE mean ± std (mm) and its SMRSR;
+    then the same shape for DiffPose's evaluator figure (×0.194) and the mean projection distance, each with its
+    own SMRSR, and the median 3D mTRE, rotation and translation errors and failures."""
     methods, cts = summary["methods"], summary["cts"]
     labels = ct_labels or {c: c for c in cts}
     stage_titles = {
@@ -267,15 +287,20 @@ def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = 
     }
     parts = []
 
-    def table(title: str, cell, header_pair):
-        head = "| CT | " + " | ".join(f"{m}: {h}" for m in methods for h in header_pair) + " |"
-        sep = "| --- |" + " --- |" * (len(methods) * len(header_pair))
+    def table(title: str, cell, header_pair, stage):
+        head = "| CT | pairs / X-rays | " + " | ".join(f"{m}: {h}" for m in methods for h in header_pair) + " |"
+        sep = "| --- | --- |" + " --- |" * (len(methods) * len(header_pair))
         rows = []
+
+        def count(d):
+            first = d[methods[0]][stage]
+            return f"{first['pairs']} / {first['images']}"
+
         for ct in cts:
             cells = [c for m in methods for c in cell(summary["per_ct"][ct][m])]
-            rows.append(f"| {labels[ct]} | " + " | ".join(cells) + " |")
+            rows.append(f"| {labels[ct]} | {count(summary['per_ct'][ct])} | " + " | ".join(cells) + " |")
         cells = [c for m in methods for c in cell(summary["total"][m])]
-        rows.append("| **Total** | " + " | ".join(cells) + " |")
+        rows.append(f"| **Total** | {count(summary['total'])} | " + " | ".join(cells) + " |")
         return "\n".join([f"**{title}**", "", head, sep, *rows, ""])
 
     for n, stage in enumerate(summary["stages"], start=1):
@@ -286,16 +311,26 @@ def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = 
                 f"Table {roman} — 3D mTRE (mm) and SMRSR (% of X-rays under 1 mm), {title}",
                 lambda d, s=stage: (_pm(d[s]["mtre_3d_mm"]), f"{d[s]['smrsr_3d']:.1f} %"),
                 ("3D mTRE (mm)", "SMRSR"),
+                stage,
             )
         )
     for stage in summary["stages"]:
         title = stage_titles.get(stage, stage)
         parts.append(
             table(
-                f"Paper-compatible mTRE (mRPE × 0.194, as the paper / DiffPose compute it; not a distance) and its "
-                f"SMRSR, {title}",
-                lambda d, s=stage: (_pm(d[s]["paper_mtre"], 3), f"{d[s]['smrsr_paper']:.1f} %"),
-                ("mRPE × 0.194", "SMRSR"),
+                f"DiffPose evaluator (×0.194; the figure the paper's and DiffPose's tables report, not a distance) "
+                f"and its SMRSR (% under 1), {title}",
+                lambda d, s=stage: (_pm(d[s]["diffpose_error"], 3), f"{d[s]['smrsr_diffpose']:.1f} %"),
+                ("DiffPose evaluator (×0.194)", "SMRSR"),
+                stage,
+            )
+        )
+        parts.append(
+            table(
+                f"Mean projection distance on the detector (mm) and its SMRSR (% under 1 mm), {title}",
+                lambda d, s=stage: (_pm(d[s]["mrpe_mm"]), f"{d[s]['smrsr_mpd']:.1f} %"),
+                ("mean projection distance (mm)", "SMRSR"),
+                stage,
             )
         )
         parts.append(
@@ -303,12 +338,12 @@ def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = 
                 f"Other errors, {title}",
                 lambda d, s=stage: (
                     f"{d[s]['mtre_3d_mm']['median']:.2f}",
-                    _pm(d[s]["mrpe_mm"]),
                     _pm(d[s]["rot_deg"]),
                     _pm(d[s]["trans_mm"]),
                     f"{d[s]['failed']}/{d[s]['n']}",
                 ),
-                ("median 3D mTRE (mm)", "mRPE (mm)", "rotation (deg)", "translation (mm)", "failed"),
+                ("median 3D mTRE (mm)", "rotation (deg)", "translation (mm)", "failed"),
+                stage,
             )
         )
     return "\n".join(parts)
@@ -317,6 +352,35 @@ def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = 
 # ----------------------------------------------------------------------------------------------------------
 # running
 # ----------------------------------------------------------------------------------------------------------
+
+
+def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConfig:
+    """The fine-registration settings of a method: DiffPose's baseline always gets DiffPose's test-time recipe
+    (``diffpose`` preset, one view at a time) with this evaluation's DRR model and border; the others ``reg_cfg``."""
+    if method != DIFFPOSE_METHOD:
+        return reg_cfg
+    return register_preset(
+        "diffpose",
+        mode="independent",
+        border=reg_cfg.border,
+        intensity=reg_cfg.intensity,
+        bone_multiplier=reg_cfg.bone_multiplier,
+        return_best=reg_cfg.return_best,
+        trajectory_every=reg_cfg.trajectory_every,
+    )
+
+
+def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
+    """One line naming a fine-registration setting; the joint mode of temporal views is marked "oracle twists"
+    (it is given the true twists between the views, which real pairs do not have)."""
+    mode = cfg.mode
+    if mode == "joint":
+        mode = "joint through the fixed rig" if fixed else "joint, oracle twists"
+    scales = ",".join(str(f) for f in cfg.scales)
+    return (
+        f"{mode}, {cfg.similarity}, schedule {cfg.schedule}, scales {scales}, lr {cfg.lr_rot:g} / {cfg.lr_trans:g}, "
+        f"{cfg.iterations} iterations, returns the {cfg.returned_iterate}"
+    )
 
 
 @dataclass
@@ -397,8 +461,9 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str) -> list[dict
             eps_hat = eps_hat.reshape(P, 2, 6)
             T0 = case.scene.poses(eps_hat.to(case.scene.device)).cpu().double()
             stage0 = "coarse"
+        cfg_m = method_register_config(name, reg_cfg)
         t0 = time.perf_counter()
-        T_fine, status, sims, times, iters = _fine(case, T0, eps_hat, reg_cfg, args.batch_pairs, method)
+        T_fine, status, sims, times, iters = _fine(case, T0, eps_hat, cfg_m, args.batch_pairs, method)
         wall = time.perf_counter() - t0
         before = view_metrics(case.T_true, T0, pts, case.detector)
         after = view_metrics(case.T_true, T_fine, pts, case.detector)
@@ -428,8 +493,10 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str) -> list[dict
                         "iterations": iters[p],
                     }
                 )
+        counted = int(case.counted.sum())
         print(
-            f"[mvreg.evaluate] {case.label} {name}: {P} pairs, fine registration {wall:.1f} s "
+            f"[mvreg.evaluate] {case.label} {name}: {P} pairs, {counted} X-rays counted | "
+            f"{registration_label(cfg_m, case.fixed)} | fine registration {wall:.1f} s "
             f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {args.batch_pairs})",
             flush=True,
         )
@@ -447,7 +514,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     m = p.add_argument_group("methods")
     m.add_argument("--cross", nargs="+", metavar="PT", help="cross-view checkpoints (model.pt), one per CT")
-    m.add_argument("--single", nargs="+", metavar="PT", help="single-view baseline checkpoints, one per CT")
+    m.add_argument(
+        "--diffpose",
+        nargs="+",
+        metavar="PT",
+        help="DiffPose baseline checkpoints (mvreg.train --single-view), one per CT; refined with DiffPose's "
+        "test-time recipe (--preset diffpose), independently per view",
+    )
+    m.add_argument(
+        "--single",
+        nargs="+",
+        metavar="PT",
+        help="single-view ablation checkpoints (mvreg.train --single-view ablation: ours without the cross "
+        "term), one per CT; refined like the cross-view model",
+    )
     m.add_argument(
         "--init-noise",
         metavar="DEG,MM",
@@ -455,7 +535,16 @@ def build_parser() -> argparse.ArgumentParser:
         "component and N(0, MM²) per translation component",
     )
     d = p.add_argument_group("data")
-    d.add_argument("--pairs", type=int, default=10, help="random pairs per CT (simulated X-rays)")
+    d.add_argument(
+        "--pairs", type=int, default=10, help="random pairs per CT (simulated X-rays; both views counted)"
+    )
+    d.add_argument(
+        "--pairs-per-image",
+        type=int,
+        default=1,
+        help="real X-rays: pairs per X-ray, each with a random partner of the same specimen, the X-ray counted "
+        "in its own pairs (1: the paper's count); 0: disjoint random pairs, every X-ray once",
+    )
     d.add_argument("--seed", type=int, default=2024, help="seed of the pairs, the degradations and the noise")
     d.add_argument(
         "--deepfluoro",
@@ -534,10 +623,10 @@ def _cases(args, device) -> list[_Case]:
     from . import config as C
     from .scene import build_scene_from_config
 
-    if args.init_noise is not None and (args.cross or args.single):
-        raise ValueError("--init-noise replaces the regressors: give it without --cross / --single")
-    cross, single = list(args.cross or []), list(args.single or [])
-    if args.init_noise is None and not cross and not single:
+    if args.init_noise is not None and (args.cross or args.single or args.diffpose):
+        raise ValueError("--init-noise replaces the regressors: give it without --cross / --single / --diffpose")
+    cross, single, diffpose = list(args.cross or []), list(args.single or []), list(args.diffpose or [])
+    if args.init_noise is None and not cross and not single and not diffpose:
         default = Path("runs/mvreg/model.pt")
         if not default.is_file():
             raise ValueError(
@@ -545,10 +634,9 @@ def _cases(args, device) -> list[_Case]:
                 "runs/mvreg/model.pt), or --init-noise DEG,MM to evaluate fine registration alone"
             )
         cross = [str(default)]
-    if cross and single and len(cross) != len(single):
-        raise ValueError(
-            f"give one --single checkpoint per --cross checkpoint (one per CT): {len(single)} vs {len(cross)}"
-        )
+    counts = {k: len(v) for k, v in (("--cross", cross), ("--single", single), ("--diffpose", diffpose)) if v}
+    if len(set(counts.values())) > 1:
+        raise ValueError(f"give one checkpoint per CT for every method: {counts}")
     degradation = _degradation(args)
     entries = []  # (cfg, {method: ckpt or None})
     if args.init_noise is not None:
@@ -570,11 +658,13 @@ def _cases(args, device) -> list[_Case]:
                     cfg.sampling.mode = "fixed"
                 entries.append((cfg.validate(), {"perturbed truth": None}))
     else:
-        n = max(len(cross), len(single))
+        n = max(len(cross), len(single), len(diffpose))
         for k in range(n):
             methods = {}
+            if diffpose:
+                methods[DIFFPOSE_METHOD] = load_checkpoint(diffpose[k])
             if single:
-                methods["single-view (baseline)"] = load_checkpoint(single[k])
+                methods[ABLATION_METHOD] = load_checkpoint(single[k])
             if cross:
                 methods["cross-view"] = load_checkpoint(cross[k])
             ref = next(iter(methods.values()))
@@ -602,7 +692,7 @@ def _cases(args, device) -> list[_Case]:
         fixed = cfg.sampling.mode == "fixed"
         if args.deepfluoro and str(cfg.data.volume or "").lower().endswith((".h5", ".hdf5")):
             images, T, det, names, counted = deepfluoro_pairs(
-                cfg.data.volume, cfg.data.specimen, cfg.detector.size, args.seed + idx
+                cfg.data.volume, cfg.data.specimen, cfg.detector.size, args.seed + idx, args.pairs_per_image
             )
             if fixed:
                 raise ValueError(
@@ -686,7 +776,14 @@ def run(args) -> dict[str, Any]:
         records += _evaluate_case(case, reg_cfg, args, device, case.scene.drr.method)
     summary = aggregate(records)
     labels = {c.label: f"{c.label} ({c.scene.source})" for c in cases}
-    tables = markdown_tables(summary, labels)
+    fixed = any(c.fixed for c in cases)
+    setting = {m: registration_label(method_register_config(m, reg_cfg), fixed) for m in summary["methods"]}
+    tables = (
+        "Fine registration (preset " + args.preset + "):\n\n"
+        + "".join(f"- {m}: {lab}\n" for m, lab in setting.items())
+        + "\n"
+        + markdown_tables(summary, labels)
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     doc = {
@@ -698,6 +795,9 @@ def run(args) -> dict[str, Any]:
         "cts": {c.label: c.scene.source for c in cases},
         "metrics": {k: {"label": lab, "unit": u} for k, (lab, u) in METRICS.items()},
         "register": asdict(reg_cfg),
+        "register_preset": args.preset,
+        "registration_by_method": setting,
+        "pairs_per_image": None if not args.deepfluoro else args.pairs_per_image,
         "simulation": None
         if args.deepfluoro
         else {

@@ -1,14 +1,18 @@
 """Pose-error metrics (mm, degrees) between true and estimated camera poses ``T_world_from_cam``.
 
-Named as ``method.md`` §5 asks: **3D mTRE** (landmarks moved by both poses, mm) is the headline here; the
-reprojection error on the detector (mRPE, mm) is the quantity the paper's "mTRE" scales by 0.194.
+Three landmark figures, each named for what it is:
 
-The paper-compatible figure: the paper's formula multiplies a reprojection error by a "pixel spacing factor"
-λ = 0.194, and DiffPose's evaluator applies that factor to an error already in mm (its maintainers acknowledged
-this), so the published numbers are very likely ``mRPE (mm) × 0.194``. :func:`paper_compatible_mtre` computes
-exactly that, **labelled as such**, only so results can be set beside the published tables; it is not a
-distance. SMRSR (sub-millimetre registration success rate) is the percentage of images under 1 mm of a named
-metric (:func:`smrsr`).
+- **3D mTRE** (:func:`mtre_3d`, mm): the landmarks moved by the true and the estimated pose — the headline.
+- **mean projection distance** (:func:`reprojection_error_mm`, mm on the detector): the landmarks projected by
+  both poses, pixel distances times the pixel spacing.
+- **DiffPose evaluator (×0.194)** (:func:`diffpose_error`): the figure DiffPose's evaluator computes, from which
+  the paper's and DiffPose's published "mTRE" come. It projects the landmarks to pixels with each pose, puts the
+  pixels back on the detector plane *of that pose* and moves them to the world with it, so it mixes the 2D
+  error with the motion of the detector plane itself; then it multiplies the mean distance (already mm) by
+  DeepFluoro's pixel spacing 0.194. Not a distance: it is only for setting results beside the published tables.
+
+SMRSR (sub-millimetre registration success rate, :func:`smrsr`) is the percentage of images under 1 of a named
+figure; every table gives it for each figure, labelled.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ from . import se3
 __all__ = [
     "PAPER_SPACING_FACTOR",
     "box_points",
+    "detector_points",
+    "diffpose_error",
     "mtre_3d",
-    "paper_compatible_mtre",
     "pose_errors",
     "project_points",
     "reprojection_error_mm",
@@ -82,7 +87,8 @@ def project_points(T: torch.Tensor, K: torch.Tensor, points: torch.Tensor) -> to
 def reprojection_error_mm(
     T: torch.Tensor, T_hat: torch.Tensor, points: torch.Tensor, K: torch.Tensor, spacing: tuple[float, float]
 ) -> torch.Tensor:
-    """Mean reprojection error on the detector (mm): pixel distances scaled by ``spacing = (row, col)`` mm.
+    """Mean projection distance on the detector (mm): the landmarks projected by both poses, pixel distances
+    scaled by ``spacing = (row, col)`` mm (xvr's "mean projection distance").
 
     Returns:
         ``(...)`` mean over the points, mm.
@@ -105,14 +111,41 @@ def box_points(shape, affine: torch.Tensor) -> torch.Tensor:
     return idx @ affine[:3, :3].T + affine[:3, 3]
 
 
-#: The paper's "pixel spacing factor" λ (DeepFluoro's 0.194 mm pixels), applied to an error already in mm.
+#: DeepFluoro's pixel spacing (mm), by which DiffPose's evaluator multiplies a mean distance already in mm.
 PAPER_SPACING_FACTOR = 0.194
 
 
-def paper_compatible_mtre(mrpe_mm, factor: float = PAPER_SPACING_FACTOR):
-    """The paper- (and DiffPose-) compatible "mTRE": the mean reprojection error in mm × 0.194 (module docstring).
-    Not a distance; report it only beside the published tables, labelled so."""
-    return mrpe_mm * factor
+def detector_points(T: torch.Tensor, points: torch.Tensor, detector) -> torch.Tensor:
+    """World positions ``(..., P, 3)`` (mm) of the detector points where poses ``T (..., 4, 4)`` project world
+    ``points (P, 3)``: project to pixels ``(u, v)``, un-project onto the detector plane ``x = sdd · K⁻¹ [u, v, 1]ᵀ``
+    (camera mm, on ``z = sdd``), then ``T_world_from_cam · x`` — each pose carries its own detector plane."""
+    K = detector.K.to(T)
+    uv = project_points(T, K, points)
+    ones = torch.ones_like(uv[..., :1])
+    x = float(detector.sdd) * (torch.cat([uv, ones], -1) @ torch.linalg.inv(K).transpose(-1, -2))
+    return se3.transform_points(T, x)
+
+
+def diffpose_error(T_true: torch.Tensor, T_est: torch.Tensor, landmarks: torch.Tensor, detector, factor: float = PAPER_SPACING_FACTOR) -> torch.Tensor:
+    """DiffPose's evaluator figure: ``factor × mean_p ‖D(T_true, p) − D(T_est, p)‖`` with ``D`` the
+    :func:`detector_points` (module docstring).
+
+    DiffPose un-projects with ``−f · K⁻¹`` because DeepFluoro's detector lies at ``z = −f``; ours lies at
+    ``z = +sdd``, hence ``+sdd`` here. Its fixed frame changes (DiffDRR's flips and centring) are rigid maps of the
+    world applied to both poses alike, so they do not change the distances (tested).
+
+    Args:
+        T_true, T_est: ``(..., 4, 4)`` ``T_world_from_cam`` (mm).
+        landmarks: ``(P, 3)`` world mm.
+        detector: a ``warp_drr.Detector`` (``K``, ``sdd``).
+        factor: the evaluator's 0.194.
+
+    Returns:
+        ``(...)`` in "mm × 0.194" — not a distance.
+    """
+    a = detector_points(T_true, landmarks, detector)
+    b = detector_points(T_est, landmarks, detector)
+    return (a - b).norm(dim=-1).mean(-1) * factor
 
 
 def smrsr(errors_mm, threshold_mm: float = 1.0) -> float:
@@ -141,21 +174,21 @@ def summarize(values) -> dict[str, float]:
     }
 
 
-def pose_errors(T: torch.Tensor, T_hat: torch.Tensor, points: torch.Tensor, K: torch.Tensor, spacing) -> dict:
+def pose_errors(T: torch.Tensor, T_hat: torch.Tensor, points: torch.Tensor, detector) -> dict:
     """All per-view errors between true and estimated poses ``(..., 4, 4)`` for world points ``(P, 3)`` mm seen
-    through intrinsics ``K (3, 3)`` with pixel ``spacing = (row, col)`` mm.
+    by a ``warp_drr.Detector`` (intrinsics ``K``, pixel spacing, ``sdd``).
 
     Returns:
-        ``{"mtre_3d_mm", "mrpe_mm", "paper_mtre", "rot_deg", "trans_mm"}``, each a ``(...)`` float64 tensor;
-        ``paper_mtre`` is :func:`paper_compatible_mtre` of ``mrpe_mm`` (mRPE × 0.194, labelled as such).
+        ``{"mtre_3d_mm", "mrpe_mm", "diffpose_error", "rot_deg", "trans_mm"}``, each a ``(...)`` float64 tensor:
+        3D mTRE (mm), mean projection distance on the detector (mm), DiffPose's evaluator figure (×0.194, not a
+        distance), rotation (deg) and source-position (mm) errors.
     """
     T = torch.as_tensor(T, dtype=torch.float64)
     T_hat = torch.as_tensor(T_hat, dtype=torch.float64).to(T.device)
-    mrpe = reprojection_error_mm(T, T_hat, points, K, spacing)
     return {
         "mtre_3d_mm": mtre_3d(T, T_hat, points),
-        "mrpe_mm": mrpe,
-        "paper_mtre": paper_compatible_mtre(mrpe),
+        "mrpe_mm": reprojection_error_mm(T, T_hat, points, detector.K, (detector.row_spacing, detector.col_spacing)),
+        "diffpose_error": diffpose_error(T, T_hat, points, detector),
         "rot_deg": rotation_error_deg(T, T_hat),
         "trans_mm": translation_error_mm(T, T_hat),
     }

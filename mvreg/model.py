@@ -65,7 +65,7 @@ class PoseRegressor(nn.Module):
     Args:
         norm: one of :data:`NORMS`.
         norm_groups: groups of GroupNorm (reduced to a divisor of each layer's channel count).
-        hidden: width of the MLP's hidden layer.
+        hidden: width of the MLP's hidden layer; 0: one ``Linear(512, 6)`` (DiffPose's two linear heads).
         out_scale, out_bias: 6 numbers each (rad, rad, rad, mm, mm, mm); default 1 and 0.
 
     ``forward(image (B, 1, H, W))`` → ``(B, 6)`` twists; images go through :func:`normalize_image` first.
@@ -83,14 +83,17 @@ class PoseRegressor(nn.Module):
         super().__init__()
         from torchvision.models import resnet18  # lazy: torchvision is heavy to import
 
-        if not isinstance(hidden, int) or hidden < 1:
-            raise ValueError(f"hidden must be a positive integer, got {hidden!r}")
+        if not isinstance(hidden, int) or hidden < 0:
+            raise ValueError(f"hidden must be an integer >= 0, got {hidden!r}")
         if not isinstance(norm_groups, int) or norm_groups < 1:
             raise ValueError(f"norm_groups must be a positive integer, got {norm_groups!r}")
         self.backbone = resnet18(weights=None, norm_layer=_norm_layer(norm, norm_groups))
         self.backbone.conv1 = nn.Conv2d(1, 64, kernel_size=7, stride=2, padding=3, bias=False)
         self.backbone.fc = nn.Identity()
-        self.head = nn.Sequential(nn.Linear(512, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 6))
+        if hidden == 0:  # DiffPose's heads: linear rotation and translation layers, together Linear(512, 6)
+            self.head = nn.Sequential(nn.Linear(512, 6))
+        else:
+            self.head = nn.Sequential(nn.Linear(512, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 6))
         scale = torch.ones(6) if out_scale is None else torch.as_tensor(out_scale, dtype=torch.float32)
         bias = torch.zeros(6) if out_bias is None else torch.as_tensor(out_bias, dtype=torch.float32)
         if scale.shape != (6,) or bias.shape != (6,):

@@ -51,6 +51,7 @@ from .preprocess import border_mask, check_image, resize, resize_detector
 __all__ = [
     "PoseModel",
     "RegisterConfig",
+    "REGISTER_PRESETS",
     "RegistrationResult",
     "adam_update",
     "build_parser",
@@ -60,6 +61,7 @@ __all__ = [
     "main",
     "predict_twists",
     "register",
+    "register_preset",
     "registration_volume",
     "similarity_target",
     "view_weights",
@@ -97,7 +99,8 @@ class RegisterConfig:
         intensity: what the DRRs integrate: ``"diffdrr"`` (DiffDRR's bone-weighted density, DiffPose's choice
             for real X-rays) or ``"mu"`` (linear attenuation, mm⁻¹) — see :func:`mvreg.scene.intensity_volume`.
         bone_multiplier: bone contrast of the DRRs (DiffPose's test-time 2.5).
-        return_best: return each pose at its best similarity of the last scale (else the last iterate).
+        return_best: return each pose at its best similarity of the last scale; ``False`` (the paper's method)
+            returns the last iterate.
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
         trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
@@ -123,7 +126,7 @@ class RegisterConfig:
     mode: str = "independent"
     intensity: str = "diffdrr"
     bone_multiplier: float = 2.5
-    return_best: bool = True
+    return_best: bool = False
     fail_drop: float = 0.0
     check_every: int = 50
     trajectory_every: int = 1
@@ -166,10 +169,39 @@ class RegisterConfig:
         if not (0 < self.step_gamma <= 1 and 0 < self.plateau_factor < 1):
             raise ValueError("step_gamma must be in (0, 1] and plateau_factor in (0, 1)")
 
+    @property
+    def returned_iterate(self) -> str:
+        """``"last iterate"`` or ``"best-similarity iterate"``: which pose a registration returns."""
+        return "best-similarity iterate" if self.return_best else "last iterate"
+
     def iterations_per_scale(self) -> list[int]:
         n = len(self.scales)
         base = self.iterations // n
         return [base] * (n - 1) + [self.iterations - base * (n - 1)]
+
+
+#: Named fine-registration recipes (:func:`register_preset`); every field not named is the paper's default.
+#: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
+#: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
+#: ``robust``: chosen by measurement on simulated X-rays with another physics than the DRRs' (docs/results.md).
+REGISTER_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "diffpose": {"similarity": "mncc", "schedule": "step", "lr_rot": 7.5e-3, "lr_trans": 7.5, "weighting": "equal"},
+    "robust": {"similarity": "mncc", "scales": (4, 2, 1), "schedule": "step"},
+}
+
+#: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
+_PRESET_FIELDS = (
+    "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
+    "scales", "return_best",
+)  # fmt: skip
+
+
+def register_preset(name: str, **overrides) -> RegisterConfig:
+    """The :class:`RegisterConfig` of a named preset (:data:`REGISTER_PRESETS`), then ``overrides``."""
+    if name not in REGISTER_PRESETS:
+        raise ValueError(f"unknown registration preset {name!r}; choose one of {sorted(REGISTER_PRESETS)}")
+    return RegisterConfig(**{**REGISTER_PRESETS[name], **overrides})
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -988,29 +1020,33 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
     """The :class:`RegisterConfig` options (shared with ``mvreg.evaluate``; ``simulated=True`` leaves the DRR
     intensity and bone multiplier unset, for the caller to match them to its simulation)."""
     d = RegisterConfig()
-    g = p.add_argument_group("fine registration (defaults: the paper's)")
+    g = p.add_argument_group("fine registration (defaults: the --preset's; paper: the paper's)")
     g.add_argument(
-        "--iterations", type=int, default=d.iterations, help="optimisation steps (over all scales)"
+        "--preset",
+        choices=tuple(REGISTER_PRESETS),
+        default="paper",
+        help="paper: the paper's refinement (reproducible default); diffpose: DiffPose's (mncc, StepLR, "
+        "7.5e-3 / 7.5); robust: measured best on X-rays whose physics differ from the DRRs'. Options below "
+        "override single settings",
     )
-    g.add_argument("--lr-rot", type=float, default=d.lr_rot, help="Adam learning rate of the rotation, rad")
+    g.add_argument("--iterations", type=int, help=f"optimisation steps (over all scales; paper: {d.iterations})")
+    g.add_argument("--lr-rot", type=float, help=f"Adam learning rate of the rotation, rad (paper: {d.lr_rot})")
     g.add_argument(
-        "--lr-trans", type=float, default=d.lr_trans, help="Adam learning rate of the translation, mm"
+        "--lr-trans", type=float, help=f"Adam learning rate of the translation, mm (paper: {d.lr_trans})"
     )
     g.add_argument(
-        "--similarity", choices=("ncc", "mncc"), default=d.similarity, help="NCC or DiffPose's multiscale NCC"
+        "--similarity", choices=("ncc", "mncc"), help="NCC (paper) or DiffPose's multiscale NCC"
     )
-    g.add_argument("--patch-size", type=int, default=d.patch_size, help="window of the mncc patch term, px")
+    g.add_argument("--patch-size", type=int, help=f"window of the mncc patch term, px ({d.patch_size})")
     g.add_argument(
         "--weighting",
         choices=("paper", "equal"),
-        default=d.weighting,
         help="paper: per iteration the view with the lower similarity weighted --worst-weight, the other the rest",
     )
-    g.add_argument("--worst-weight", type=float, default=d.worst_weight, help="the paper's 0.8")
+    g.add_argument("--worst-weight", type=float, help=f"the paper's {d.worst_weight}")
     g.add_argument(
         "--schedule",
         choices=("none", "step", "plateau"),
-        default=d.schedule,
         help="learning-rate schedule: none (the paper), step (StepLR 25, 0.9: DiffPose), plateau (+ early stop)",
     )
     g.add_argument(
@@ -1022,15 +1058,15 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
     )
     g.add_argument(
         "--scales",
-        default="1",
-        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (iterations split equally)",
+        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (iterations split equally; paper: 1)",
     )
     g.add_argument(
         "--mode",
         choices=("independent", "joint"),
         default=d.mode,
         help="independent: one pose per view (the paper); joint: one shared pose tied through the views' known "
-        "relation (--twists for temporal views, the rig for fixed PA + LAT views)",
+        "relation (the rig for fixed PA + LAT views; for temporal views --twists, oracle twists: the true twists "
+        "between the views, which real pairs do not have)",
     )
     g.add_argument(
         "--drr-intensity",
@@ -1050,32 +1086,37 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
         help="bone contrast of the DRRs"
         + ("; default: --sim-bone on simulated X-rays, 2.5 on DeepFluoro" if simulated else ""),
     )
-    g.add_argument("--last-iterate", action="store_true", help="return the last iterate instead of the best")
+    g.add_argument(
+        "--return-iterate",
+        choices=("last", "best"),
+        help="the pose returned: the last iterate (the paper's method) or the one with the best similarity of "
+        "the last scale",
+    )
     g.add_argument(
         "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"
     )
 
 
 def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
-    try:
-        scales = tuple(int(s) for s in str(args.scales).split(",") if s.strip())
-    except ValueError:
-        raise ValueError(f"--scales must be comma-separated integers, got {args.scales!r}") from None
-    return RegisterConfig(
-        iterations=args.iterations,
-        lr_rot=args.lr_rot,
-        lr_trans=args.lr_trans,
-        similarity=args.similarity,
-        patch_size=args.patch_size,
-        weighting=args.weighting,
-        worst_weight=args.worst_weight,
-        schedule=args.schedule,
-        scales=scales,
+    """The :class:`RegisterConfig` of ``--preset``, with every option given on the command line applied over it."""
+    given = {}
+    if args.scales is not None:
+        try:
+            given["scales"] = tuple(int(s) for s in str(args.scales).split(",") if s.strip())
+        except ValueError:
+            raise ValueError(f"--scales must be comma-separated integers, got {args.scales!r}") from None
+    if args.return_iterate is not None:
+        given["return_best"] = args.return_iterate == "best"
+    for name in _PRESET_FIELDS:
+        if name not in given and getattr(args, name, None) is not None:
+            given[name] = getattr(args, name)
+    return register_preset(
+        args.preset,
+        **given,
         border=args.border,
         mode=args.mode,
         intensity=args.drr_intensity,
         bone_multiplier=args.bone_multiplier,
-        return_best=not args.last_iterate,
         trajectory_every=args.trajectory_every,
     )
 
@@ -1146,12 +1187,13 @@ def build_parser() -> argparse.ArgumentParser:
     tie.add_argument(
         "--twists",
         metavar="JSON",
-        help="known per-view twists of temporal views ('twists' of mvreg.simulate's truth)",
+        help="known per-view twists of temporal views ('twists' of mvreg.simulate's truth): oracle twists, "
+        "which real pairs do not have",
     )
     _add_register_options(p)
     out = p.add_argument_group("output")
     out.add_argument(
-        "--true-poses", metavar="JSON", help="true poses: report errors (mTRE, mRPE, rotation ...)"
+        "--true-poses", metavar="JSON", help="true poses: report errors (3D mTRE, mean projection distance, DiffPose evaluator, rotation ...)"
     )
     out.add_argument(
         "--out", default="runs/register/result.json", metavar="JSON", help="result file (atomic)"
@@ -1313,7 +1355,7 @@ def _load_views(args, scene, ckpt):
 def _errors_json(T_true, T_est, scene, detector) -> list[dict[str, float]]:
     from . import metrics as M
 
-    e = M.pose_errors(T_true, T_est, scene.points, detector.K, (detector.row_spacing, detector.col_spacing))
+    e = M.pose_errors(T_true, T_est, scene.points, detector)
     return [{k: float(v[i]) for k, v in e.items()} for i in range(T_true.shape[0])]
 
 
@@ -1394,6 +1436,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         else "given poses",
         "views_relation": "fixed PA+LAT rig" if fixed else "temporal",
         "config": asdict(reg_cfg),
+        "preset": args.preset,
+        "returned": reg_cfg.returned_iterate,
         "device": str(device),
         "load_s": setup_s,
         **res.group_json(0, names),
@@ -1431,8 +1475,9 @@ def _summary(doc: dict[str, Any]) -> str:
         if "errors" in v:
             b, a = v["errors_initial"], v["errors"]
             line += (
-                f" | 3D mTRE {b['mtre_3d_mm']:.2f} -> {a['mtre_3d_mm']:.2f} mm, mRPE {b['mrpe_mm']:.2f} -> "
-                f"{a['mrpe_mm']:.2f} mm (x0.194 paper-compatible {a['paper_mtre']:.3f})"
+                f" | 3D mTRE {b['mtre_3d_mm']:.2f} -> {a['mtre_3d_mm']:.2f} mm, mean projection distance "
+                f"{b['mrpe_mm']:.2f} -> {a['mrpe_mm']:.2f} mm, DiffPose evaluator (x0.194) "
+                f"{b['diffpose_error']:.3f} -> {a['diffpose_error']:.3f}"
             )
         lines.append(line)
     return "\n".join(lines)

@@ -29,10 +29,15 @@ def load_run(path) -> dict:
     loss = "?"
     cfg_path = path / "config.toml"
     if cfg_path.is_file():
-        from .config import from_dict, load_config_file
+        from .config import from_dict, load_config_file, single_view_recipe
 
         cfg = from_dict(load_config_file(cfg_path))
-        loss = "single-view" if cfg.loss.single_view else f"cross-view (N={cfg.sampling.views})"
+        recipe = single_view_recipe(cfg)
+        loss = {
+            None: f"cross-view (N={cfg.sampling.views})",
+            "diffpose": "DiffPose (single-view)",
+            "ablation": "single-view ablation (no cross term)",
+        }[recipe]
     summary = json.loads((path / "summary.json").read_text()) if (path / "summary.json").is_file() else None
     return {"name": path.name, "loss": loss, "rows": rows, "summary": summary}
 
@@ -54,7 +59,7 @@ def curves_table(runs: list[dict]) -> str:
 def final_table(runs: list[dict]) -> str:
     """Markdown table of every run's last validation row and training throughput."""
     lines = [
-        "| run | loss | step | mTRE mean (mm) | mTRE median (mm) | rot (deg) | trans (mm) | mRPE (mm) | NCC | views/s |",
+        "| run | loss | step | 3D mTRE mean (mm) | 3D mTRE median (mm) | rot (deg) | trans (mm) | mean projection distance (mm) | NCC | views/s |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:

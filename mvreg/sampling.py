@@ -31,11 +31,16 @@ import torch
 from . import se3
 
 __all__ = [
+    "DIFFPOSE_AXES",
+    "DIFFPOSE_ROT_STD",
     "DIFFPOSE_SOD_MM",
+    "DIFFPOSE_TRANS_MEAN",
+    "DIFFPOSE_TRANS_STD",
     "REFERENCE_VIEWS",
     "PoseDistribution",
     "pa_reference",
     "pairwise_twists",
+    "from_diffpose_axes",
     "poses_from_twists",
     "reference_view",
     "sample_twists",
@@ -47,6 +52,32 @@ __all__ = [
 #: distance for DeepFluoro (1020 / 2 = 510 mm) plus DiffPose's mean depth offset of 250 mm (see
 #: :class:`PoseDistribution`) — a magnification of 1020 / 760 ≈ 1.34.
 DIFFPOSE_SOD_MM = 760.0
+
+#: DiffPose's offset distribution (``get_random_offset``) in *its* axes — the patient's left–right,
+#: anterior–posterior (the viewing direction of its AP reference) and superior–inferior axes: rotation σ (rad)
+#: and translation mean / σ (mm) per axis.
+DIFFPOSE_ROT_STD = (0.2, 0.1, 0.25)
+DIFFPOSE_TRANS_MEAN = (10.0, 250.0, 5.0)
+DIFFPOSE_TRANS_STD = (70.0, 90.0, 50.0)
+
+#: Iso-frame axis ``k`` (columns, rows, depth) is DiffPose's axis ``DIFFPOSE_AXES[k]`` (left–right,
+#: superior–inferior, anterior–posterior); derived in :class:`PoseDistribution`.
+DIFFPOSE_AXES = (0, 2, 1)
+
+
+def from_diffpose_axes(values) -> tuple[float, float, float]:
+    """Three per-axis numbers in DiffPose's axes (left–right, anterior–posterior, superior–inferior) → the
+    iso frame's (columns, rows, depth), by :data:`DIFFPOSE_AXES`; the same map for rotations and translations."""
+    values = tuple(float(v) for v in values)
+    if len(values) != 3:
+        raise ValueError(f"need 3 numbers, got {len(values)}")
+    return tuple(values[j] for j in DIFFPOSE_AXES)
+
+
+_ROT_STD = from_diffpose_axes(DIFFPOSE_ROT_STD)
+_TRANS_STD = from_diffpose_axes(DIFFPOSE_TRANS_STD)
+# the depth mean (250 mm) is folded into DIFFPOSE_SOD_MM; the in-plane means stay
+_TRANS_MEAN = from_diffpose_axes(DIFFPOSE_TRANS_MEAN[:1] + (0.0,) + DIFFPOSE_TRANS_MEAN[2:])
 
 
 @dataclass
@@ -60,20 +91,30 @@ class PoseDistribution:
         trans_mean, trans_std: mean and standard deviation of ``v`` (mm), 3 numbers each.
         twist_variance_factor: the twist ``ε ~ N(0, k·σ²)``; the paper's ``k = 2``.
 
-    Defaults — DiffPose's proven spreads (``get_random_offset``): rotations σ = 0.2, 0.1, 0.25 rad;
-    translations N(10, 70), N(250, 90), N(5, 50) mm. DiffPose expresses them in DiffDRR 0.3's camera frame
-    after DeepFluoro's isocentre pose, whose axes do not map one-to-one onto ours without DeepFluoro's
-    geometry, so we make one documented reading: the rotation spreads go to (columns, rows, depth) =
-    (0.2, 0.1, 0.25) rad, the two small translations (10 ± 70, 5 ± 50 mm) to the in-plane axes, and the large
-    250 ± 90 mm term to depth, the only reading that keeps the pelvis inside DeepFluoro's 298 mm field of
-    view. Its mean is folded into the reference view (``DIFFPOSE_SOD_MM`` = 510 + 250 mm), so ``trans_mean``
-    keeps only the in-plane offsets. Every number is configurable.
+    Defaults — DiffPose's spreads, moved into our axes. DiffPose draws the offset in se(3) log coordinates and
+    composes it after its AP isocentre pose in the volume frame (``isocenter_pose.compose(offset)``, pytorch3d's
+    row-vector order: ``T = T_off · T_iso`` for column vectors). So the offset acts in the volume frame, about
+    the volume centre, and its rotation and translation components share one set of axes: x = left–right,
+    y = anterior–posterior (the 250 ± 90 mm term: depth along its beam), z = superior–inferior
+    (:data:`DIFFPOSE_ROT_STD` …). Our offset ``Exp(ε)`` is also composed on the left, in the iso frame whose
+    origin is the volume centre and whose axes are the reference camera's: columns (the patient's left–right
+    for a PA or AP view), rows (the long axis, toward the feet) and depth (the beam, anterior–posterior). Axis
+    for axis that is DiffPose's (x, z, y) — :data:`DIFFPOSE_AXES` — for rotations and translations alike:
+
+    - rotations σ = (0.2, 0.25, 0.1) rad: 0.2 about left–right, **0.25 about the patient's long axis** (rows),
+      **0.1 about the viewing axis** (depth);
+    - translations N(10, 70) along columns, N(5, 50) along rows, N(250, 90) in depth, the 250 mm mean folded
+      into the reference view (``DIFFPOSE_SOD_MM`` = 510 + 250 mm), so ``trans_mean`` keeps the in-plane means.
+
+    Axis *directions* may differ in sign between the two frames: that leaves every zero-mean spread unchanged
+    and could only mirror the 10 mm and 5 mm in-plane means, well inside their 70 mm and 50 mm spreads.
+    Every number is configurable.
     """
 
     rot_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rot_std: tuple[float, float, float] = (0.2, 0.1, 0.25)
-    trans_mean: tuple[float, float, float] = (10.0, 5.0, 0.0)
-    trans_std: tuple[float, float, float] = (70.0, 50.0, 90.0)
+    rot_std: tuple[float, float, float] = _ROT_STD
+    trans_mean: tuple[float, float, float] = _TRANS_MEAN
+    trans_std: tuple[float, float, float] = _TRANS_STD
     twist_variance_factor: float = 2.0
 
     def __post_init__(self):

@@ -122,7 +122,6 @@ _CLI_FIELDS = {
     "image_size": ("detector", "size"),
     "lr": ("optim", "lr"),
     "seed": ("train", "seed"),
-    "single_view": ("loss", "single_view"),
     "amp": ("train", "amp"),
     "val_samples": ("train", "val_samples"),
     "log_every": ("train", "log_every"),
@@ -199,9 +198,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="seed of the model initialisation and the training samples")
     p.add_argument(
         "--single-view",
-        action="store_const",
-        const=True,
-        help="train the single-view DiffPose-style baseline (no cross-view term), same data budget",
+        nargs="?",
+        const="diffpose",
+        choices=C.SINGLE_VIEW_RECIPES,
+        help="train a single-view baseline: diffpose (the default: DiffPose's recipe, one view per sample, its "
+        "heads and DRR budget) or ablation (ours without the cross-view term)",
     )
     p.add_argument(
         "--amp", action="store_const", const=True, help="bfloat16 autocast for the network (CUDA only)"
@@ -284,6 +285,8 @@ def config_from_args(args: argparse.Namespace) -> C.Config:
     file_data = C.load_config_file(given["config"]) if "config" in given else {}
     name = given.get("preset", file_data.get("preset", "cpu"))
     cfg = C.preset(name)
+    if "single_view" in given:
+        C.apply_single_view_recipe(cfg, given["single_view"])
     if file_data:
         C.apply_overrides(cfg, file_data, source=str(given["config"]))
     _apply(cfg, _cli_overrides(args), source="command line")

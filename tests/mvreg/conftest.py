@@ -37,10 +37,12 @@ def tiny_train(out, *extra, steps=2):
 
 @pytest.fixture(scope="session")
 def tiny_models(tmp_path_factory):
-    """``{"cross", "single", "fixed"}`` → model.pt paths of 2-step runs on the 32³ phantom (seed 0)."""
+    """``{"cross", "single", "diffpose", "fixed"}`` → model.pt paths of 2-step runs on the 32³ phantom (seed 0);
+    ``single`` is our ablation (no cross term), ``diffpose`` DiffPose's recipe (one view, linear heads)."""
     root = tmp_path_factory.mktemp("tiny_models")
     return {
         "cross": tiny_train(root / "cross"),
-        "single": tiny_train(root / "single", "--single-view"),
+        "single": tiny_train(root / "single", "--single-view", "ablation"),
+        "diffpose": tiny_train(root / "diffpose", "--single-view", "--views", "1", "--set", "model.hidden=0"),
         "fixed": tiny_train(root / "fixed", "--mode", "fixed"),
     }

@@ -12,7 +12,7 @@ def test_defaults_are_the_papers():
     cfg = C.Config()
     assert (cfg.loss.beta_local, cfg.loss.beta_cross, cfg.loss.gamma) == (0.7, 0.3, 1e-2)
     assert cfg.optim.lr == 1e-3 and cfg.sampling.views == 2 and cfg.model.norm == "group"
-    assert cfg.sampling.rot_std == (0.2, 0.1, 0.25) and cfg.data.bone_multiplier == (1.0, 10.0)
+    assert cfg.sampling.rot_std == (0.2, 0.25, 0.1) and cfg.data.bone_multiplier == (1.0, 10.0)
 
 
 def test_gpu_preset_is_the_papers_scale():
@@ -104,3 +104,37 @@ def test_precedence_preset_file_cli(tmp_path):
     assert cfg.train.steps == 21 and cfg.preset == "cpu"
     with pytest.raises(C.ConfigError, match="SECTION.KEY=VALUE"):
         config_from_args(p.parse_args(["--set", "steps=3"]))
+
+
+def test_single_view_recipes():
+    from mvreg import config as C
+    from mvreg.train import build_parser, config_from_args
+
+    base = C.preset("cpu")
+    dp = config_from_args(build_parser().parse_args(["--single-view"]))
+    # DiffPose's: one view per sample (no twisted views), linear heads on raw log coordinates, 4× the steps of
+    # 8 single views = 2× the paper's DRRs
+    assert dp.loss.single_view and dp.sampling.views == 1
+    assert dp.model.hidden == 0 and dp.model.standardize_outputs is False
+    assert dp.train.steps == 4 * base.train.steps and dp.train.batch_size == base.train.batch_size
+    assert dp.train.steps * dp.train.batch_size * dp.sampling.views == 2 * base.train.steps * 8 * 2
+    assert C.single_view_recipe(dp) == "diffpose"
+    ab = config_from_args(build_parser().parse_args(["--single-view", "ablation"]))
+    assert ab.loss.single_view and C.single_view_recipe(ab) == "ablation"
+    assert C.to_dict(ab) == C.to_dict(C.apply_single_view_recipe(C.preset("cpu"), "ablation"))
+    ab.loss.single_view = False
+    assert C.to_dict(ab) == C.to_dict(base)  # same everything but the cross term
+    assert C.single_view_recipe(base) is None
+    # options still override the recipe
+    dp2 = config_from_args(build_parser().parse_args(["--single-view", "--steps", "10"]))
+    assert dp2.train.steps == 10
+
+
+def test_linear_heads_model():
+    import torch
+
+    from mvreg.model import PoseRegressor
+
+    m = PoseRegressor(hidden=0)
+    assert [type(x).__name__ for x in m.head] == ["Linear"] and m.head[0].in_features == 512
+    assert m(torch.rand(2, 1, 32, 32)).shape == (2, 6)

@@ -14,20 +14,25 @@ from mvreg.register import _volume_box
 def test_aggregate_and_tables_by_hand():
     rows = []
     for ct, vals in (("CT1", [0.5, 1.5]), ("CT2", [0.2, 0.4, 3.0, 0.9])):
-        for v in vals:
+        for j, v in enumerate(vals):
             for method in ("single-view (baseline)", "cross-view"):
                 k = 2.0 if method.startswith("single") else 1.0
                 for stage, f in (("coarse", 10.0), ("fine", 1.0)):
                     x = v * k * f
                     rows.append(
                         {"ct": ct, "method": method, "stage": stage, "counted": True, "status": "ok",
-                         "mtre_3d_mm": x, "mrpe_mm": x / 2, "paper_mtre": x / 2 * 0.194, "rot_deg": 0.1, "trans_mm": x}
+                         "pair": j // 2, "image": f"{ct}/{j}",
+                         "mtre_3d_mm": x, "mrpe_mm": x / 2, "diffpose_error": x / 4, "rot_deg": 0.1, "trans_mm": x}
                     )  # fmt: skip
     rows.append({**rows[0], "counted": False, "mtre_3d_mm": 1e6})  # an uncounted duplicate must not count
     s = E.aggregate(rows)
     fine = s["per_ct"]["CT2"]["cross-view"]["fine"]
     assert fine["n"] == 4 and fine["mtre_3d_mm"]["mean"] == pytest.approx(1.125)
     assert fine["smrsr_3d"] == 75.0  # 0.2, 0.4, 0.9 of 0.2, 0.4, 3.0, 0.9 are under 1 mm
+    assert fine["smrsr_mpd"] == 75.0  # halves: 0.1, 0.2, 1.5, 0.45
+    assert fine["smrsr_diffpose"] == 100.0  # quarters: all under 1
+    assert s["per_ct"]["CT2"]["cross-view"]["coarse"]["smrsr_diffpose"] == 25.0  # 0.5, 1, 7.5, 2.25
+    assert (fine["pairs"], fine["images"]) == (2, 4)
     tot = s["total"]["single-view (baseline)"]["fine"]
     vals = [1.0, 3.0, 0.4, 0.8, 6.0, 1.8]
     assert tot["mtre_3d_mm"]["mean"] == pytest.approx(sum(vals) / 6)
@@ -35,7 +40,8 @@ def test_aggregate_and_tables_by_hand():
     assert tot["smrsr_3d"] == pytest.approx(100 * 2 / 6)
     md = E.markdown_tables(s)
     assert "Table I — 3D mTRE (mm) and SMRSR" in md and "Table II" in md and "after fine registration" in md
-    assert "| **Total** |" in md and "mRPE × 0.194" in md and "not a distance" in md
+    assert "| **Total** | 3 / 6 |" in md and "| CT2 (x) | 2 / 4 |" not in md and "| CT2 | 2 / 4 |" in md
+    assert "DiffPose evaluator (×0.194)" in md and "not a distance" in md and "mean projection distance" in md
     assert "1.12 ± 1.11" in md  # CT2 cross-view after: mean 1.125, population std 1.1122
 
 
@@ -89,16 +95,34 @@ def test_evaluate_end_to_end_with_initial_poses(tmp_path):
 def test_evaluate_coarse_then_fine_with_both_models(tmp_path, tiny_models):
     out = tmp_path / "ev2"
     rc = E.main(
-        ["--cross", str(tiny_models["cross"]), "--single", str(tiny_models["single"]), "--pairs", "2",
-         "--iterations", "4", "--device", "cpu", "--out", str(out)]
+        ["--cross", str(tiny_models["cross"]), "--single", str(tiny_models["single"]),
+         "--diffpose", str(tiny_models["diffpose"]), "--pairs", "2", "--iterations", "4", "--device", "cpu",
+         "--out", str(out)]
     )  # fmt: skip
     assert rc == 0
     doc = json.loads((out / "results.json").read_text())
     tot = doc["summary"]["total"]
-    assert set(tot) == {"single-view (baseline)", "cross-view"}
+    assert set(tot) == {E.DIFFPOSE_METHOD, E.ABLATION_METHOD, "cross-view"}
     assert set(tot["cross-view"]) == {"coarse", "fine"}
+    # DiffPose's baseline is refined with DiffPose's recipe, the others with the evaluation's (the paper's)
+    by = doc["registration_by_method"]
+    assert "mncc, schedule step" in by[E.DIFFPOSE_METHOD] and "lr 0.0075 / 7.5" in by[E.DIFFPOSE_METHOD]
+    assert "independent, ncc, schedule none" in by["cross-view"] and "returns the last iterate" in by["cross-view"]
     md = (out / "tables.md").read_text()
-    assert "single-view (baseline): 3D mTRE (mm)" in md and "cross-view: SMRSR" in md
+    assert f"{E.ABLATION_METHOD}: 3D mTRE (mm)" in md and "cross-view: SMRSR" in md
+    assert f"{E.DIFFPOSE_METHOD}: 3D mTRE (mm)" in md and "| 2 / 4 |" in md
+
+
+def test_method_register_configs_and_oracle_labels():
+    paper = E.register_preset("paper", border=0.06, intensity="mu", bone_multiplier=1.0)
+    dp = E.method_register_config(E.DIFFPOSE_METHOD, paper)
+    assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.mode) == ("mncc", "step", 7.5e-3, 7.5, "independent")
+    assert (dp.border, dp.intensity, dp.bone_multiplier) == (0.06, "mu", 1.0)
+    assert E.method_register_config("cross-view", paper) is paper
+    joint = E.register_preset("paper", mode="joint")
+    assert "oracle twists" in E.registration_label(joint, fixed=False)
+    assert "oracle" not in E.registration_label(joint, fixed=True)
+    assert "oracle" not in E.registration_label(paper, fixed=False)
 
 
 def test_evaluate_fixed_views_and_errors(tmp_path, tiny_models, capsys):
@@ -125,7 +149,26 @@ def test_evaluate_on_deepfluoro_layout(tmp_path):
     assert rc == 0
     doc = json.loads((out / "results.json").read_text())
     views = [v for v in doc["views"] if v["stage"] == "fine"]
-    # 3 projections per specimen: one pair plus the odd one paired again, counted once
-    assert len(views) == 2 * 4 and sum(v["counted"] for v in views) == 2 * 3
-    assert doc["summary"]["total"]["perturbed truth"]["fine"]["n"] == 6
+    # the paper's count: 3 projections per specimen → 3 pairs, each X-ray the counted first view of one
+    assert len(views) == 2 * 3 * 2 and sum(v["counted"] for v in views) == 2 * 3
+    tot = doc["summary"]["total"]["perturbed truth"]["fine"]
+    assert (tot["n"], tot["pairs"], tot["images"]) == (6, 6, 6)
     assert views[0]["image"].startswith("17-1882/")
+    counted = sorted(v["image"] for v in views if v["counted"])
+    assert len(set(counted)) == 6  # every X-ray counted exactly once
+    for p in {(v["ct"], v["pair"]) for v in views}:  # no X-ray paired with itself
+        a, b = (v["image"] for v in views if (v["ct"], v["pair"]) == p)
+        assert a != b
+    # disjoint pairing: one pair plus the odd one paired again and counted once
+    out0 = tmp_path / "ev5"
+    assert E.main(["--deepfluoro", str(h5), "--specimens", "1", "--init-noise", "0.5,2", "--size", "32",
+                   "--iterations", "1", "--pairs-per-image", "0", "--device", "cpu", "--out", str(out0)]) == 0  # fmt: skip
+    v0 = [v for v in json.loads((out0 / "results.json").read_text())["views"] if v["stage"] == "fine"]
+    assert len(v0) == 4 and sum(v["counted"] for v in v0) == 3
+    # two pairs per X-ray: 6 pairs, each X-ray counted twice
+    images, T, det, names, counted = E.deepfluoro_pairs(h5, "1", 32, 0, pairs_per_image=2)
+    assert images.shape[:2] == (6, 2) and counted[:, 0].all() and not counted[:, 1].any()
+    assert sorted(n[0] for n in names) == sorted([n[0] for n in names][::2] * 2)
+    assert all(a != b for a, b in names)
+    with pytest.raises(ValueError, match="pairs-per-image"):
+        E.deepfluoro_pairs(h5, "1", 32, 0, pairs_per_image=3)

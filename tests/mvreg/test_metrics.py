@@ -56,9 +56,7 @@ def test_box_points_and_bad_input():
         metrics.mtre_3d(_pose(), _pose(), torch.zeros(0, 3))
 
 
-def test_paper_compatible_figure_smrsr_and_summary_by_hand():
-    # mRPE 2 mm → the paper-compatible figure is 2 × 0.194 = 0.388 (not a distance)
-    assert metrics.paper_compatible_mtre(torch.tensor(2.0)).item() == pytest.approx(0.388)
+def test_smrsr_and_summary_by_hand():
     assert metrics.PAPER_SPACING_FACTOR == 0.194
     # SMRSR: strictly under 1 mm, in percent of images
     assert metrics.smrsr([0.2, 0.99, 1.0, 3.0]) == 50.0
@@ -70,15 +68,80 @@ def test_paper_compatible_figure_smrsr_and_summary_by_hand():
     assert metrics.summarize([])["n"] == 0
 
 
+def _detector(sdd=1000.0, spacing=0.5, n=21):
+    import warp_drr
+
+    return warp_drr.Detector(n, n, sdd, spacing, spacing)
+
+
+def test_diffpose_error_of_a_pure_depth_shift():
+    # camera at the origin, detector plane z = 1000; the estimate 10 mm further along the beam (+z).
+    det = _detector()
+    on_axis = torch.tensor([[0.0, 0.0, 500.0]], dtype=torch.float64)
+    T_hat = _pose(t=(0.0, 0.0, 10.0))
+    # on the axis the landmark projects to the principal point for both poses; the two detector planes lie
+    # 10 mm apart, so the evaluator sees 10 mm (× 0.194) where the projection distance is 0
+    assert metrics.diffpose_error(_pose(), T_hat, on_axis, det).item() == pytest.approx(10.0 * 0.194)
+    assert metrics.reprojection_error_mm(_pose(), T_hat, on_axis, det.K, (0.5, 0.5)).item() == pytest.approx(
+        0.0, abs=1e-9
+    )
+    # off the axis, x = 20 mm at depth 500: the detector point's x is 1000·20/490 vs 1000·20/500, plus the 10 mm
+    off = torch.tensor([[20.0, 0.0, 500.0]], dtype=torch.float64)
+    dx = 1000 * 20 / 490 - 1000 * 20 / 500
+    want = math.hypot(dx, 10.0) * 0.194
+    assert metrics.diffpose_error(_pose(), T_hat, off, det).item() == pytest.approx(want, rel=1e-9)
+
+
+def test_diffpose_error_of_an_in_plane_shift():
+    # the estimate 2 mm along +x: a landmark at depth z projects 2·sdd/z mm the other way on the detector, and
+    # the detector plane itself moved +2 mm, so the world points differ by 2·(1 − sdd/z)
+    det = _detector()
+    T_hat = _pose(t=(2.0, 0.0, 0.0))
+    mid = torch.tensor([[0.0, 0.0, 500.0], [30.0, -10.0, 500.0]], dtype=torch.float64)  # magnification 2
+    assert metrics.diffpose_error(_pose(), T_hat, mid, det).item() == pytest.approx(2.0 * 0.194, rel=1e-9)
+    assert metrics.reprojection_error_mm(_pose(), T_hat, mid, det.K, (0.5, 0.5)).item() == pytest.approx(4.0)
+    near = torch.tensor([[0.0, 0.0, 250.0]], dtype=torch.float64)  # magnification 4: 2·(1 − 4) = −6 mm
+    assert metrics.diffpose_error(_pose(), T_hat, near, det).item() == pytest.approx(6.0 * 0.194, rel=1e-9)
+    far = torch.tensor([[0.0, 0.0, 1000.0]], dtype=torch.float64)  # on the detector: the two motions cancel
+    assert metrics.diffpose_error(_pose(), T_hat, far, det).item() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_diffpose_error_of_a_rotation_about_the_source():
+    # turning the camera about its source keeps both detector points on the ray through the landmark; for a
+    # landmark on the axis the estimate's plane meets that ray at sdd / cos θ from the source
+    det = _detector()
+    theta = 0.1
+    T_hat = _pose(omega=(0.0, theta, 0.0))
+    p = torch.tensor([[0.0, 0.0, 500.0]], dtype=torch.float64)
+    want = 1000.0 * (1 / math.cos(theta) - 1) * 0.194
+    assert metrics.diffpose_error(_pose(), T_hat, p, det).item() == pytest.approx(want, rel=1e-9)
+    # ... while the projection distance is sdd · tan θ = 100.3 mm: the two figures differ ~100-fold here
+    assert metrics.reprojection_error_mm(_pose(), T_hat, p, det.K, (0.5, 0.5)).item() == pytest.approx(
+        1000.0 * math.tan(theta), rel=1e-9
+    )
+
+
+def test_diffpose_error_is_invariant_to_the_world_frame():
+    det = _detector(sdd=1020.0, spacing=0.8, n=64)
+    T = _pose((0.05, -0.1, 0.02), (5.0, -3.0, 1.0))
+    T_hat = _pose((0.08, -0.07, 0.0), (9.0, 2.0, -15.0))
+    W = _pose((0.7, -0.4, 1.1), (120.0, -300.0, 45.0))
+    e = metrics.diffpose_error(T, T_hat, POINTS, det)
+    moved = se3.transform_points(W, POINTS)
+    torch.testing.assert_close(metrics.diffpose_error(W @ T, W @ T_hat, moved, det), e)
+    assert e.item() > 0.1
+
+
 def test_pose_errors_by_hand():
     # camera at the origin looking along +z, K with 1000 px focal length, 0.5 mm pixels (sdd 500 mm)
-    K = torch.tensor([[1000.0, 0, 10], [0, 1000.0, 10], [0, 0, 1]], dtype=torch.float64)
+    det = _detector(sdd=500.0, spacing=0.5)
     pts = torch.tensor([[0.0, 0.0, 250.0], [20.0, 0.0, 250.0]], dtype=torch.float64)
     T_hat = _pose(t=(1.0, 0.0, 0.0))  # the camera 1 mm to the right: the points 1 mm to the left
-    e = metrics.pose_errors(_pose(), T_hat, pts, K, (0.5, 0.5))
+    e = metrics.pose_errors(_pose(), T_hat, pts, det)
     assert e["mtre_3d_mm"].item() == pytest.approx(1.0)
     # on the detector: 1 mm at 250 mm from the source → 4 px at 1000 px focal length → 2 mm at 0.5 mm pixels
     assert e["mrpe_mm"].item() == pytest.approx(2.0)
-    assert e["paper_mtre"].item() == pytest.approx(2.0 * 0.194)
+    # the evaluator: detector points 2 mm back, the plane 1 mm forward → 1 mm, × 0.194
+    assert e["diffpose_error"].item() == pytest.approx(1.0 * 0.194)
     assert e["rot_deg"].item() == pytest.approx(0.0, abs=1e-9)
     assert e["trans_mm"].item() == pytest.approx(1.0)

@@ -331,7 +331,7 @@ def test_cli_register_from_given_poses(tmp_path, capsys):
     assert doc["format"] == "mvreg-registration-v1" and len(doc["views"]) == 2
     v = doc["views"][0]
     assert np.array(v["T_world_from_cam"]).shape == (4, 4) and v["errors"]["mtre_3d_mm"] >= 0
-    assert "paper_mtre" in v["errors"] and len(doc["trajectory"]["similarity"]) == 80
+    assert "diffpose_error" in v["errors"] and len(doc["trajectory"]["similarity"]) == 80
     assert np.mean([w["errors"]["mrpe_mm"] for w in doc["views"]]) < np.mean(
         [w["errors_initial"]["mrpe_mm"] for w in doc["views"]]
     )
@@ -516,3 +516,29 @@ def test_register_speed_benchmark_smoke(tmp_path):
     for r in data["rows"]:
         assert r["n"] == 2 and r["iterations"] == 5 and r["ms_per_iteration"] > 0
         assert len(r["mtre_final_mm"]) == 2 and r["image_size"] == 16
+
+
+def test_presets_and_the_returned_iterate():
+    # the paper's method returns the last iterate; presets set their recipe and options override single fields
+    assert R.RegisterConfig().return_best is False and R.RegisterConfig().returned_iterate == "last iterate"
+    p = R.build_parser()
+    cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json"]))
+    assert cfg == R.RegisterConfig(border=0.0, intensity="diffdrr", bone_multiplier=2.5)
+    dp = R.register_config_from_args(p.parse_args(["--preset", "diffpose", "--iterations", "7"]))
+    assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.iterations) == ("mncc", "step", 7.5e-3, 7.5, 7)
+    rb = R.register_config_from_args(p.parse_args(["--preset", "robust", "--return-iterate", "best"]))
+    assert rb.scales == R.register_preset("robust").scales and rb.return_best
+    assert rb.returned_iterate == "best-similarity iterate"
+    with pytest.raises(ValueError, match="unknown registration preset"):
+        R.register_preset("fast")
+
+
+def test_last_iterate_differs_from_the_best_when_the_last_steps_overshoot(problem):
+    scene, vol, _eps, _T, targets, T0, center = problem
+    pm = R.PoseModel.independent(T0[:1], center)
+    # a learning rate that makes the iterates jump about: the last one is not the best one
+    kw = dict(iterations=12, lr_rot=0.05, lr_trans=60.0)
+    last = R.register(vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw))
+    best = R.register(vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw, return_best=True))
+    assert (best.similarity >= last.similarity - 1e-6).all()
+    assert not torch.allclose(last.T_world_from_cam, best.T_world_from_cam)

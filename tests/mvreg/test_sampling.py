@@ -117,3 +117,46 @@ def test_pa_reference_bad_input():
         sampling.pa_reference((8, 8, 8), torch.eye(4), world="XYZ")
     with pytest.raises(ValueError, match="sod"):
         sampling.pa_reference((8, 8, 8), torch.eye(4), sod=-1.0)
+
+
+@pytest.mark.parametrize("world", ["RAS", "LPS"])
+def test_default_spreads_fall_on_the_anatomical_axes_diffpose_gives_them(world):
+    """DiffPose: σ 0.25 rad about the patient's long axis, 0.1 rad about the viewing axis, 0.2 rad about
+    left–right, and the 90 mm depth spread — measured on sampled cameras, in world (patient) axes."""
+    shape, affine = (64, 64, 64), torch.eye(4, dtype=torch.float64)
+    T_wi, T_ic = sampling.pa_reference(shape, affine, world=world)
+    eps = sampling.sample_twists(
+        20_000, 1, sampling.PoseDistribution(), generator=torch.Generator().manual_seed(3), dtype=torch.float64
+    )[:, 0]
+    T = sampling.poses_from_twists(eps, T_wi, T_ic)
+    R_ref = (T_wi @ T_ic)[:3, :3]
+    # the camera's rotation relative to the reference, as a rotation vector in world axes
+    rel = torch.zeros(T.shape[0], 4, 4, dtype=torch.float64)
+    rel[:, :3, :3] = T[:, :3, :3] @ R_ref.T
+    rel[:, 3, 3] = 1.0
+    omega = se3.se3_log(rel)[:, :3]
+    sign = 1.0 if world == "RAS" else -1.0
+    long_axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)  # superior
+    view_axis = torch.tensor([0.0, sign, 0.0], dtype=torch.float64)  # anterior: the PA beam
+    lr_axis = torch.tensor([sign, 0.0, 0.0], dtype=torch.float64)  # right
+    assert (omega @ long_axis).std().item() == pytest.approx(0.25, rel=0.03)
+    assert (omega @ view_axis).std().item() == pytest.approx(0.10, rel=0.03)
+    assert (omega @ lr_axis).std().item() == pytest.approx(0.20, rel=0.03)
+    # the source's depth: the volume centre's distance from the source along the beam (camera z), mean 760 mm
+    # and σ 90 mm; in-plane the centre's offsets σ 70 mm (columns, left–right) and 50 mm (rows, long axis).
+    # Rotations turn the camera about the centre, so they move it only through Exp's second-order coupling.
+    center = sampling.volume_center(shape, affine)
+    c_cam = se3.transform_points(se3.inverse(T), center[None])[:, 0]
+    assert c_cam[:, 2].mean().item() == pytest.approx(760.0, abs=3.0)
+    assert c_cam[:, 2].std().item() == pytest.approx(90.0, rel=0.03)
+    assert c_cam[:, 0].std().item() == pytest.approx(70.0, rel=0.03)
+    assert c_cam[:, 1].std().item() == pytest.approx(50.0, rel=0.03)
+
+
+def test_diffpose_axes_map_rotations_and_translations_alike():
+    assert sampling.from_diffpose_axes((1.0, 2.0, 3.0)) == (1.0, 3.0, 2.0)
+    d = sampling.PoseDistribution()
+    assert d.rot_std == sampling.from_diffpose_axes(sampling.DIFFPOSE_ROT_STD) == (0.2, 0.25, 0.1)
+    assert d.trans_std == sampling.from_diffpose_axes(sampling.DIFFPOSE_TRANS_STD) == (70.0, 50.0, 90.0)
+    assert d.trans_mean == (10.0, 5.0, 0.0)  # the 250 mm depth mean lives in DIFFPOSE_SOD_MM = 510 + 250
+    assert sampling.DIFFPOSE_SOD_MM == 510.0 + sampling.DIFFPOSE_TRANS_MEAN[1]
