@@ -183,7 +183,8 @@ class RegisterConfig:
 #: Named fine-registration recipes (:func:`register_preset`); every field not named is the paper's default.
 #: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
 #: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
-#: ``robust``: chosen by measurement on simulated X-rays with another physics than the DRRs' (docs/results.md).
+#: ``robust``: multiscale NCC, coarse-to-fine (4, 2, 1) and StepLR; on simulated X-rays with another physics than
+#: the DRRs' it lowered the paper's median error, without reaching its goal yet (docs/results.md).
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {"similarity": "mncc", "schedule": "step", "lr_rot": 7.5e-3, "lr_trans": 7.5, "weighting": "equal"},
