@@ -334,10 +334,18 @@ def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
     return steps, max(10, min(1000, steps // 10))
 
 
+# (name, mvreg.train flags); each name is also mvreg.evaluate's option for its checkpoints.
+TRAIN_RUNS = (
+    ("cross", []),  # the paper's method
+    ("diffpose", ["--single-view", "diffpose"]),  # the paper's single-view column: DiffPose's recipe
+    ("single", ["--single-view", "ablation"]),  # ours with the cross-view term off
+)
+
+
 def step_train_eval(ctx: Context, deadline: float) -> dict:
     total = deadline - time.monotonic()
-    eval_s = max(30.0, 0.22 * total)
-    train_s = max(10.0, (total - eval_s) / 2 - 5.0)
+    eval_s = max(30.0, 0.2 * total)
+    train_s = max(10.0, (total - eval_s) / len(TRAIN_RUNS) - 5.0)
     steps, warmup = _train_plan(ctx, train_s)
     if ctx.rehearsal:
         base = ["--preset", "cpu", "--image-size", "32", "--batch-size", "2", "--val-samples", "4",
@@ -346,7 +354,7 @@ def step_train_eval(ctx: Context, deadline: float) -> dict:
     else:
         base = ["--preset", "gpu", "--steps-per-epoch", str(max(50, steps // 4)), "--val-samples", "64"]
     cmds, runs = [], {}
-    for name, flags in (("cross", []), ("single", ["--single-view"])):
+    for name, flags in TRAIN_RUNS:
         out = ctx.work / name
         argv = [ctx.python, "-m", "mvreg.train", *base, "--device", ctx.device, "--out", str(out),
                 "--steps", str(steps), "--set", f"optim.warmup_steps={warmup}", "--time-budget", f"{train_s:.0f}",
@@ -405,8 +413,17 @@ def _target(name: str, value, threshold: str, met: bool | None, note: str = "") 
             "verdict": "not measured" if met is None else ("met" if met else "NOT met"), "note": note}
 
 
-def targets(results: dict) -> list[dict]:
-    """The issue's targets with their measured values: met, NOT met, or not measured (never guessed)."""
+def targets(results: dict, rehearsal: bool = False) -> list[dict]:
+    """The issue's targets with their measured values: met, NOT met, or not measured (never guessed). In a
+    rehearsal the sizes are not the targets' sizes: values are shown, verdicts are not given."""
+    out = _targets(results)
+    if rehearsal:
+        for t in out:
+            t["verdict"], t["note"] = "not measured", "rehearsal (tiny sizes)"
+    return out
+
+
+def _targets(results: dict) -> list[dict]:
     out = []
     comps = _comparisons(results)
     size, batch = 256, 8
@@ -460,8 +477,9 @@ def _registration_targets(te: dict) -> list[dict]:
     summary = ev.get("summary") or {}
     methods = summary.get("methods", [])
     out = []
-    cross = next((m for m in methods if "cross" in m), None)
-    single = next((m for m in methods if "single" in m), None)
+    cross = next((m for m in methods if m.lower().startswith("cross")), None)
+    single = next((m for m in methods if "diffpose" in m.lower()), None)  # the paper's single-view column
+    ablation = next((m for m in methods if "ablation" in m.lower()), None)
 
     def med(m, stage):
         s = _stage(summary, m, stage).get("mtre_3d_mm") or {}
@@ -477,12 +495,13 @@ def _registration_targets(te: dict) -> list[dict]:
     out.append(_target("fine median 3D mTRE, cross-view", _r(c1), "<= 0.5 mm", None if c1 is None else c1 <= 0.5))
     out.append(_target("fine SMRSR (3D mTRE), cross-view", _r(sr), ">= 95 %",
                        None if sr is None else (sr if sr > 1 else 100 * sr) >= 95))
-    for stage in ("coarse", "fine"):
-        a = med(cross, stage) if cross else None
-        b = med(single, stage) if single else None
-        out.append(_target(f"{stage}: cross-view median <= single-view median",
-                           None if a is None or b is None else f"{_r(a)} vs {_r(b)} mm", "cross <= single",
-                           None if a is None or b is None else a <= b))
+    for other, label in ((single, "DiffPose single-view"), (ablation, "single-view ablation")):
+        for stage in ("coarse", "fine"):
+            a = med(cross, stage) if cross else None
+            b = med(other, stage) if other else None
+            out.append(_target(f"{stage}: cross-view median 3D mTRE <= {label}",
+                               None if a is None or b is None else f"{_r(a)} vs {_r(b)} mm", "cross <= single",
+                               None if a is None or b is None else a <= b))
     runs = (te or {}).get("runs") or {}
     for name, r in runs.items():
         if r.get("stopped_by") == "time_budget" or (r.get("step") or 0) < 25_000:
@@ -631,7 +650,7 @@ def main(argv=None) -> int:
         write_json_atomic(out / f"{name}.json", rec)
         append_atomic(summary, section(name, rec))
         campaign["done"][name] = {"status": rec["status"], "wall_s": round(rec["wall_s"], 1)}
-        campaign["targets"] = targets(ctx.results)
+        campaign["targets"] = targets(ctx.results, rehearsal=args.rehearsal)
         write_json_atomic(out / "campaign.json", campaign)
     append_atomic(summary, targets_md(campaign["targets"]))
     campaign["wall_s"] = time.monotonic() - t0

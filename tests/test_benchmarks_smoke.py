@@ -145,3 +145,110 @@ def test_drr_speed_records_oom_per_configuration(drr_speed, tmp_path, monkeypatc
         (2, "forward+backward"): "OOM",
     }
     assert all(r["median_ms"] is None for r in rows if r["status"] == "OOM")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# benchmarks/gpu_campaign.py: its bookkeeping, and a whole CPU rehearsal
+# ----------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    return _load("gpu_campaign")
+
+
+def _comparison(mode, speedup, memory_ratio, floor_fraction, size=256, batch=8):
+    return {
+        "method": "siddon", "size": size, "batch": batch, "mode": mode, "dtype": "float32",
+        "speedup": speedup, "memory_ratio": memory_ratio, "warp_floor_fraction": floor_fraction,
+        "warp_status": "ok", "diffdrr_status": "ok", "warp_median_ms": 1.0, "diffdrr_median_ms": speedup,
+    }
+
+
+def test_campaign_targets_compare_measured_values_with_thresholds(campaign):
+    results = {
+        "drr_speed": {"chunks": [{"comparisons": [
+            _comparison("forward", 160.0, 60.0, 0.8),  # all three met
+            _comparison("forward+backward", 90.0, 40.0, 0.5),  # none met
+            _comparison("forward+backward", None, None, None, size=512),
+        ]}]},
+        "train_speed": {"records": [{"rows": [
+            {"loss": "cross-view", "image_size": 256, "views_per_s": 1200.0, "paper_schedule_s": 333.0},
+            {"loss": "cross-view", "image_size": 128, "views_per_s": 9000.0, "paper_schedule_s": 44.0},
+        ]}]},
+        "register_speed": {"rows": [
+            {"similarity": "ncc", "iterations": 500, "image_size": 256, "views": 2, "median_ms": 800.0},
+            {"similarity": "mncc", "iterations": 500, "image_size": 256, "views": 2, "median_ms": 1300.0},
+            {"similarity": "ncc", "iterations": 10, "image_size": 32, "views": 2, "median_ms": 5.0},
+        ]},
+    }
+    got = {t["target"]: t for t in campaign.targets(results)}
+    fwd = "Siddon 256² batch 8 forward"
+    assert got[f"{fwd}: DiffDRR time / warp_drr time"]["verdict"] == "met"
+    assert got[f"{fwd}: DiffDRR peak / warp_drr peak"]["verdict"] == "met"
+    assert got[f"{fwd}: time / bandwidth floor"]["measured"] == 1.25
+    assert got[f"{fwd}+backward: DiffDRR time / warp_drr time"]["verdict"] == "NOT met"
+    assert got[f"{fwd}+backward: DiffDRR peak / warp_drr peak"]["verdict"] == "NOT met"
+    assert got[f"{fwd}+backward: time / bandwidth floor"]["verdict"] == "NOT met"
+    assert got["Siddon 512² batch 8 forward+backward runs"]["verdict"] == "met"
+    assert got["Siddon 1536² batch 1 forward+backward runs"]["verdict"] == "not measured"
+    views = got["training views/s at 256² (renders included), best of fp32 / bf16"]
+    assert views["measured"] == 1200 and views["verdict"] == "met"  # the 128² row does not count
+    reg = [t for t in got.values() if t["target"].startswith("fine registration")]
+    assert [t["verdict"] for t in reg] == ["met", "NOT met"]  # the 10-iteration row is another configuration
+    assert got["fine median 3D mTRE, cross-view"]["verdict"] == "not measured"
+    assert all(t["verdict"] == "not measured" for t in campaign.targets(results, rehearsal=True))
+
+
+def test_campaign_reads_junit_reports(campaign, tmp_path):
+    xml = tmp_path / "r.xml"
+    xml.write_text(
+        '<testsuites><testsuite name="pytest">'
+        '<testcase classname="tests.a" name="test_ok" time="0.5"/>'
+        '<testcase classname="tests.a" name="test_bad" time="1.0"><failure message="boom">trace</failure></testcase>'
+        '<testcase classname="tests.b" name="test_skip" time="0"><skipped message="no GPU"/></testcase>'
+        "</testsuite></testsuites>"
+    )
+    rows = campaign.parse_junit(xml)
+    assert [(r["test"], r["outcome"]) for r in rows] == [
+        ("tests.a::test_ok", "passed"), ("tests.a::test_bad", "failed"), ("tests.b::test_skip", "skipped")
+    ]
+    assert rows[1]["message"].startswith("boom") and rows[0]["time_s"] == 0.5
+
+
+def test_campaign_command_stops_at_its_deadline(campaign, tmp_path):
+    import time
+
+    cmd = campaign.Command("sleeper", [sys.executable, "-c", "import time; print('started', flush=True); time.sleep(60)"])
+    t0 = time.monotonic()
+    rec = campaign.run_command(cmd, time.monotonic() + 2.0, tmp_path)
+    assert rec["status"] == "timeout" and time.monotonic() - t0 < 20
+    assert "started" in rec["tail"]
+    assert campaign.run_command(cmd, time.monotonic() - 1, tmp_path)["status"] == "not run"
+
+
+def test_campaign_cpu_rehearsal_runs_every_step(tmp_path):
+    """The whole campaign at tiny sizes on the CPU: every step runs and leaves its JSON and summary section."""
+    import subprocess
+
+    out, work = tmp_path / "out", tmp_path / "work"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu_campaign.py"), "--device", "cpu", "--rehearsal",
+           "--out", str(out), "--work", str(work), "--budget-s", "600"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False)
+    assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-2000:]
+    doc = json.loads((out / "campaign.json").read_text())
+    assert list(doc["done"]) == ["cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval"]
+    assert all(d["status"] == "ok" for d in doc["done"].values()), doc["done"]
+    files = sorted(p.name for p in out.iterdir())
+    assert len(files) <= 8 and "summary.md" in files, files
+    cuda = json.loads((out / "cuda_tests.json").read_text())
+    assert cuda["tests"] and {t["outcome"] for t in cuda["tests"]} <= {"passed", "skipped"}
+    drr = json.loads((out / "drr_speed.json").read_text())
+    assert [c["chunk"] for c in drr["chunks"]] == ["target", "trilinear", "float16"]
+    te = json.loads((out / "train_eval.json").read_text())
+    assert set(te["runs"]) == {"cross", "diffpose", "single"}
+    assert te["evaluation"]["summary"]["methods"]
+    text = (out / "summary.md").read_text()
+    for heading in ("## cuda_tests", "## drr_speed", "## train_speed", "## register_speed", "## train_eval",
+                    "## targets"):
+        assert heading in text
