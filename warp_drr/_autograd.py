@@ -7,11 +7,13 @@ kernel makes each pixel's ray (``RenderFunction``, see ``module.DRR``). Outputs 
 """
 
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
 import warp as wp
+from torch.autograd.function import once_differentiable
 
 from ._kernels import get_kernels
 from .camera import camera_points
@@ -36,7 +38,6 @@ class RayPlan:
 
 
 _initialized = False
-_dummies: dict = {}
 
 
 def _ensure_warp() -> None:
@@ -66,20 +67,6 @@ def _wp(t: torch.Tensor):
             _descriptors.clear()
         desc = _descriptors[key] = wp.from_torch(t.detach(), return_ctype=True)
     return desc
-
-
-def _dummy3d(device: torch.device, dtype: torch.dtype) -> wp.array:
-    key = (device, dtype)
-    if key not in _dummies:
-        _dummies[key] = torch.zeros((1, 1, 1), device=device, dtype=dtype)
-    return _wp(_dummies[key])
-
-
-def _dummy2d(device: torch.device, dtype: torch.dtype) -> wp.array:
-    key = (device, dtype, 2)
-    if key not in _dummies:
-        _dummies[key] = torch.zeros((1, 3), device=device, dtype=dtype)
-    return _wp(_dummies[key])
 
 
 # Warp runs a CPU launch on one thread. Rays are independent, so large CPU launches are split into chunks run by
@@ -166,13 +153,46 @@ def _grad_buffers(num_rays: int, volume: torch.Tensor, dtype: torch.dtype, want_
         grads["tgt"] = torch.empty((num_rays, 3), device=device, dtype=dtype)
         wp_src, wp_tgt = _wp(grads["src"]), _wp(grads["tgt"])
     else:
-        wp_src = wp_tgt = _dummy2d(device, dtype)
+        wp_src = wp_tgt = None  # a NULL array: never read (want_rays = 0), and nothing allocated
     if want_vol:
         grads["vol"] = torch.zeros(volume.shape, device=device, dtype=dtype)
         wp_vol = _wp(grads["vol"])
     else:
-        wp_vol = _dummy3d(device, dtype)
+        wp_vol = None
     return grads, [int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
+
+
+def alert_nondeterministic_volume_grad(device: torch.device) -> None:
+    """Honour ``torch.use_deterministic_algorithms``: the CUDA volume gradient is an atomic scatter whose float
+    sums depend on thread order. (The CPU scatter runs on one thread in ray order: deterministic.)"""
+    if device.type != "cuda" or not torch.are_deterministic_algorithms_enabled():
+        return
+    message = (
+        "warp_drr's volume gradient on CUDA accumulates with atomic adds and does not have a deterministic "
+        "implementation, but you set 'torch.use_deterministic_algorithms(True)'. Compute the volume gradient on "
+        "CPU, turn determinism off for this call, or pass warn_only=True to torch.use_deterministic_algorithms. "
+        "Pose and ray gradients are deterministic."
+    )
+    if torch.is_deterministic_algorithms_warn_only_enabled():
+        warnings.warn(message, UserWarning, stacklevel=3)
+    else:
+        raise RuntimeError(message)
+
+
+def _volume_grad_to_storage(grad: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
+    """The volume gradient, accumulated in the rays' dtype, rounded once to the volume's storage dtype (autograd
+    requires it). A float16 gradient beyond float16's range raises instead of turning into inf: that check reads
+    the gradient (one host synchronisation on CUDA, float16 volumes only)."""
+    if grad.dtype == volume.dtype:
+        return grad
+    out = grad.to(volume.dtype)
+    if volume.dtype == torch.float16 and bool((torch.isinf(out) & torch.isfinite(grad)).any()):
+        big = float(grad.abs().max())
+        raise FloatingPointError(
+            f"the volume gradient reaches {big:.3g}, beyond float16's range (max 65504): store the volume in "
+            "float32 for its gradient, or scale the loss down"
+        )
+    return out
 
 
 def _segment_args(volume, inv_affine, src_rows, tgt_rows, plan: RayPlan) -> list:
@@ -195,13 +215,14 @@ class ProjectFunction(torch.autograd.Function):
         device, dtype = volume.device, src_rows.dtype
         out = torch.empty(plan.num_rays, device=device, dtype=dtype)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
-        inputs += [_dummy3d(device, dtype), _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume)]
+        inputs += [None, _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume)]
         _launch(_kernels(plan.method, dtype, volume)["project_forward"], plan.num_rays, inputs, device)
         ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows)
         ctx.plan = plan
         return out
 
     @staticmethod
+    @once_differentiable  # the backward kernels have no adjoint of their own: double backward raises clearly
     def backward(ctx, grad_out):
         volume, inv_affine, src_rows, tgt_rows = ctx.saved_tensors
         plan: RayPlan = ctx.plan
@@ -211,12 +232,14 @@ class ProjectFunction(torch.autograd.Function):
             return None, None, None, None, None
         dtype = src_rows.dtype
         grad_out = grad_out.to(dtype).contiguous()  # an expanded grad (e.g. of .sum()) has stride 0
+        if want_vol:
+            alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
         inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(volume)]
         kernel = _kernels(plan.method, dtype, volume)["project_backward"]
         _launch(kernel, plan.num_rays, inputs, volume.device, threads_ok=not want_vol)
-        d_volume = grads["vol"].to(volume.dtype) if want_vol else None
+        d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         d_src = _sum_rows(grads["src"], plan.src_rep, plan.src_count) if want_src else None
         d_tgt = _sum_rows(grads["tgt"], plan.tgt_rep, plan.tgt_count) if want_tgt else None
         return d_volume, None, d_src, d_tgt, None
@@ -246,13 +269,14 @@ class RenderFunction(torch.autograd.Function):
         num = poses.shape[0] * plan.height * plan.width
         out = torch.empty(num, device=device, dtype=dtype)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_dummy3d(device, dtype), _wp(out), _fast_axis(volume)]
+        inputs += [None, _wp(out), _fast_axis(volume)]
         _launch(_kernels(plan.method, dtype, volume)["render_forward"], num, inputs, device)
         ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
         ctx.plan = plan
         return out
 
     @staticmethod
+    @once_differentiable  # the backward kernels have no adjoint of their own: double backward raises clearly
     def backward(ctx, grad_out):
         volume, inv_affine, poses, intrinsics = ctx.saved_tensors
         plan: ImagePlan = ctx.plan
@@ -262,6 +286,8 @@ class RenderFunction(torch.autograd.Function):
         dtype, batch = poses.dtype, poses.shape[0]
         num = batch * plan.height * plan.width
         grad_out = grad_out.to(dtype).contiguous()
+        if want_vol:
+            alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
         inputs += [_wp(grad_out), *grad_args, _fast_axis(volume)]
@@ -275,5 +301,5 @@ class RenderFunction(torch.autograd.Function):
             d_pose = torch.zeros_like(poses)
             d_pose[:, :3, :3] = d_tgt.transpose(1, 2) @ points.expand(batch, -1, -1)
             d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1)
-        d_volume = grads["vol"].to(volume.dtype) if want_vol else None
+        d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         return d_volume, None, d_pose, None, None

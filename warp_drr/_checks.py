@@ -4,10 +4,18 @@ Metadata checks (type, shape, dtype, device) are free. Value checks (finiteness,
 data, which on CUDA costs one host synchronisation; callers gather them and run them only when ``check=True``.
 """
 
+import math
+import numbers
+
 import torch
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
 VOLUME_DTYPES = (torch.float16, torch.float32, torch.float64)
+
+# The kernels address voxels with 32-bit element offsets (Warp array indices are 32-bit).
+MAX_VOXEL_INDEX = 2**31 - 1
+# Trilinear sampling density cap: 1024 samples per voxel is already ~1000x finer than the interpolant varies.
+MAX_SAMPLES_PER_VOXEL = 1024.0
 
 
 def as_tensor(x, name: str, *, device=None, dtype=None) -> torch.Tensor:
@@ -32,7 +40,54 @@ def check_volume(volume, name: str = "volume") -> torch.Tensor:
         raise ValueError(f"{name} is empty: shape {tuple(volume.shape)}")
     if volume.dtype not in VOLUME_DTYPES:
         raise TypeError(f"{name} must be float16, float32 or float64, got {volume.dtype}")
+    problem = addressing_problem(tuple(volume.shape), tuple(volume.stride()), name)
+    if problem:
+        raise ValueError(problem)
     return volume
+
+
+def addressing_problem(shape: tuple, strides: tuple, name: str = "volume") -> str | None:
+    """Why a volume of this shape and these element strides cannot be addressed by the kernels, or None.
+
+    Reads of the volume use 32-bit offsets ``i*sx + j*sy + k*sz`` into its storage, and its gradient is a
+    contiguous tensor of ``X*Y*Z`` voxels indexed the same way: both must stay below 2**31.
+    """
+    numel = math.prod(shape)
+    span = 1 + sum((n - 1) * st for n, st in zip(shape, strides))
+    if numel > MAX_VOXEL_INDEX or span > MAX_VOXEL_INDEX:
+        return (
+            f"{name} of shape {shape} and strides {strides} has {numel} voxels over {span} storage elements: "
+            f"the kernels address voxels with 32-bit offsets (at most {MAX_VOXEL_INDEX}); crop or downsample it, "
+            "or render it in parts (line integrals add along a ray)"
+        )
+    return None
+
+
+def check_samples_per_voxel(value, name: str = "samples_per_voxel") -> float:
+    """A finite, positive trilinear sampling density (samples per voxel of index-space path), at most
+    ``MAX_SAMPLES_PER_VOXEL``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    v = float(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    if v > MAX_SAMPLES_PER_VOXEL:
+        raise ValueError(
+            f"{name}={v:g} exceeds {MAX_SAMPLES_PER_VOXEL:g}: each sample reads 8 voxels, so a ray across a "
+            f"512-voxel volume would take {v * 512:.3g} samples ({v * 512 * 8:.3g} voxel reads) per pixel; the "
+            "trilinear integral converges long before that (method='siddon' is exact)"
+        )
+    return v
+
+
+def check_sample_count(samples_per_voxel: float, shape: tuple) -> None:
+    """The longest ray (the volume's index-space diagonal) must keep its sample count a 32-bit integer."""
+    diagonal = math.sqrt(sum(float(n) ** 2 for n in shape))
+    if samples_per_voxel * diagonal > MAX_VOXEL_INDEX:
+        raise ValueError(
+            f"samples_per_voxel={samples_per_voxel:g} on a volume of shape {tuple(shape)} gives up to "
+            f"{samples_per_voxel * diagonal:.3g} samples per ray, more than a 32-bit count holds"
+        )
 
 
 def check_points(points, name: str) -> torch.Tensor:

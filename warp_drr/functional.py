@@ -31,9 +31,45 @@ def _broadcast_plan(points: torch.Tensor, shape: torch.Size) -> tuple[torch.Tens
     return points.expand(*shape, 3).reshape(-1, 3), 1, math.prod(shape)
 
 
+def affine_inverse(affine: torch.Tensor) -> torch.Tensor:
+    """Inverse of a (4, 4) affine ``[[A, t], [0, 1]]`` in float64 on the affine's device, in closed form
+    (``A^-1`` rows are ``(a1 x a2, a2 x a0, a0 x a1) / det A`` for the columns ``a_i`` of ``A``): elementwise ops
+    only, so no solver and no host synchronisation on CUDA. The affine must be invertible (``check=True`` or
+    ``DRR`` validated it)."""
+    a = affine.to(torch.float64)
+    cols = a[:3, :3].T  # rows of cols are the columns a0, a1, a2
+    rows = torch.stack([torch.linalg.cross(cols[1], cols[2]), torch.linalg.cross(cols[2], cols[0]),
+                        torch.linalg.cross(cols[0], cols[1])])
+    rows = rows / (cols[0] * rows[0]).sum()
+    out = torch.zeros_like(a)
+    out[:3, :3] = rows
+    out[:3, 3] = -(rows @ a[:3, 3])
+    out[3, 3] = 1.0
+    return out
+
+
+_INVERSE_CACHE: dict = {}
+_INVERSE_CACHE_SIZE = 64
+
+
 def world_to_index(affine: torch.Tensor, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-    """The (4, 4) index <- world matrix the kernels use, from a float64 (4, 4) voxel -> world affine."""
-    return torch.linalg.inv(affine.to(torch.float64)).to(device=device, dtype=dtype).contiguous()
+    """The (4, 4) index <- world matrix the kernels use, on ``device`` in ``dtype``, from a (4, 4) voxel -> world
+    affine (mm), without a host synchronisation.
+
+    A CPU affine is inverted on the CPU and its copy on ``device`` is cached by the affine's values (reading a
+    CPU tensor is free), so repeated calls with one geometry make no host -> device copy, which on CUDA would
+    block the host. An affine on another device is inverted there by ``affine_inverse`` (no sync).
+    """
+    if affine.device.type != "cpu":
+        return affine_inverse(affine.to(device)).to(dtype).contiguous()
+    key = (tuple(affine.detach().to(torch.float64).flatten().tolist()), device, dtype)
+    inv = _INVERSE_CACHE.get(key)
+    if inv is None:
+        if len(_INVERSE_CACHE) >= _INVERSE_CACHE_SIZE:
+            _INVERSE_CACHE.clear()
+        host = affine_inverse(affine.detach())
+        inv = _INVERSE_CACHE[key] = host.to(device=device, dtype=dtype).contiguous()
+    return inv
 
 
 def _check_devices(volume, sources, targets) -> None:
@@ -74,19 +110,27 @@ def project(
         sources, targets: ``(..., 3)`` world points (mm), float32 or float64, broadcast against each other.
         method: ``"siddon"`` (exact for the piecewise-constant voxel volume) or ``"trilinear"`` (midpoint rule
             over the trilinearly interpolated volume, on each ray's own in-volume range).
-        samples_per_voxel: trilinear only: samples per voxel length of index-space path (> 0).
+        samples_per_voxel: trilinear only: samples per voxel length of index-space path, finite, in
+            ``(0, 1024]``.
         check: validate values too (NaN/Inf in any input, singular affine). Costs one host synchronisation on
             CUDA and a pass over the volume; pass ``False`` in hot loops on inputs you have validated.
 
     Returns:
         Tensor of the broadcast shape ``(...)``: the integral over the part of each segment inside the volume,
-        in volume units × mm, in the rays' dtype. Differentiable w.r.t. ``volume``, ``sources`` and ``targets``.
+        in volume units × mm, in the rays' dtype. Differentiable (once) w.r.t. ``volume``, ``sources`` and
+        ``targets``. The volume gradient ``(X, Y, Z)`` is accumulated in the rays' dtype and rounded once to the
+        volume's dtype: for float16 storage that is float16 precision (relative error ≤ 2⁻¹¹), and a gradient
+        beyond float16's range raises ``FloatingPointError`` (checking costs one host sync on CUDA). On CUDA
+        it is an atomic scatter: under ``torch.use_deterministic_algorithms(True)`` it raises (or warns with
+        ``warn_only``); on CPU it is deterministic.
+
+    Volumes are limited to fewer than 2³¹ voxels and storage elements (32-bit offsets in the kernels).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if not (isinstance(samples_per_voxel, (int, float)) and math.isfinite(samples_per_voxel) and samples_per_voxel > 0):
-        raise ValueError(f"samples_per_voxel must be a positive number, got {samples_per_voxel!r}")
+    samples_per_voxel = _checks.check_samples_per_voxel(samples_per_voxel)
     volume = _checks.check_volume(volume)
+    _checks.check_sample_count(samples_per_voxel, tuple(volume.shape))
     sources = _checks.check_points(sources, "sources")
     targets = _checks.check_points(targets, "targets")
     _check_devices(volume, sources, targets)

@@ -6,9 +6,16 @@ from torch import nn
 from . import _checks
 from ._autograd import ImagePlan, RenderFunction
 from .camera import Detector, camera_points
-from .functional import METHODS, world_to_index
+from .functional import METHODS, affine_inverse
 
 __all__ = ["DRR"]
+
+
+def _same(a, b) -> bool:
+    """Tags match: tensors by identity (their version is a separate tag entry), everything else by value."""
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return a is b
+    return type(a) is type(b) and a == b
 
 
 class DRR(nn.Module):
@@ -19,11 +26,18 @@ class DRR(nn.Module):
         affine: ``(4, 4)`` voxel -> world matrix, mm (see docs/conventions.md for the voxel-centre rule).
         detector: the ``Detector`` (pixels, spacing, sdd, principal point).
         method: ``"siddon"`` (exact) or ``"trilinear"``.
-        samples_per_voxel: trilinear sampling density along each ray (samples per voxel of index-space path).
+        samples_per_voxel: trilinear sampling density along each ray (samples per voxel of index-space path),
+            finite, in ``(0, 1024]``.
         check: validate each call's poses (finite, proper rigid) — one host synchronisation per call on CUDA.
             The volume and affine are validated once, here.
 
     ``forward(T_world_from_cam)`` renders ``(B, 1, H, W)`` line integrals (volume units × mm).
+
+    State: ``affine`` and ``volume`` are buffers (in ``state_dict``); the inverse affine and the intrinsics are
+    derived from ``affine`` and ``detector`` where used and recomputed whenever either changes, so
+    ``load_state_dict`` (a volume of another shape included), ``set_volume``, in-place edits and a new
+    ``detector`` always render the current geometry. Module casts (``.half()``, ``.to(torch.float16)``) change
+    the volume's storage dtype only; the affine stays float64. Gradients: see ``warp_drr.project``.
     """
 
     def __init__(
@@ -41,41 +55,76 @@ class DRR(nn.Module):
             raise TypeError(f"detector must be a warp_drr.Detector, got {type(detector).__name__}")
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-        if not samples_per_voxel > 0:
-            raise ValueError(f"samples_per_voxel must be positive, got {samples_per_voxel!r}")
         self.detector = detector
         self.method = method
-        self.samples_per_voxel = float(samples_per_voxel)
+        self.samples_per_voxel = _checks.check_samples_per_voxel(samples_per_voxel)
         self.check = check
         affine = _checks.check_affine(affine)
         self.register_buffer("affine", affine)
         self.register_buffer("volume", torch.empty(0))
+        # Geometry derived from `affine` and `detector`, each entry tagged with the source it was derived from:
+        # a tag mismatch (new affine tensor, in-place change, new detector, other device) recomputes it, so no
+        # path (load_state_dict, set_volume, module.to, attribute assignment) can render a stale geometry.
+        self._derived: dict = {}
         self.set_volume(volume)
-        inv = world_to_index(affine, torch.device("cpu"), torch.float64)
-        # One copy per ray dtype so forward() never converts (no per-call allocation or transfer).
-        self.register_buffer("_index_from_world64", inv, persistent=False)
-        self.register_buffer("_index_from_world32", inv.float(), persistent=False)
-        self.register_buffer("K", detector.K, persistent=False)
-        intrinsics = torch.tensor([[detector.fx, detector.fy, detector.cx, detector.cy]], dtype=torch.float64)
-        self.register_buffer("_intrinsics64", intrinsics, persistent=False)
-        self.register_buffer("_intrinsics32", intrinsics.float(), persistent=False)
         self.to(volume.device)  # the module lives where its volume was given
 
     def set_volume(self, volume: torch.Tensor, *, check: bool = True) -> None:
-        """Replace the volume ``(X, Y, Z)`` (same frame: the affine stays), e.g. with a new contrast.
+        """Replace the volume ``(X, Y, Z)`` (same frame: the affine stays), e.g. with a new contrast or shape.
 
-        Shape, dtype and emptiness are always checked; ``check=True`` also scans for NaN/Inf, which costs one
-        host synchronisation on CUDA — pass ``False`` for volumes computed from an already validated one.
+        Shape, dtype, addressability and emptiness are always checked; ``check=True`` also scans for NaN/Inf,
+        which costs one host synchronisation on CUDA — pass ``False`` for volumes computed from an already
+        validated one.
         """
         volume = _checks.check_volume(volume)
+        _checks.check_sample_count(self.samples_per_voxel, tuple(volume.shape))
         if check:
             _checks.raise_if_nonfinite({"volume": volume})
         device = self.volume.device if self.volume.numel() else volume.device
         self.volume = volume.to(device)
 
+    def _apply(self, fn, recurse=True):
+        # Module casts (.half(), .to(torch.float16), .float()) change the volume's storage dtype only: the
+        # affine stays float64 (millimetre geometry in float16 would keep 11 bits). Device moves apply to both.
+        affine = self.affine
+        super()._apply(fn, recurse)
+        if self.affine.dtype != torch.float64:
+            self._buffers["affine"] = affine.to(device=self.affine.device, dtype=torch.float64)
+        return self
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # A volume of another shape replaces ours (as set_volume would) instead of failing torch's size check.
+        incoming = state_dict.get(prefix + "volume")
+        if isinstance(incoming, torch.Tensor) and incoming.shape != self.volume.shape:
+            _checks.check_volume(incoming, "state_dict volume")
+            _checks.check_sample_count(self.samples_per_voxel, tuple(incoming.shape))
+            self.volume = torch.empty(incoming.shape, dtype=self.volume.dtype, device=self.volume.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _derive(self, name: str, tag: tuple, make):
+        """The cached tensor ``name`` if it was derived from ``tag``, else ``make()`` (cached under ``tag``)."""
+        hit = self._derived.get(name)
+        if hit is not None and len(hit[0]) == len(tag) and all(map(_same, hit[0], tag)):
+            return hit[1]
+        value = make()
+        self._derived[name] = (tag, value)
+        return value
+
     def _index_from_world(self, dtype: torch.dtype) -> torch.Tensor:
-        m = self._index_from_world64 if dtype == torch.float64 else self._index_from_world32
-        return m if m.dtype == dtype else m.to(dtype)  # after module.to(dtype) the cached copies changed type
+        """``inverse(affine)`` ``(4, 4)`` in ``dtype`` on the affine's device, recomputed whenever the affine changes
+        (new tensor or in-place write); computed on the device without a host synchronisation."""
+        a = self.affine
+        return self._derive(
+            f"index_from_world/{dtype}",
+            (a, a._version),
+            lambda: affine_inverse(a).to(dtype).contiguous(),
+        )
+
+    @property
+    def K(self) -> torch.Tensor:
+        """``(3, 3)`` float64 intrinsics of ``detector`` (pixels), on the volume's device."""
+        det, device = self.detector, self.volume.device
+        return self._derive("K", (det, device), lambda: det.K.to(device))
 
     def _check_pose(self, T: torch.Tensor, name: str = "T_world_from_cam") -> None:
         if not isinstance(T, torch.Tensor):
@@ -88,6 +137,11 @@ class DRR(nn.Module):
             raise TypeError(f"{name} must be float32 or float64, got {T.dtype}")
         if T.device != self.volume.device:
             raise ValueError(f"{name} is on {T.device} but the DRR's volume is on {self.volume.device}")
+        if self.volume.dtype not in _checks.VOLUME_DTYPES:
+            raise TypeError(
+                f"the DRR's volume is {self.volume.dtype} (after a module cast?): volumes are stored as float16, "
+                "float32 or float64"
+            )
         if self.volume.dtype.itemsize > T.dtype.itemsize:
             raise TypeError(f"{name} is {T.dtype} but the volume is {self.volume.dtype}: pass float64 poses")
         if self.check:
@@ -121,8 +175,12 @@ class DRR(nn.Module):
     def _intrinsics(self, dtype: torch.dtype, K: torch.Tensor | None) -> torch.Tensor:
         """``[fx, fy, cx, cy]`` rows, ``(1, 4)`` for the detector or ``(B, 4)`` from per-pose ``K``."""
         if K is None:
-            intrinsics = self._intrinsics64 if dtype == torch.float64 else self._intrinsics32
-            return intrinsics if intrinsics.dtype == dtype else intrinsics.to(dtype)
+            det, device = self.detector, self.volume.device
+            return self._derive(
+                f"intrinsics/{dtype}",
+                (det, device),
+                lambda: torch.tensor([[det.fx, det.fy, det.cx, det.cy]], dtype=dtype, device=device),
+            )
         K = K.detach().to(dtype)
         return torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1)
 
