@@ -38,7 +38,7 @@ import torch
 SCHEMA = "drr_speed/1"
 METHODS = ("siddon", "trilinear")
 MODES = ("forward", "forward+backward")
-RENDERERS = ("warp_drr", "diffdrr")
+RENDERERS = ("warp_drr", "warp_drr.project", "diffdrr")
 
 # Defaults per device. The CPU row the issue targets is 128², batch 1; DiffDRR takes ~2-3 s per call there on two
 # cores, so the CPU defaults stop at that one configuration (a few minutes with both methods and both renderers).
@@ -241,6 +241,32 @@ class WarpRenderer:
         return self.drr(pose)
 
 
+class ProjectRenderer(WarpRenderer):
+    """``warp_drr.project(volume, affine, sources, targets)`` on explicit rays laid out as DiffDRR's detector makes
+    them — sources ``(B, 1, 3)``, targets ``(B, H*W, 3)`` — the path a DiffDRR user switching over takes first.
+    The rays are those the module traces (``DRR.rays``). Forward: the rays are given (made outside the timing);
+    forward + backward: rays made from the pose leaf by torch ops, then ``project``, then the pose gradient."""
+
+    name = "warp_drr.project"
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.affine = self.drr.affine.cpu()
+
+    def rays(self, pose: torch.Tensor):
+        sources, targets = self.drr.rays(pose)
+        return sources.reshape(pose.shape[0], 1, 3), targets.reshape(pose.shape[0], -1, 3)
+
+    def project(self, sources, targets) -> torch.Tensor:
+        import warp_drr
+
+        img = warp_drr.project(self.drr.volume, self.affine, sources, targets, check=False)
+        return img.view(targets.shape[0], 1, self.detector.height, self.detector.width)
+
+    def render(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.project(*self.rays(pose))
+
+
 class DiffDRRRenderer:
     name = "diffdrr"
 
@@ -290,6 +316,14 @@ def _fns(renderer, pose: torch.Tensor):
     def forward():
         with torch.no_grad():
             return renderer.render(pose)
+
+    if isinstance(renderer, ProjectRenderer):  # explicit rays: made once, outside the timed call
+        with torch.no_grad():
+            rays = renderer.rays(pose)
+
+        def forward():
+            with torch.no_grad():
+                return renderer.project(*rays)
 
     leaf = pose.detach().clone().requires_grad_(True)
 
@@ -370,7 +404,7 @@ def run_config(renderer, E, mode, args, device, base: dict, read_ms: float | Non
             row["floor_once_fraction"] = read_ms / row["median_ms"]
         if (
             device.type == "cuda"
-            and renderer.name == "warp_drr"
+            and renderer.name.startswith("warp_drr")
             and mode == "forward"
             and args.pipeline_calls > 0
             and row["median_ms"] < PIPELINE_MAX_MS
@@ -504,7 +538,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="batch sizes (poses per call), comma list (default: cuda 1,8,32; cpu 1)",
     )
     p.add_argument("--modes", type=_csv(str), default=list(MODES), help="forward,forward+backward")
-    p.add_argument("--renderers", type=_csv(str), default=list(RENDERERS), help="warp_drr,diffdrr")
+    p.add_argument(
+        "--renderers",
+        type=_csv(str),
+        default=list(RENDERERS),
+        help="warp_drr (the DRR module), warp_drr.project (project() on explicit rays), diffdrr",
+    )
     p.add_argument(
         "--dtypes",
         type=_csv(str),
@@ -612,6 +651,7 @@ def main(argv=None) -> dict:
     have_warp, warp_ver = warp_status()
     have_dd, dd_ver = diffdrr_status()
     use_warp = "warp_drr" in args.renderers and have_warp
+    use_project = "warp_drr.project" in args.renderers and have_warp
     use_dd = "diffdrr" in args.renderers and have_dd
     wl = load_workload(args)
     shape = tuple(wl.density.shape)
@@ -676,6 +716,8 @@ def main(argv=None) -> dict:
     renderers = []
     if use_warp:
         renderers += [("warp_drr", dt) for dt in args.dtypes]
+    if use_project:
+        renderers += [("warp_drr.project", dt) for dt in args.dtypes]
     if use_dd:
         renderers.append(("diffdrr", "float32"))
     mem_avail = C.mem_available_bytes()
@@ -696,7 +738,7 @@ def main(argv=None) -> dict:
                     "pixel_spacing_mm": spacing,
                     "volume_bytes": vol_bytes,
                     "samples_per_voxel": args.samples_per_voxel
-                    if name == "warp_drr" and method == "trilinear"
+                    if name.startswith("warp_drr") and method == "trilinear"
                     else None,
                     "n_points": args.diffdrr_n_points
                     if name == "diffdrr" and method == "trilinear"
@@ -705,8 +747,8 @@ def main(argv=None) -> dict:
                 renderer = None
                 build_error = None
                 try:
-                    if name == "warp_drr":
-                        renderer = WarpRenderer(
+                    if name.startswith("warp_drr"):
+                        renderer = (WarpRenderer if name == "warp_drr" else ProjectRenderer)(
                             wl,
                             device,
                             size,
@@ -818,16 +860,22 @@ def _print_progress(row):
 
 
 def _pair(rows: list[dict]) -> list[dict]:
-    """One entry per warp_drr row (or per DiffDRR row when warp_drr did not run): both results and the ratios."""
+    """One entry per warp_drr row, module or project() (or per DiffDRR row when warp_drr did not run): both results
+    and the ratios; a project() row also carries its time over the module's on the same rays."""
     key = lambda r: (r["method"], r["size"], r["batch"], r["mode"])
     dd = {key(r): r for r in rows if r["renderer"] == "diffdrr"}
-    warp = [r for r in rows if r["renderer"] == "warp_drr"]
+    module = {key(r) + (r["dtype"],): r for r in rows if r["renderer"] == "warp_drr"}
+    warp = [r for r in rows if r["renderer"].startswith("warp_drr")]
     out = []
     seen = set()
     for w in warp:
         d = dd.get(key(w))
         seen.add(key(w))
-        out.append(_compare(w, d))
+        c = _compare(w, d)
+        m = module.get(key(w) + (w["dtype"],)) if w["renderer"] != "warp_drr" else None
+        ok = m is not None and m["status"] == "ok" and c["warp_median_ms"]
+        c["vs_module"] = c["warp_median_ms"] / m["median_ms"] if ok else None
+        out.append(c)
     for k, d in dd.items():
         if k not in seen:
             out.append(_compare(None, d))
@@ -837,6 +885,8 @@ def _pair(rows: list[dict]) -> list[dict]:
 def _compare(w, d) -> dict:
     ref = w or d
     c = {k: ref[k] for k in ("method", "size", "batch", "mode")}
+    c["renderer"] = w["renderer"] if w else None
+    c["vs_module"] = None
     c["dtype"] = w["dtype"] if w else None
     for tag, r in (("warp", w), ("diffdrr", d)):
         c[f"{tag}_status"] = r["status"] if r else "not run"
@@ -855,7 +905,7 @@ def _compare(w, d) -> dict:
 
 def _table(comparisons: list[dict], device, floor: bool) -> str:
     gpu = device.type == "cuda"
-    headers = ["method", "size", "batch", "mode", "dtype", "warp_drr median [min-max]", "peak"]
+    headers = ["method", "entry", "size", "batch", "mode", "dtype", "warp_drr median [min-max]", "peak", "/DRR"]
     if floor:
         headers += ["floor", "floor(1 read)"]
     if gpu:
@@ -870,14 +920,17 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
 
     body = []
     for c in comparisons:
+        entry = {"warp_drr": "DRR", "warp_drr.project": "project()", None: "-"}[c["renderer"]]
         r = [
             c["method"],
+            entry,
             f"{c['size']}²",
             str(c["batch"]),
             "fwd" if c["mode"] == "forward" else "fwd+bwd",
             c["dtype"] or "-",
             cell(c, "warp"),
             C.fmt_bytes(c["warp_peak_bytes"]),
+            f"{c['vs_module']:.2f}x" if c["vs_module"] else "-",
         ]
         if floor:
             pct = lambda f: f"{100 * f:.1f}%" if f is not None else "-"
@@ -891,7 +944,7 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
             f"{c['memory_ratio']:.1f}x" if c["memory_ratio"] else "-",
         ]
         body.append(r)
-    return C.format_table(headers, body, align="lrrll" + "r" * (len(headers) - 5))
+    return C.format_table(headers, body, align="llrrll" + "r" * (len(headers) - 6))
 
 
 if __name__ == "__main__":

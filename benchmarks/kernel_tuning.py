@@ -69,9 +69,24 @@ def run(args):
                         row["forward"] = _common.time_fn(forward, device, repeats=args.repeats, warmup=2)
                         row["forward+backward"] = _common.time_fn(forward_backward, device,
                                                                   repeats=args.repeats, warmup=2)
+                        # project() on the same rays, explicit, in DiffDRR's (B, H*W, 3) layout, with the
+                        # launch's locality ordering on and off.
+                        sources, targets = drr.rays(T)
+                        sources, targets = sources.reshape(batch, 1, 3), targets.reshape(batch, -1, 3)
+                        row["project"] = {}
+                        for order in args.orders.split(","):
+                            _autograd.ORDER_RAYS = {"on": "always", "off": "never"}[order]
+
+                            def project(vol=drr.volume, sources=sources, targets=targets):
+                                with torch.no_grad():
+                                    return warp_drr.project(vol, affine, sources, targets, check=False)
+
+                            row["project"][order] = _common.time_fn(project, device, repeats=args.repeats,
+                                                                    warmup=2)
+                        _autograd.ORDER_RAYS = "cpu"
                         rows.append(row)
                         print(_line(row), flush=True)
-    _autograd.ADAPTIVE_LANES, _autograd.CUDA_BLOCK_DIM = True, 256
+    _autograd.ADAPTIVE_LANES, _autograd.CUDA_BLOCK_DIM, _autograd.ORDER_RAYS = True, 256, "cpu"
     return dict(machine=_common.machine_info(), gpu=_common.gpu_info(device), git=_common.git_info(),
                 versions=_common.package_versions(["torch", "warp-lang"]), rows=rows)
 
@@ -80,7 +95,8 @@ def _line(row):
     f, b = row["forward"], row["forward+backward"]
     return (f"{row['dtype']:8s} {row['method']:9s} {row['size']:5d}² B{row['batch']:<3d} {row['lanes']:9s} "
             f"block {row['block']:4d}  fwd {f['median_ms']:9.3f} ms [{f['min_ms']:.3f}-{f['max_ms']:.3f}]  "
-            f"fwd+bwd {b['median_ms']:9.3f} ms [{b['min_ms']:.3f}-{b['max_ms']:.3f}]")
+            f"fwd+bwd {b['median_ms']:9.3f} ms [{b['min_ms']:.3f}-{b['max_ms']:.3f}]"
+            + "".join(f"  project(order {k}) {v['median_ms']:9.3f} ms" for k, v in row.get("project", {}).items()))
 
 
 def main(argv=None):
@@ -91,6 +107,7 @@ def main(argv=None):
     p.add_argument("--configs", default="256x8", help="detector size x batch, comma list, e.g. 256x8,512x8")
     p.add_argument("--lanes", default="adaptive,rowmajor", help="lane mappings to compare")
     p.add_argument("--blocks", default="128,256", help="CUDA block sizes to compare")
+    p.add_argument("--orders", default="on,off", help="project() locality ordering of rays to compare")
     p.add_argument("--samples-per-voxel", type=float, default=1.0)
     p.add_argument("--fov", type=float, default=512.0, help="detector side, mm")
     p.add_argument("--repeats", type=int, default=10)

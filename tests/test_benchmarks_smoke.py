@@ -69,8 +69,15 @@ def test_drr_speed_tiny_cpu_run_writes_expected_rows(drr_speed, tmp_path):
         assert r["peak_kind"] in ("rss_hwm_growth", "ru_maxrss_growth")
         assert r["floor_fraction"] is None or r["floor_fraction"] > 0
 
+    # project() on explicit rays, beside each module row, with its time over the module's.
+    proj = [r for r in data["rows"] if r["renderer"] == "warp_drr.project"]
+    assert {(r["method"], r["size"], r["batch"], r["mode"]) for r in proj} == expected
+    assert all(r["status"] == "ok" for r in proj), proj
+    vs = [c["vs_module"] for c in data["comparisons"] if c["renderer"] == "warp_drr.project"]
+    assert len(vs) == len(expected) and all(v > 0 for v in vs)
+
     dd_rows = [r for r in data["rows"] if r["renderer"] == "diffdrr"]
-    assert len(data["comparisons"]) == len(expected)
+    assert len(data["comparisons"]) == 2 * len(expected)
     if data["diffdrr"]["available"]:
         assert {(r["method"], r["size"], r["batch"], r["mode"]) for r in dd_rows} == expected
         assert all(r["status"] == "ok" for r in dd_rows), dd_rows

@@ -69,6 +69,10 @@ def _wp(t: torch.Tensor):
     return desc
 
 
+def _wp_or_none(t):
+    return None if t is None else _wp(t)
+
+
 # Warp runs a CPU launch on one thread. Rays are independent, so large CPU launches are split into chunks run by
 # a thread pool (ctypes releases the GIL inside the kernel). Not for scatters: Warp's CPU atomics are plain adds.
 _CPU_CHUNK_MIN_RAYS = 4096
@@ -125,6 +129,35 @@ def _fast_axis(volume: torch.Tensor) -> int:
         return -1
     strides = [st if n > 1 else float("inf") for st, n in zip(volume.stride(), volume.shape)]
     return int(min(range(3), key=lambda a: strides[a]))
+
+
+# project() on CPU orders its rays by where they pass through the volume (see locality_order); "cpu", "always"
+# or "never" (benchmarks/kernel_tuning.py compares them).
+ORDER_RAYS = "cpu"
+_ORDER_MIN_RAYS = 2048  # below this, a launch is too short for cache reuse to pay for the sort
+
+
+def _wants_order(device: torch.device, num_rays: int) -> bool:
+    if num_rays < _ORDER_MIN_RAYS or ORDER_RAYS == "never":
+        return False
+    return ORDER_RAYS == "always" or device.type == "cpu"
+
+
+def locality_order(volume: torch.Tensor, inv_affine: torch.Tensor, src_rows, tgt_rows, plan) -> torch.Tensor:
+    """A permutation ``(N,)`` int32 of the rays such that consecutive rays pass through neighbouring memory.
+
+    Each ray is keyed by the voxel of its point closest to the volume centre (index space): first by its dominant
+    axis, then by that voxel's coordinates on the other two axes, the one with the larger memory stride first.
+    Consecutive rays (one CPU thread walks them in order; CUDA lanes run side by side) then step along the
+    volume's fastest memory axis and reuse each other's cache lines, whatever order the caller made the rays in.
+    The result does not depend on the order: every ray is still integrated once, on its own.
+    """
+    keys = torch.empty(plan.num_rays, device=src_rows.device, dtype=torch.int64)
+    by_stride = sorted(range(3), key=lambda ax: -volume.stride()[ax])  # major .. minor memory axis
+    rows = [_wp(src_rows), plan.src_rep, plan.src_count, _wp(tgt_rows), plan.tgt_rep, plan.tgt_count]
+    inputs = [wp.vec3i(*volume.shape), wp.vec3i(*by_stride), _wp(inv_affine), *rows, _wp(keys)]
+    _launch(_kernels(plan.method, src_rows.dtype, volume)["project_keys"], plan.num_rays, inputs, volume.device)
+    return torch.argsort(keys, stable=True).to(torch.int32)
 
 
 def _volume_args(volume: torch.Tensor) -> list:
@@ -215,16 +248,19 @@ class ProjectFunction(torch.autograd.Function):
         device, dtype = volume.device, src_rows.dtype
         out = torch.empty(plan.num_rays, device=device, dtype=dtype)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
-        inputs += [None, _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume)]
+        order = None
+        if _wants_order(device, plan.num_rays):
+            order = locality_order(volume, inv_affine, src_rows, tgt_rows, plan)
+        inputs += [None, _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume), _wp_or_none(order)]
         _launch(_kernels(plan.method, dtype, volume)["project_forward"], plan.num_rays, inputs, device)
-        ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows)
+        ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows, order)
         ctx.plan = plan
         return out
 
     @staticmethod
     @once_differentiable  # the backward kernels have no adjoint of their own: double backward raises clearly
     def backward(ctx, grad_out):
-        volume, inv_affine, src_rows, tgt_rows = ctx.saved_tensors
+        volume, inv_affine, src_rows, tgt_rows, order = ctx.saved_tensors
         plan: RayPlan = ctx.plan
         want_vol = ctx.needs_input_grad[0]
         want_src, want_tgt = ctx.needs_input_grad[2], ctx.needs_input_grad[3]
@@ -236,7 +272,7 @@ class ProjectFunction(torch.autograd.Function):
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
-        inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(volume)]
+        inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(volume), _wp_or_none(order)]
         kernel = _kernels(plan.method, dtype, volume)["project_backward"]
         _launch(kernel, plan.num_rays, inputs, volume.device, threads_ok=not want_vol)
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None

@@ -85,6 +85,24 @@ def make_kernels(traversals, scalar, storage) -> dict:
 
     # ---- project: arbitrary segments --------------------------------------------------------------------
 
+    @wp.func
+    def thread_ray(
+        tid: int,
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
+        inv_affine: wp.array2d(dtype=scalar),
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        order: wp.array(dtype=int),
+    ):
+        """The ray of a thread: ``order[tid]`` when a locality order is given (non-empty), else the image-grid
+        lane mapping of geometry.ray_for_thread."""
+        if order.shape[0] > 0:
+            return order[tid]
+        return ray_for_thread(tid, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
+
     @wp.kernel(enable_backward=False, module="unique")
     def project_forward(
         vol: wp.array(dtype=storage),
@@ -103,9 +121,10 @@ def make_kernels(traversals, scalar, storage) -> dict:
         grid_h: int,
         grid_w: int,
         fast_axis: int,
+        order: wp.array(dtype=int),
         ray_offset: int,
     ):
-        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
+        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
         out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad)
@@ -132,9 +151,10 @@ def make_kernels(traversals, scalar, storage) -> dict:
         grid_h: int,
         grid_w: int,
         fast_axis: int,
+        order: wp.array(dtype=int),
         ray_offset: int,
     ):
-        ray = ray_for_thread(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
+        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
         ds_w, dt_w = segment_grads(
@@ -143,6 +163,43 @@ def make_kernels(traversals, scalar, storage) -> dict:
         if want_rays != 0:
             store3(grad_src, ray, ds_w)
             store3(grad_tgt, ray, dt_w)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_keys(
+        shape: wp.vec3i,
+        by_stride: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        src: wp.array2d(dtype=scalar),
+        src_rep: int,
+        src_count: int,
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        keys: wp.array(dtype=wp.int64),
+        ray_offset: int,
+    ):
+        """Locality key of each ray (see _autograd.locality_order): dominant axis, then the voxel of the ray's
+        point closest to the volume centre on the two other axes, ``by_stride`` = axes from major to minor."""
+        ray = wp.tid() + ray_offset
+        s = to_index(inv_affine, load_point(src, ray, src_rep, src_count))
+        d = to_index(inv_affine, load_point(tgt, ray, tgt_rep, tgt_count)) - s
+        half = scalar(0.5)
+        centre = vec3(scalar(shape[0]) * half, scalar(shape[1]) * half, scalar(shape[2]) * half)
+        a = wp.clamp(wp.dot(centre - s, d) / wp.max(wp.dot(d, d), tiny), scalar(0.0), scalar(1.0))
+        p = s + a * d
+        dominant = int(0)
+        if wp.abs(d[1]) > wp.abs(d[dominant]):
+            dominant = 1
+        if wp.abs(d[2]) > wp.abs(d[dominant]):
+            dominant = 2
+        key = wp.int64(dominant)
+        for i in range(3):
+            ax = by_stride[i]
+            cell = int(0)
+            if ax != dominant:
+                cell = wp.clamp(int(wp.floor(p[ax])), 0, shape[ax] - 1)
+            key = key * wp.int64(shape[ax]) + wp.int64(cell)
+        keys[ray] = key
 
     # ---- render: detector images from poses -------------------------------------------------------------
 
@@ -268,6 +325,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
     return {
         "project_forward": project_forward,
         "project_backward": project_backward,
+        "project_keys": project_keys,
         "render_forward": render_forward,
         "render_backward": render_backward,
     }
