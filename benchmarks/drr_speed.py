@@ -260,7 +260,15 @@ class ProjectRenderer(WarpRenderer):
     def project(self, sources, targets) -> torch.Tensor:
         import warp_drr
 
-        img = warp_drr.project(self.drr.volume, self.affine, sources, targets, check=False)
+        img = warp_drr.project(
+            self.drr.volume,
+            self.affine,
+            sources,
+            targets,
+            method=self.drr.method,
+            samples_per_voxel=self.drr.samples_per_voxel,
+            check=False,
+        )
         return img.view(targets.shape[0], 1, self.detector.height, self.detector.width)
 
     def render(self, pose: torch.Tensor) -> torch.Tensor:
