@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import math
 import os
 import platform
@@ -39,6 +40,7 @@ from typing import Any
 import torch
 
 from . import metrics as M
+from ._cli import Progress, argv_with_config
 from .register import (
     PoseModel,
     RegisterConfig,
@@ -335,7 +337,9 @@ class _Case:
     fixed: bool = False
 
 
-def _fine(case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str):
+def _fine(
+    case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
+):
     """Fine registration of every pair of a case, ``batch`` pairs per call; returns (T (P, 2, 4, 4), status
     (P, 2), similarity (P, 2, 2): initial / final, seconds per call)."""
     scene = case.scene
@@ -362,8 +366,17 @@ def _fine(case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch
                 if eps_hat is not None
                 else PoseModel.tied_from_poses(T0[sl], A, refs, d)
             )
+        if progress is not None:
+            progress.label = f"pairs {sl.start + 1}-{sl.stop} of {P}"
         res = register(
-            volume, scene.affine, case.detector, case.images[sl].to(scene.device), pm, reg_cfg, method=method
+            volume,
+            scene.affine,
+            case.detector,
+            case.images[sl].to(scene.device),
+            pm,
+            reg_cfg,
+            method=method,
+            progress=progress,
         )
         outs.append(res.T_world_from_cam)
         status += [
@@ -375,7 +388,7 @@ def _fine(case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch
     return torch.cat(outs), status, torch.cat(sims), times, iters
 
 
-def _evaluate_case(case: _Case, reg_cfg, args, device, method: str) -> list[dict[str, Any]]:
+def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
     records = []
     P = case.T_true.shape[0]
     pts = case.scene.points.cpu()
@@ -398,7 +411,11 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str) -> list[dict
             T0 = case.scene.poses(eps_hat.to(case.scene.device)).cpu().double()
             stage0 = "coarse"
         t0 = time.perf_counter()
-        T_fine, status, sims, times, iters = _fine(case, T0, eps_hat, reg_cfg, args.batch_pairs, method)
+        if progress is not None:
+            progress.message(f"{case.label} {name}: fine registration of {P} pairs")
+        T_fine, status, sims, times, iters = _fine(
+            case, T0, eps_hat, reg_cfg, args.batch_pairs, method, progress
+        )
         wall = time.perf_counter() - t0
         before = view_metrics(case.T_true, T0, pts, case.detector)
         after = view_metrics(case.T_true, T_fine, pts, case.detector)
@@ -504,6 +521,18 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--figures", action="store_true", help="box plot and overlays (needs matplotlib)")
     o.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     o.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    o.add_argument(
+        "--progress",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="progress lines on stderr (auto: only on a terminal)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML, YAML or JSON file of options (option = value, top level or under [evaluate]); "
+        "options given on the command line win",
+    )
     return p
 
 
@@ -645,7 +674,9 @@ def _figures(out: Path, summary, records) -> None:
                 [r["mtre_3d_mm"] for r in records if r["method"] == m and r["stage"] == s and r["counted"]]
             )
             labels.append(f"{m}\n{s}")
-    ax.boxplot(data, labels=labels, showfliers=True)
+    # matplotlib 3.9 renamed boxplot's labels= to tick_labels= (and later removed labels=)
+    kw = "tick_labels" if "tick_labels" in inspect.signature(ax.boxplot).parameters else "labels"
+    ax.boxplot(data, showfliers=True, **{kw: labels})
     ax.set_yscale("log")
     ax.axhline(1.0, color="gray", lw=0.8, ls="--")
     ax.set_ylabel("3D mTRE (mm)")
@@ -682,8 +713,9 @@ def run(args) -> dict[str, Any]:
     t0 = time.perf_counter()
     cases = _cases(args, device)
     records = []
+    progress = Progress("mvreg.evaluate", getattr(args, "progress", "auto"))
     for case in cases:
-        records += _evaluate_case(case, reg_cfg, args, device, case.scene.drr.method)
+        records += _evaluate_case(case, reg_cfg, args, device, case.scene.drr.method, progress)
     summary = aggregate(records)
     labels = {c.label: f"{c.label} ({c.scene.source})" for c in cases}
     tables = markdown_tables(summary, labels)
@@ -761,7 +793,13 @@ def _machine(device: torch.device) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """Exit status 0 on success (failed registrations are counted in the tables), 2 on bad input."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    try:
+        argv = argv_with_config(parser, argv, "evaluate")
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mvreg.evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         doc = run(args)
     except (FileNotFoundError, ValueError, ImportError) as exc:

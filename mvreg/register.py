@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from . import se3
+from ._cli import Progress, argv_with_config
 from .preprocess import border_mask, check_image, resize, resize_detector
 
 __all__ = [
@@ -645,6 +646,7 @@ def register(
     cfg: RegisterConfig | None = None,
     *,
     method: str = "siddon",
+    progress=None,
 ) -> RegistrationResult:
     """Fine registration of ``G`` groups of ``N`` views.
 
@@ -659,6 +661,9 @@ def register(
             tied models by autograd.
         cfg: :class:`RegisterConfig` (default: the paper's).
         method: renderer, ``"siddon"`` or ``"trilinear"``.
+        progress: ``None``, or a callable ``progress(done, total, similarity)`` called after every iteration
+            with the iterations done, their planned total and the ``(G, N)`` similarities of that iteration
+            (e.g. :class:`mvreg._cli.Progress`, which prints a line now and then on a terminal).
 
     Returns:
         :class:`RegistrationResult`.
@@ -724,6 +729,7 @@ def register(
     setup_s = time.perf_counter() - t_setup
     t0 = time.perf_counter()
     global_it = 0
+    total_its = sum(n for *_, n, _ in levels)
     for level, (drr, sim_fn, n_it, factor) in enumerate(levels):
         # Every scale starts a fresh optimiser (moments, schedule, plateau counters), as xvr does.
         m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
@@ -782,6 +788,8 @@ def register(
                     pose_log.append(T.detach())
                     pose_its.append(global_it)
             global_it += 1
+            if progress is not None:
+                progress(global_it, total_its, s)
             if (it + 1) % cfg.check_every == 0 or it == n_it - 1:
                 finite = torch.isfinite(steps.state).flatten(1).all(1)
                 if not bool(finite.all()):
@@ -1160,6 +1168,20 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     out.add_argument("--method", choices=("siddon", "trilinear"), help="renderer (default: the checkpoint's)")
     out.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    out.add_argument(
+        "--progress",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="progress lines on stderr (auto: only on a terminal)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML, YAML or JSON file of options (option = value, top level or under [register]); "
+        "options given on the command line win",
+    )
+    # Unset unless given: by default the DRR matches the physics a simulation's truth.json records.
+    p.set_defaults(drr_intensity=None, bone_multiplier=None)
     return p
 
 
@@ -1206,12 +1228,9 @@ def _read_twists(path, n_views: int) -> torch.Tensor:
 
 
 def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name} requested but CUDA is not available to torch")
-    return device
+    from ._cli import parse_device
+
+    return parse_device(name)
 
 
 def _scene_config(args, ckpt):
@@ -1317,6 +1336,36 @@ def _errors_json(T_true, T_est, scene, detector) -> list[dict[str, float]]:
     return [{k: float(v[i]) for k, v in e.items()} for i in range(T_true.shape[0])]
 
 
+def simulation_physics(path) -> dict[str, Any] | None:
+    """The ``"physics"`` record of an ``mvreg.simulate`` ``truth.json`` (``{"intensity": "mu",
+    "bone_multiplier": 1.0, ...}``: what its X-rays integrate), or ``None`` when the file has none."""
+    data = _read_json(path, "poses file")
+    phys = data.get("physics") if isinstance(data, dict) else None
+    if phys is None:
+        return None
+    if not isinstance(phys, dict) or phys.get("intensity") not in ("diffdrr", "mu"):
+        raise ValueError(f"{path}: 'physics' must name an intensity 'diffdrr' or 'mu', got {phys!r}")
+    try:
+        phys["bone_multiplier"] = float(phys.get("bone_multiplier", 1.0))
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: physics.bone_multiplier must be a number, got {phys!r}") from None
+    return phys
+
+
+def _physics_defaults(args: argparse.Namespace) -> None:
+    """Fill an unset ``--drr-intensity`` / ``--bone-multiplier``: from the simulation's physics recorded in the
+    ``--init-poses`` or ``--true-poses`` file, else the paper's defaults (DiffDRR density, bone × 2.5)."""
+    phys = None
+    for path in (getattr(args, "init_poses", None), getattr(args, "true_poses", None)):
+        if path is not None and phys is None:
+            phys = simulation_physics(path)
+    d = RegisterConfig()
+    if getattr(args, "drr_intensity", None) is None:
+        args.drr_intensity = phys["intensity"] if phys else d.intensity
+    if getattr(args, "bone_multiplier", None) is None:
+        args.bone_multiplier = phys["bone_multiplier"] if phys else d.bone_multiplier
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The command: returns the result document (also written to ``args.out``)."""
     from .scene import build_scene_from_config
@@ -1325,6 +1374,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = _device(args.device)
+    _physics_defaults(args)
     reg_cfg = register_config_from_args(args)
     if args.checkpoint is None and args.init_poses is None:
         raise ValueError("initial poses are needed: --checkpoint (a trained regressor) or --init-poses JSON")
@@ -1378,7 +1428,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     volume = registration_volume(scene, reg_cfg)
     setup_s = time.perf_counter() - t0
     res = register(
-        volume, scene.affine, det, images[:, None][None].to(device), pm, reg_cfg, method=cfg.data.method
+        volume,
+        scene.affine,
+        det,
+        images[:, None][None].to(device),
+        pm,
+        reg_cfg,
+        method=cfg.data.method,
+        progress=Progress("mvreg.register", getattr(args, "progress", "auto")),
     )
     doc = {
         "format": RESULT_FORMAT,
@@ -1440,7 +1497,13 @@ def _summary(doc: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Exit status 0: registered; 1: a view's registration failed (reported in the result file); 2: bad input."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    try:
+        argv = argv_with_config(parser, argv, "register")
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mvreg.register: error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         doc = run(args)
     except (FileNotFoundError, ValueError, ImportError) as exc:

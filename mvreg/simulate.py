@@ -226,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        device = torch.device(args.device)
+        from ._cli import parse_device
+
+        device = parse_device(args.device)
         if args.checkpoint:
             cfg = load_checkpoint(args.checkpoint)["config"]
         else:
@@ -275,6 +277,13 @@ def main(argv: list[str] | None = None) -> int:
                 "T_world_from_cam": T.cpu().tolist(),
                 "twists": eps[0].tolist(),
                 "degradation": asdict(deg),
+                # what the X-rays integrate, so that mvreg.register renders matching DRRs by itself
+                "physics": {
+                    "intensity": "mu",
+                    "bone_multiplier": 1.0,
+                    "mu_water_per_mm": warp_drr.MU_WATER_70KEV,
+                    "method": scene.drr.method,
+                },
             },
         )
     except (FileNotFoundError, ValueError, ImportError) as exc:

@@ -1,0 +1,127 @@
+"""Command-line plumbing shared by ``mvreg.register``, ``mvreg.evaluate`` and ``mvreg.simulate``: the
+``--device`` check, ``--config`` files and terminal progress lines."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+from typing import Any
+
+import torch
+
+__all__ = ["Progress", "argv_with_config", "parse_device"]
+
+
+def parse_device(name: str) -> torch.device:
+    """``--device`` → ``torch.device``: ``"auto"`` (CUDA if available, else CPU), ``"cpu"``, ``"cuda"`` or
+    ``"cuda:K"``; anything else, or CUDA without CUDA, is a ``ValueError`` naming the value (as ``mvreg.train``)."""
+    name = str(name).strip()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if not (name in ("cpu", "cuda") or re.fullmatch(r"cuda:\d+", name)):
+        raise ValueError(f"--device must be 'auto', 'cpu', 'cuda' or 'cuda:K', got {name!r}")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {name} requested but CUDA is not available to torch")
+    return torch.device(name)
+
+
+def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, section: str) -> list[str]:
+    """The command line with the options of a ``--config`` file (TOML, YAML or JSON) put in front of it, so
+    that precedence is defaults < config file < command line and argparse checks every value.
+
+    The file holds ``option = value`` pairs, top level or under a ``[section]`` table (``[register]``,
+    ``[evaluate]``), named like the long options with ``-`` or ``_`` (``lr_rot = 0.01``, ``images = ["a.npy",
+    "b.npy"]``, ``scales = [4, 2, 1]`` or ``"4,2,1"``, ``last_iterate = true``).
+
+    Raises:
+        ValueError: the file is missing or unreadable, or names an option the command does not have, or a
+            value of the wrong kind (a list for a one-value option, a non-boolean for a flag).
+    """
+    from .config import load_config_file
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    known, _ = pre.parse_known_args(argv)
+    if known.config is None:
+        return argv
+    path = known.config
+    data: dict[str, Any] = load_config_file(path)
+    if isinstance(data.get(section), dict):
+        data = data[section]
+    actions = {a.dest: a for a in parser._actions if a.option_strings and a.dest not in ("help", "config")}
+    front: list[str] = []
+    for key, value in data.items():
+        dest = str(key).replace("-", "_")
+        if dest not in actions:
+            raise ValueError(
+                f"{path}: {parser.prog} has no option {key!r}; options: {', '.join(sorted(actions))}"
+            )
+        action = actions[dest]
+        flag = max(action.option_strings, key=len)
+        if action.nargs == 0:  # store_true / store_const flags
+            if not isinstance(value, bool):
+                raise ValueError(f"{path}: {key} is a flag: true or false, got {value!r}")
+            if value:
+                front.append(flag)
+            continue
+        if isinstance(value, bool):
+            raise ValueError(f"{path}: {key} takes a value, not {value!r}")
+        if action.nargs in ("+", "*"):
+            values = value if isinstance(value, list) else [value]
+            front += [flag, *(str(v) for v in values)]
+        elif isinstance(value, list):
+            if action.type is not None:
+                raise ValueError(f"{path}: {key} takes one value, got the list {value!r}")
+            front += [flag, ",".join(str(v) for v in value)]  # comma lists: --scales 4,2,1
+        elif isinstance(value, dict):
+            raise ValueError(f"{path}: {key} takes a value, got a table")
+        else:
+            front += [flag, str(value)]
+    return front + argv
+
+
+class Progress:
+    """Progress lines for a long loop, at most one per ``every_s`` seconds, written only to a terminal.
+
+    Called as ``progress(done, total, similarity)`` by :func:`mvreg.register.register` after each iteration
+    (``similarity``: ``(G, N)`` tensor of the views' current similarities). ``label`` prefixes the line.
+
+    Args:
+        prog: the command's name, e.g. ``"mvreg.register"``.
+        mode: ``"auto"`` (lines only when ``stream`` is a terminal), ``"on"`` or ``"off"``.
+        stream: where lines go (default ``sys.stderr``, so the result on stdout stays clean).
+        every_s: the least time between lines, s.
+    """
+
+    def __init__(self, prog: str, mode: str = "auto", *, stream=None, every_s: float = 2.0):
+        if mode not in ("auto", "on", "off"):
+            raise ValueError(f"--progress must be auto, on or off, got {mode!r}")
+        self.prog = prog
+        self.stream = sys.stderr if stream is None else stream
+        isatty = getattr(self.stream, "isatty", None)
+        self.enabled = mode == "on" or (mode == "auto" and bool(isatty and isatty()))
+        self.every_s = every_s
+        self.label = ""
+        self._t0 = time.perf_counter()
+        self._last = -float("inf")
+
+    def message(self, text: str) -> None:
+        """One line, when enabled."""
+        if self.enabled:
+            print(f"[{self.prog}] {text}", file=self.stream, flush=True)
+
+    def __call__(self, done: int, total: int, similarity: torch.Tensor | None = None) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self._last < self.every_s and done < total:
+            return
+        self._last = now
+        text = f"{self.label + ': ' if self.label else ''}iteration {done}/{total}"
+        if similarity is not None and similarity.numel():
+            s = similarity.detach().float()
+            text += f" | similarity mean {float(s.mean()):.4f}, min {float(s.min()):.4f}"
+        self.message(f"{text} | {now - self._t0:.1f} s")

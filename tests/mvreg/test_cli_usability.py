@@ -1,0 +1,235 @@
+"""What a new user of the CLIs hits: bad --device, --figures with any matplotlib, progress lines, --config files,
+and the simulation's physics carried from mvreg.simulate to mvreg.register."""
+
+import io
+import json
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from mvreg import _cli
+from mvreg import evaluate as E
+from mvreg import register as R
+from mvreg import simulate as S
+
+
+@pytest.fixture(scope="module")
+def sim24(tmp_path_factory):
+    """mvreg.simulate's output for two 24² views of the 24³ phantom."""
+    out = tmp_path_factory.mktemp("sim24")
+    assert S.main(["--out", str(out), "--size", "24", "--phantom-shape", "24", "--seed", "3", "--clean"]) == 0
+    return out
+
+
+def _register_args(sim, out, *extra):
+    return [
+        "--images", str(sim / "view0.npy"), str(sim / "view1.npy"), "--detector", str(sim / "detector.json"),
+        "--init-poses", str(sim / "truth.json"), "--phantom-shape", "24", "--device", "cpu",
+        "--out", str(out), *extra,
+    ]  # fmt: skip
+
+
+# --- --device -------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", ["gpu", "cuda:x", "tpu", ""])
+def test_parse_device_rejects_bad_names(bad):
+    with pytest.raises(ValueError, match="--device must be 'auto', 'cpu', 'cuda' or 'cuda:K'"):
+        _cli.parse_device(bad)
+    assert _cli.parse_device("cpu") == torch.device("cpu")
+    assert _cli.parse_device("auto").type in ("cpu", "cuda")
+
+
+def test_bad_device_is_a_clear_error_in_every_cli(sim24, tmp_path, capsys):
+    assert R.main(_register_args(sim24, tmp_path / "r.json", "--device", "gpu")) == 2
+    assert "--device must be 'auto', 'cpu', 'cuda' or 'cuda:K', got 'gpu'" in capsys.readouterr().err
+    assert E.main(["--init-noise", "1,5", "--device", "gpu", "--out", str(tmp_path / "ev")]) == 2
+    assert "--device must be" in capsys.readouterr().err
+    assert S.main(["--out", str(tmp_path / "s"), "--device", "gpu"]) == 2
+    assert "--device must be" in capsys.readouterr().err
+
+
+# --- --figures: matplotlib before and after boxplot's labels= → tick_labels= ------------------------------
+
+
+class _FakeFig:
+    def tight_layout(self):
+        pass
+
+    def savefig(self, path, dpi=None):
+        Path(path).write_bytes(b"png")
+
+
+class _FakeAxes:
+    def __init__(self, keyword):
+        self.keyword, self.got = keyword, None
+
+    def set_yscale(self, *a, **k):
+        pass
+
+    def axhline(self, *a, **k):
+        pass
+
+    def set_ylabel(self, *a, **k):
+        pass
+
+
+def _fake_plt(keyword):
+    """A pyplot whose Axes.boxplot takes only ``keyword`` for the tick labels (as matplotlib < 3.9 / ≥ 3.9)."""
+    ax = _FakeAxes(keyword)
+    if keyword == "tick_labels":
+
+        def boxplot(data, *, tick_labels=None, showfliers=True):
+            ax.got = tick_labels
+    else:
+
+        def boxplot(data, *, labels=None, showfliers=True):
+            ax.got = labels
+
+    ax.boxplot = boxplot
+
+    class Plt:
+        def subplots(self, figsize=None):
+            return _FakeFig(), ax
+
+        def close(self, fig):
+            pass
+
+    return Plt(), ax
+
+
+_SUMMARY = {"methods": ["m"], "stages": ["initial", "fine"]}
+_RECORDS = [
+    {"method": "m", "stage": s, "counted": True, "mtre_3d_mm": v}
+    for s, v in (("initial", 3.0), ("fine", 0.5), ("fine", 0.4))
+]
+
+
+@pytest.mark.parametrize("keyword", ["tick_labels", "labels"])
+def test_boxplot_figure_with_old_and_new_matplotlib(keyword, tmp_path, monkeypatch):
+    import mvreg.viz
+
+    plt, ax = _fake_plt(keyword)
+    monkeypatch.setattr(mvreg.viz, "require_matplotlib", lambda: plt)
+    E._figures(tmp_path, _SUMMARY, _RECORDS)
+    assert ax.got == ["m\ninitial", "m\nfine"] and (tmp_path / "mtre_boxplot.png").is_file()
+
+
+@pytest.mark.extras
+def test_boxplot_figure_with_installed_matplotlib(tmp_path):
+    pytest.importorskip("matplotlib")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a deprecated keyword fails too
+        E._figures(tmp_path, _SUMMARY, _RECORDS)
+    assert (tmp_path / "mtre_boxplot.png").stat().st_size > 1000
+
+
+# --- progress lines -------------------------------------------------------------------------------------
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_lines_only_on_a_terminal():
+    tty, pipe = _Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        p = _cli.Progress("mvreg.x", stream=stream, every_s=0.0)
+        p.label = "pairs 1-2 of 2"
+        for i in range(1, 4):
+            p(i, 3, torch.tensor([[0.5, 0.7]]))
+    lines = tty.getvalue().splitlines()
+    assert len(lines) == 3 and lines[-1].startswith("[mvreg.x] pairs 1-2 of 2: iteration 3/3")
+    assert "similarity mean 0.6000, min 0.5000" in lines[-1]
+    assert pipe.getvalue() == ""
+    forced = io.StringIO()
+    _cli.Progress("mvreg.x", "on", stream=forced, every_s=1e9)(1, 5)  # the first line always comes
+    assert forced.getvalue().count("\n") == 1
+    with pytest.raises(ValueError, match="--progress"):
+        _cli.Progress("mvreg.x", "sometimes")
+
+
+def test_register_and_evaluate_report_progress(sim24, tmp_path, capsys):
+    args = _register_args(sim24, tmp_path / "r.json", "--iterations", "3")
+    assert R.main([*args, "--progress", "on"]) in (0, 1)
+    assert "[mvreg.register] iteration 3/3" in capsys.readouterr().err
+    assert R.main(args) in (0, 1)  # auto: captured output is not a terminal
+    assert "iteration" not in capsys.readouterr().err
+    ev = ["--init-noise", "1,5", "--pairs", "1", "--size", "24", "--phantom-shape", "24", "--iterations", "2",
+          "--device", "cpu", "--out", str(tmp_path / "ev")]  # fmt: skip
+    assert E.main([*ev, "--progress", "on"]) == 0
+    err = capsys.readouterr().err
+    assert "[mvreg.evaluate] pairs 1-1 of 1: iteration 2/2" in err and "CT1 perturbed truth" in err
+
+
+# --- --config -------------------------------------------------------------------------------------------
+
+
+def test_register_config_file_and_precedence(sim24, tmp_path, capsys):
+    cfg = tmp_path / "reg.toml"
+    cfg.write_text(
+        "[register]\n"
+        f'images = ["{sim24 / "view0.npy"}", "{sim24 / "view1.npy"}"]\n'
+        f'detector = "{sim24 / "detector.json"}"\n'
+        f'init_poses = "{sim24 / "truth.json"}"\n'
+        "phantom-shape = 24\niterations = 4\nlr_rot = 0.002\nscales = [2, 1]\nlast_iterate = true\n"
+        'device = "cpu"\n'
+    )
+    out = tmp_path / "r.json"
+    assert R.main(["--config", str(cfg), "--iterations", "2", "--out", str(out)]) in (0, 1)
+    doc = json.loads(out.read_text())
+    c = doc["config"]
+    assert c["iterations"] == 2 and c["lr_rot"] == 0.002 and c["scales"] == [2, 1]  # the command line wins
+    assert c["return_best"] is False and len(doc["trajectory"]["similarity"]) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text("iterationz = 3\n")
+    assert R.main(["--config", str(bad)]) == 2
+    assert "has no option 'iterationz'" in capsys.readouterr().err
+    bad.write_text("last_iterate = 3\n")
+    assert R.main(["--config", str(bad)]) == 2
+    assert "is a flag" in capsys.readouterr().err
+    assert R.main(["--config", str(tmp_path / "none.toml")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_evaluate_config_file(tmp_path):
+    cfg = tmp_path / "ev.json"
+    out = tmp_path / "ev"
+    cfg.write_text(json.dumps({
+        "init_noise": "1,5", "pairs": 1, "size": 24, "phantom_shape": 24, "iterations": 3, "device": "cpu",
+        "out": str(out),
+    }))  # fmt: skip
+    assert E.main(["--config", str(cfg)]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["pairs"] == 1 and doc["register"]["iterations"] == 3
+
+
+# --- the simulation's physics ---------------------------------------------------------------------------
+
+
+def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
+    truth = json.loads((sim24 / "truth.json").read_text())
+    assert truth["physics"]["intensity"] == "mu" and truth["physics"]["bone_multiplier"] == 1.0
+    out = tmp_path / "r.json"
+    assert R.main(_register_args(sim24, out, "--iterations", "1")) in (0, 1)
+    c = json.loads(out.read_text())["config"]
+    assert (c["intensity"], c["bone_multiplier"]) == ("mu", 1.0)
+    # given options win over the record
+    assert R.main(_register_args(sim24, out, "--iterations", "1", "--bone-multiplier", "2")) in (0, 1)
+    c = json.loads(out.read_text())["config"]
+    assert (c["intensity"], c["bone_multiplier"]) == ("mu", 2.0)
+    # poses without a physics record: the paper's DRRs (DiffDRR density, bone x 2.5)
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps({"T_world_from_cam": truth["T_world_from_cam"]}))
+    args = _register_args(sim24, out, "--iterations", "1")
+    args[args.index("--init-poses") + 1] = str(bare)
+    assert R.main(args) in (0, 1)
+    c = json.loads(out.read_text())["config"]
+    assert (c["intensity"], c["bone_multiplier"]) == ("diffdrr", 2.5)
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"T_world_from_cam": truth["T_world_from_cam"], "physics": {"intensity": "x"}}))
+    args[args.index("--init-poses") + 1] = str(broken)
+    assert R.main(args) == 2
