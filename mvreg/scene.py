@@ -237,7 +237,7 @@ def build_scene(
         hu, affine, marks, world = spec.hu, spec.affine, spec.landmarks, "LPS"
         source = f"DeepFluoro {spec.name} (specimen {spec.number})"
         if landmarks is not None:
-            marks = load_landmarks(landmarks)
+            marks = load_landmarks(landmarks, world=world)
     elif volume is None:
         ph = make_phantom(
             tuple(phantom_shape), fov_mm=tuple(phantom_fov_mm), seed=int(phantom_seed), device=device
@@ -250,11 +250,11 @@ def build_scene(
             f"phantom seed {phantom_seed}",
         )
         if landmarks is not None:
-            marks = load_landmarks(landmarks)
+            marks = load_landmarks(landmarks, world=world)
     else:
         hu, affine = load_ct(volume)
         source = str(volume)
-        marks = load_landmarks(landmarks) if landmarks is not None else None
+        marks = load_landmarks(landmarks, world=world) if landmarks is not None else None
     if marks is not None:
         validate_landmarks(marks, tuple(hu.shape), affine, source=str(landmarks or "phantom landmarks"))
         names = [n for n in DEEPFLUORO_LANDMARKS if n in marks] + [

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvreg.data import load_landmarks, validate_landmarks
+from mvreg.data import DEEPFLUORO_LANDMARKS, load_landmarks, validate_landmarks
 from mvreg.data.nifti import load_ct
 
 AFFINE = np.array([[2.0, 0, 0, -16.0], [0, 2.0, 0, -16.0], [0, 0, 3.0, 10.0], [0, 0, 0, 1]])
@@ -64,7 +64,8 @@ def test_landmark_errors(tmp_path):
     p = tmp_path / "lm.csv"
     p.write_text("FH-l,1,2,3\nFEMUR-X,1,2,3\n")
     with pytest.raises(ValueError, match="unknown landmark 'FEMUR-X'"):
-        load_landmarks(p)
+        load_landmarks(p, names=DEEPFLUORO_LANDMARKS)
+    assert list(load_landmarks(p)) == ["FH-l", "FEMUR-X"]  # any names by default
     p.write_text("FH-l,1,2\n")
     with pytest.raises(ValueError, match="name,x,y,z"):
         load_landmarks(p)

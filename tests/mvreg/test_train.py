@@ -155,9 +155,9 @@ def test_cli_errors_before_training(tmp_path, capsys):
     assert main([*TINY, "--volume", str(tmp_path / "nan.nii.gz"), "--out", str(tmp_path / "y")]) == 2
     assert "NaN" in capsys.readouterr().err
     lm = tmp_path / "lm.csv"
-    lm.write_text("FH-l,0,0,0\nNOSE-TIP,1,1,1\n")
+    lm.write_text("FH-l,0,0,0\nNOSE-TIP,1,1,900\n")  # any names; the error names the one outside
     assert main([*TINY, "--landmarks", str(lm), "--out", str(tmp_path / "z")]) == 2
-    assert "unknown landmark 'NOSE-TIP'" in capsys.readouterr().err
+    assert "NOSE-TIP [1.0, 1.0, 900.0]" in capsys.readouterr().err
     lm.write_text("FH-l,0,0,900\n")
     assert main([*TINY, "--landmarks", str(lm), "--out", str(tmp_path / "z")]) == 2
     assert "outside the volume" in capsys.readouterr().err
