@@ -61,11 +61,14 @@ class DataConfig:
     """Where the CT comes from and how DRRs are made from it.
 
     Attributes:
-        volume: a NIfTI CT (HU); ``None`` uses the built-in phantom.
-        landmarks: CSV / JSON landmarks (world mm) for the validation mTRE; the phantom has its own. Without
-            any, mTRE uses the 8 corners of the central half of the volume.
-        world: world axes of the CT file (``"RAS"`` for NIfTI, ``"LPS"`` for DICOM-derived data); used to
-            build the PA reference view.
+        volume: a CT (HU): NIfTI, or with the ``formats`` extra a DICOM series folder, NRRD or MHA / MHD
+            (:func:`mvreg.data.load_ct`); ``None`` uses the built-in phantom.
+        landmarks: landmarks (world mm) for the validation mTRE — CSV, JSON or 3D Slicer markups (``.mrk.json``,
+            ``.fcsv``), any names (:func:`mvreg.data.load_landmarks`); the phantom has its own. Without any, mTRE
+            uses the 8 corners of the central half of the volume.
+        world: world axes of the CT's affine: ``"RAS"`` for every CT file ``load_ct`` reads (ITK's LPS formats
+            are converted to RAS on loading); used to build the PA reference view and to convert landmark
+            files that state the other frame.
         phantom_shape: phantom voxels (X, Y, Z).
         phantom_fov_mm: phantom extent (mm).
         phantom_seed: phantom anatomy seed.

@@ -181,7 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--volume",
         metavar="PATH",
-        help="NIfTI CT in HU (or a DeepFluoro .h5 file with --specimen) to train on instead of the built-in phantom",
+        help="CT in HU to train on instead of the built-in phantom: NIfTI; with the formats extra a DICOM series "
+        "folder, NRRD, MHA / MHD; or a DeepFluoro .h5 file with --specimen",
     )
     p.add_argument(
         "--specimen",

@@ -1,6 +1,8 @@
-"""Data sources for training and evaluation: the built-in phantom, NIfTI CTs and landmark files."""
+"""Data sources for training and evaluation: the built-in phantom, CTs (NIfTI, DICOM series, NRRD, MHA / MHD)
+and landmark files (CSV, JSON, 3D Slicer markups)."""
 
 from .landmarks import DEEPFLUORO_LANDMARKS, load_landmarks, validate_landmarks
+from .nifti import load_ct
 from .phantom import Phantom, make_phantom
 
-__all__ = ["DEEPFLUORO_LANDMARKS", "Phantom", "load_landmarks", "make_phantom", "validate_landmarks"]
+__all__ = ["DEEPFLUORO_LANDMARKS", "Phantom", "load_ct", "load_landmarks", "make_phantom", "validate_landmarks"]

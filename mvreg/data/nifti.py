@@ -1,4 +1,5 @@
-"""NIfTI CT volumes (through ``warp_drr.io``), validated before any training starts."""
+"""CT volumes — NIfTI (through ``warp_drr.io``), DICOM series, NRRD, MHA / MHD (through SimpleITK, :mod:`.ct`) —
+validated before any training starts."""
 
 from __future__ import annotations
 
@@ -10,33 +11,42 @@ __all__ = ["load_ct"]
 
 
 def load_ct(path) -> tuple[torch.Tensor, torch.Tensor]:
-    """Load a CT in Hounsfield units from a NIfTI file (``.nii`` / ``.nii.gz``).
+    """Load a CT in Hounsfield units: NIfTI (``.nii`` / ``.nii.gz``, nibabel), or with the ``formats`` extra
+    (SimpleITK) a DICOM series folder, NRRD (``.nrrd`` / ``.nhdr``) or MetaImage (``.mha`` / ``.mhd``).
 
     Args:
-        path: the file.
+        path: the file, or the folder of one DICOM series.
 
     Returns:
         ``hu``: ``(X, Y, Z)`` float32 tensor (HU, scaling from the header applied); ``affine``: ``(4, 4)``
-        float64 voxel → world (mm, the file's RAS+ frame, never re-centred).
+        float64 voxel → world (mm, RAS+ for every format: NIfTI's own frame, ITK's LPS+ converted by
+        ``diag(−1, −1, 1, 1)``; never re-centred).
 
     Raises:
-        FileNotFoundError: the file does not exist.
-        ValueError: the file cannot be read as NIfTI, is not 3-D, is empty, holds NaN / Inf, is constant, or its
-            affine is singular.
+        FileNotFoundError: the path does not exist.
+        ImportError: a non-NIfTI format without SimpleITK (names the extra).
+        ValueError: an unknown format, or the file cannot be read, is not 3-D, is empty, holds NaN / Inf, is
+            constant, or its affine is singular.
     """
+    from .ct import ct_format, read_itk
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"CT volume not found: {path}")
-    if not path.is_file():
-        raise ValueError(f"CT volume path is not a file: {path}")
-    from warp_drr import io as drr_io  # lazy: importing warp_drr initialises Warp
+    kind = ct_format(path)
+    if kind == "nifti":
+        if not path.is_file():
+            raise ValueError(f"CT volume path is not a file: {path}")
+        from warp_drr import io as drr_io  # lazy: importing warp_drr initialises Warp
 
-    try:
-        hu, affine = drr_io.load_nifti(path)
-    except (FileNotFoundError, ValueError):
-        raise
-    except Exception as exc:  # nibabel raises many types for corrupt files
-        raise ValueError(f"could not read CT volume {path}: {exc}") from exc
+        try:
+            hu, affine = drr_io.load_nifti(path)
+        except (FileNotFoundError, ValueError):
+            raise
+        except Exception as exc:  # nibabel raises many types for corrupt files
+            raise ValueError(f"could not read CT volume {path}: {exc}") from exc
+    else:
+        hu, affine = read_itk(path)
     if not torch.isfinite(hu).all():
         raise ValueError(f"CT volume {path} contains NaN or Inf")
     if hu.ndim != 3 or min(hu.shape) < 2:
