@@ -1,4 +1,4 @@
-"""Every ```python block in the README and docs/warp_drr.md runs as written."""
+"""Every ```python block in the README, docs/warp_drr.md, docs/conventions.md and docs/registration.md runs as written."""
 
 import re
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", ROOT / "docs" / "warp_drr.md"]
+DOCS = [ROOT / "README.md", ROOT / "docs" / "warp_drr.md", ROOT / "docs" / "conventions.md", ROOT / "docs" / "registration.md"]
 BLOCKS = [
     pytest.param(block, id=f"{path.name}-{i}")
     for path in DOCS
