@@ -1103,13 +1103,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint", metavar="PT", help="mvreg.train model.pt / last.pt: the coarse poses (and CT)"
     )
     src.add_argument(
+        "--init-from-dicom",
+        action="store_true",
+        help="initial poses from the DICOM X-rays' C-arm tags (positioner angles, source-patient distance); "
+        "convention in mvreg.carm",
+    )
+    src.add_argument(
+        "--isocenter", metavar="X,Y,Z", help="with --init-from-dicom: the C-arm isocentre, world mm (default: CT centre)"
+    )
+    src.add_argument(
         "--init-poses",
         metavar="JSON",
         help="initial T_world_from_cam per view (mvreg.simulate / register JSON)",
     )
     ct = p.add_argument_group("CT (default: the checkpoint's, else the built-in phantom)")
     ct.add_argument(
-        "--volume", metavar="PATH", help="NIfTI CT in HU, or a DeepFluoro .h5 file (with --specimen)"
+        "--volume", metavar="PATH", help="CT in HU: NIfTI, or with the formats extra a DICOM series folder, NRRD, MHA / MHD; or a DeepFluoro .h5 file (with --specimen)"
     )
     ct.add_argument("--specimen", metavar="ID", help="DeepFluoro specimen: paper number 1-6 or group name")
     ct.add_argument(
@@ -1336,6 +1345,28 @@ def _errors_json(T_true, T_est, scene, detector) -> list[dict[str, float]]:
     return [{k: float(v[i]) for k, v in e.items()} for i in range(T_true.shape[0])]
 
 
+def _poses_from_dicom(args, scene) -> torch.Tensor:
+    """``--init-from-dicom``: each image's pose ``(N, 4, 4)`` from its C-arm tags (:mod:`mvreg.carm`), about
+    ``--isocenter`` (world mm) or the CT centre."""
+    from .carm import carm_from_dicom, pose_from_carm
+
+    if args.projections is not None or not args.images:
+        raise ValueError("--init-from-dicom needs the X-rays as DICOM files (--images a.dcm b.dcm)")
+    if args.isocenter is not None:
+        try:
+            iso = torch.tensor([float(v) for v in args.isocenter.split(",")], dtype=torch.float64)
+            assert iso.shape == (3,) and torch.isfinite(iso).all()
+        except (ValueError, AssertionError):
+            raise ValueError(f"--isocenter must be X,Y,Z (world mm), got {args.isocenter!r}") from None
+    else:
+        iso = _volume_box(tuple(scene.hu.shape), scene.affine)[0].double().cpu()
+    poses = []
+    for f in args.images:
+        g = carm_from_dicom(f)
+        poses.append(pose_from_carm(g["primary_deg"], g["secondary_deg"], g["sod_mm"], iso, world=scene.world))
+    return torch.stack(poses)
+
+
 def simulation_physics(path) -> dict[str, Any] | None:
     """The ``"physics"`` record of an ``mvreg.simulate`` ``truth.json`` (``{"intensity": "mu",
     "bone_multiplier": 1.0, ...}``: what its X-rays integrate), or ``None`` when the file has none."""
@@ -1376,8 +1407,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     device = _device(args.device)
     _physics_defaults(args)
     reg_cfg = register_config_from_args(args)
-    if args.checkpoint is None and args.init_poses is None:
-        raise ValueError("initial poses are needed: --checkpoint (a trained regressor) or --init-poses JSON")
+    init_dicom = getattr(args, "init_from_dicom", False)
+    if args.checkpoint is None and args.init_poses is None and not init_dicom:
+        raise ValueError(
+            "initial poses are needed: --checkpoint (a trained regressor), --init-poses JSON or --init-from-dicom"
+        )
+    if init_dicom and args.init_poses is not None:
+        raise ValueError("give either --init-poses or --init-from-dicom, not both")
     ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
     cfg = _scene_config(args, ckpt)
     t0 = time.perf_counter()
@@ -1400,6 +1436,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         T0 = scene.poses(eps_in.to(device)).reshape(N, 4, 4).cpu().double()
     if args.init_poses is not None:
         T0 = read_poses(args.init_poses, N)
+        eps_hat = None
+    if init_dicom:
+        T0 = _poses_from_dicom(args, scene)
         eps_hat = None
     center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
     A = scene.T_world_from_iso.cpu()
@@ -1455,6 +1494,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "load_s": setup_s,
         **res.group_json(0, names),
     }
+    if init_dicom:
+        doc["initialisation"] = "DICOM C-arm tags (mvreg.carm)"
     if eps_hat is not None:
         for i, v in enumerate(doc["views"]):
             v["twist_regressor"] = eps_hat[i].tolist()
