@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from . import se3
+from ._cli import Progress, argv_with_config
 from .preprocess import border_mask, check_image, resize, resize_detector
 
 __all__ = [
@@ -678,6 +679,7 @@ def register(
     cfg: RegisterConfig | None = None,
     *,
     method: str = "siddon",
+    progress=None,
 ) -> RegistrationResult:
     """Fine registration of ``G`` groups of ``N`` views.
 
@@ -692,6 +694,9 @@ def register(
             tied models by autograd.
         cfg: :class:`RegisterConfig` (default: the paper's).
         method: renderer, ``"siddon"`` or ``"trilinear"``.
+        progress: ``None``, or a callable ``progress(done, total, similarity)`` called after every iteration
+            with the iterations done, their planned total and the ``(G, N)`` similarities of that iteration
+            (e.g. :class:`mvreg._cli.Progress`, which prints a line now and then on a terminal).
 
     Returns:
         :class:`RegistrationResult`.
@@ -757,6 +762,7 @@ def register(
     setup_s = time.perf_counter() - t_setup
     t0 = time.perf_counter()
     global_it = 0
+    total_its = sum(n for *_, n, _ in levels)
     for level, (drr, sim_fn, n_it, factor) in enumerate(levels):
         # Every scale starts a fresh optimiser (moments, schedule, plateau counters), as xvr does.
         m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
@@ -815,6 +821,8 @@ def register(
                     pose_log.append(T.detach())
                     pose_its.append(global_it)
             global_it += 1
+            if progress is not None:
+                progress(global_it, total_its, s)
             if (it + 1) % cfg.check_every == 0 or it == n_it - 1:
                 finite = torch.isfinite(steps.state).flatten(1).all(1)
                 if not bool(finite.all()):
@@ -1137,13 +1145,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint", metavar="PT", help="mvreg.train model.pt / last.pt: the coarse poses (and CT)"
     )
     src.add_argument(
+        "--init-from-dicom",
+        action="store_true",
+        help="initial poses from the DICOM X-rays' C-arm tags (positioner angles, source-patient distance); "
+        "convention in mvreg.carm",
+    )
+    src.add_argument(
+        "--isocenter", metavar="X,Y,Z", help="with --init-from-dicom: the C-arm isocentre, world mm (default: CT centre)"
+    )
+    src.add_argument(
         "--init-poses",
         metavar="JSON",
         help="initial T_world_from_cam per view (mvreg.simulate / register JSON)",
     )
     ct = p.add_argument_group("CT (default: the checkpoint's, else the built-in phantom)")
     ct.add_argument(
-        "--volume", metavar="PATH", help="NIfTI CT in HU, or a DeepFluoro .h5 file (with --specimen)"
+        "--volume", metavar="PATH", help="CT in HU: NIfTI, or with the formats extra a DICOM series folder, NRRD, MHA / MHD; or a DeepFluoro .h5 file (with --specimen)"
     )
     ct.add_argument("--specimen", metavar="ID", help="DeepFluoro specimen: paper number 1-6 or group name")
     ct.add_argument(
@@ -1203,6 +1220,20 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     out.add_argument("--method", choices=("siddon", "trilinear"), help="renderer (default: the checkpoint's)")
     out.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    out.add_argument(
+        "--progress",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="progress lines on stderr (auto: only on a terminal)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML, YAML or JSON file of options (option = value, top level or under [register]); "
+        "options given on the command line win",
+    )
+    # Unset unless given: by default the DRR matches the physics a simulation's truth.json records.
+    p.set_defaults(drr_intensity=None, bone_multiplier=None)
     return p
 
 
@@ -1249,12 +1280,9 @@ def _read_twists(path, n_views: int) -> torch.Tensor:
 
 
 def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name} requested but CUDA is not available to torch")
-    return device
+    from ._cli import parse_device
+
+    return parse_device(name)
 
 
 def _scene_config(args, ckpt):
@@ -1360,6 +1388,58 @@ def _errors_json(T_true, T_est, scene, detector) -> list[dict[str, float]]:
     return [{k: float(v[i]) for k, v in e.items()} for i in range(T_true.shape[0])]
 
 
+def _poses_from_dicom(args, scene) -> torch.Tensor:
+    """``--init-from-dicom``: each image's pose ``(N, 4, 4)`` from its C-arm tags (:mod:`mvreg.carm`), about
+    ``--isocenter`` (world mm) or the CT centre."""
+    from .carm import carm_from_dicom, pose_from_carm
+
+    if args.projections is not None or not args.images:
+        raise ValueError("--init-from-dicom needs the X-rays as DICOM files (--images a.dcm b.dcm)")
+    if args.isocenter is not None:
+        try:
+            iso = torch.tensor([float(v) for v in args.isocenter.split(",")], dtype=torch.float64)
+            assert iso.shape == (3,) and torch.isfinite(iso).all()
+        except (ValueError, AssertionError):
+            raise ValueError(f"--isocenter must be X,Y,Z (world mm), got {args.isocenter!r}") from None
+    else:
+        iso = _volume_box(tuple(scene.hu.shape), scene.affine)[0].double().cpu()
+    poses = []
+    for f in args.images:
+        g = carm_from_dicom(f)
+        poses.append(pose_from_carm(g["primary_deg"], g["secondary_deg"], g["sod_mm"], iso, world=scene.world))
+    return torch.stack(poses)
+
+
+def simulation_physics(path) -> dict[str, Any] | None:
+    """The ``"physics"`` record of an ``mvreg.simulate`` ``truth.json`` (``{"intensity": "mu",
+    "bone_multiplier": 1.0, ...}``: what its X-rays integrate), or ``None`` when the file has none."""
+    data = _read_json(path, "poses file")
+    phys = data.get("physics") if isinstance(data, dict) else None
+    if phys is None:
+        return None
+    if not isinstance(phys, dict) or phys.get("intensity") not in ("diffdrr", "mu"):
+        raise ValueError(f"{path}: 'physics' must name an intensity 'diffdrr' or 'mu', got {phys!r}")
+    try:
+        phys["bone_multiplier"] = float(phys.get("bone_multiplier", 1.0))
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: physics.bone_multiplier must be a number, got {phys!r}") from None
+    return phys
+
+
+def _physics_defaults(args: argparse.Namespace) -> None:
+    """Fill an unset ``--drr-intensity`` / ``--bone-multiplier``: from the simulation's physics recorded in the
+    ``--init-poses`` or ``--true-poses`` file, else the paper's defaults (DiffDRR density, bone × 2.5)."""
+    phys = None
+    for path in (getattr(args, "init_poses", None), getattr(args, "true_poses", None)):
+        if path is not None and phys is None:
+            phys = simulation_physics(path)
+    d = RegisterConfig()
+    if getattr(args, "drr_intensity", None) is None:
+        args.drr_intensity = phys["intensity"] if phys else d.intensity
+    if getattr(args, "bone_multiplier", None) is None:
+        args.bone_multiplier = phys["bone_multiplier"] if phys else d.bone_multiplier
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The command: returns the result document (also written to ``args.out``)."""
     from .scene import build_scene_from_config
@@ -1368,9 +1448,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = _device(args.device)
+    _physics_defaults(args)
     reg_cfg = register_config_from_args(args)
-    if args.checkpoint is None and args.init_poses is None:
-        raise ValueError("initial poses are needed: --checkpoint (a trained regressor) or --init-poses JSON")
+    init_dicom = getattr(args, "init_from_dicom", False)
+    if args.checkpoint is None and args.init_poses is None and not init_dicom:
+        raise ValueError(
+            "initial poses are needed: --checkpoint (a trained regressor), --init-poses JSON or --init-from-dicom"
+        )
+    if init_dicom and args.init_poses is not None:
+        raise ValueError("give either --init-poses or --init-from-dicom, not both")
     ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
     cfg = _scene_config(args, ckpt)
     t0 = time.perf_counter()
@@ -1393,6 +1479,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         T0 = scene.poses(eps_in.to(device)).reshape(N, 4, 4).cpu().double()
     if args.init_poses is not None:
         T0 = read_poses(args.init_poses, N)
+        eps_hat = None
+    if init_dicom:
+        T0 = _poses_from_dicom(args, scene)
         eps_hat = None
     center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
     A = scene.T_world_from_iso.cpu()
@@ -1421,7 +1510,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     volume = registration_volume(scene, reg_cfg)
     setup_s = time.perf_counter() - t0
     res = register(
-        volume, scene.affine, det, images[:, None][None].to(device), pm, reg_cfg, method=cfg.data.method
+        volume,
+        scene.affine,
+        det,
+        images[:, None][None].to(device),
+        pm,
+        reg_cfg,
+        method=cfg.data.method,
+        progress=Progress("mvreg.register", getattr(args, "progress", "auto")),
     )
     doc = {
         "format": RESULT_FORMAT,
@@ -1443,6 +1539,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "load_s": setup_s,
         **res.group_json(0, names),
     }
+    if init_dicom:
+        doc["initialisation"] = "DICOM C-arm tags (mvreg.carm)"
     if eps_hat is not None:
         for i, v in enumerate(doc["views"]):
             v["twist_regressor"] = eps_hat[i].tolist()
@@ -1486,7 +1584,13 @@ def _summary(doc: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Exit status 0: registered; 1: a view's registration failed (reported in the result file); 2: bad input."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    try:
+        argv = argv_with_config(parser, argv, "register")
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mvreg.register: error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         doc = run(args)
     except (FileNotFoundError, ValueError, ImportError) as exc:
