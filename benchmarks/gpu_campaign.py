@@ -428,7 +428,7 @@ def _targets(results: dict) -> list[dict]:
     comps = _comparisons(results)
     size, batch = 256, 8
     for mode, need in (("forward", 150.0), ("forward+backward", 100.0)):
-        c = _find(comps, method="siddon", size=size, batch=batch, mode=mode, dtype="float32")
+        c = _find(comps, renderer="warp_drr", method="siddon", size=size, batch=batch, mode=mode, dtype="float32")
         sp = c.get("speedup") if c else None
         out.append(_target(f"Siddon {size}² batch {batch} {mode}: DiffDRR time / warp_drr time",
                            None if sp is None else round(sp, 1), f">= {need:g}x",
@@ -443,7 +443,8 @@ def _targets(results: dict) -> list[dict]:
                            None if not ff else round(1 / ff, 2), "<= 1.5", None if not ff else 1 / ff <= 1.5,
                            "floor = batch x volume bytes / measured copy bandwidth"))
     for s, b in ((512, 8), (1536, 1)):
-        c = _find(comps, method="siddon", size=s, batch=b, mode="forward+backward", dtype="float32")
+        c = _find(comps, renderer="warp_drr", method="siddon", size=s, batch=b, mode="forward+backward",
+                  dtype="float32")
         st = c.get("warp_status") if c else None
         out.append(_target(f"Siddon {s}² batch {b} forward+backward runs", st, "ok",
                            None if st is None else st == "ok",

@@ -166,7 +166,7 @@ def campaign():
 
 def _comparison(mode, speedup, memory_ratio, floor_fraction, size=256, batch=8):
     return {
-        "method": "siddon", "size": size, "batch": batch, "mode": mode, "dtype": "float32",
+        "renderer": "warp_drr", "method": "siddon", "size": size, "batch": batch, "mode": mode, "dtype": "float32",
         "speedup": speedup, "memory_ratio": memory_ratio, "warp_floor_fraction": floor_fraction,
         "warp_status": "ok", "diffdrr_status": "ok", "warp_median_ms": 1.0, "diffdrr_median_ms": speedup,
     }
