@@ -205,6 +205,14 @@ def parse_junit(path: Path) -> list[dict]:
     return out
 
 
+def _git_commit() -> str | None:
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False)
+    except OSError:
+        return None
+    return r.stdout.strip() or None
+
+
 def _environment() -> dict:
     env: dict = {"python": platform.python_version()}
     try:
@@ -599,6 +607,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", type=_csv, default=None, help="comma list of steps to run")
     p.add_argument("--skip", type=_csv, default=[], help="comma list of steps to leave out")
     p.add_argument("--pairs", type=int, default=50, help="simulated pairs for mvreg.evaluate")
+    p.add_argument("--commit", default=None,
+                   help="the commit measured, recorded where the checkout has no git metadata (a copied tree)")
     p.add_argument("--rehearsal", action="store_true",
                    help="tiny sizes everywhere (for a CPU rehearsal of the whole campaign in a minute or two)")
     return p
@@ -618,11 +628,12 @@ def main(argv=None) -> int:
     ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs)
     campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
-                "budget_s": args.budget_s, "device": args.device, "rehearsal": args.rehearsal, "steps": steps,
+                "budget_s": args.budget_s, "device": args.device, "commit": args.commit or _git_commit(), "rehearsal": args.rehearsal, "steps": steps,
                 "done": {}, "targets": []}
     summary = out / "summary.md"
     summary.unlink(missing_ok=True)
-    append_atomic(summary, f"# GPU campaign\n\n`{campaign['command']}` · started {campaign['created']} · budget "
+    append_atomic(summary, f"# GPU campaign\n\n`{campaign['command']}` · commit {campaign['commit']} · started "
+                           f"{campaign['created']} · budget "
                            f"{args.budget_s:.0f} s · steps {', '.join(steps)}\n")
     write_json_atomic(out / "campaign.json", campaign)
     carry = 0.0
@@ -639,6 +650,8 @@ def main(argv=None) -> int:
         t_step = time.monotonic()
         try:
             rec = STEP_FUNCS[name](ctx, deadline)
+            if name == "cuda_tests" and campaign["commit"]:
+                rec["environment"]["commit"] = rec["environment"].get("commit") or campaign["commit"]
             statuses = {c["status"] for c in rec.get("commands", [])}
             rec["status"] = "ok" if statuses <= {"ok"} and statuses else (
                 "not run" if statuses <= {"not run"} else "partial")
