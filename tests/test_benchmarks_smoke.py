@@ -152,3 +152,24 @@ def test_drr_speed_records_oom_per_configuration(drr_speed, tmp_path, monkeypatc
         (2, "forward+backward"): "OOM",
     }
     assert all(r["median_ms"] is None for r in rows if r["status"] == "OOM")
+
+
+@pytest.mark.parametrize("method", ["siddon", "trilinear"])
+def test_project_row_renders_the_module_image(drr_speed, method):
+    """The project() row times the same rays, method and sampling as the module row."""
+    import numpy as np
+    import torch
+
+    args = drr_speed.build_parser().parse_args(
+        ["--device", "cpu", "--synthetic", "--volume-shape", "24,20,16", "--volume-spacing", "8,8,8"]
+    )
+    drr_speed._finish_args(args)
+    wl = drr_speed.load_workload(args)
+    E = drr_speed.diffdrr_poses(2, args.sdr, 0, 5.0, 10.0)
+    cfg = (wl, torch.device("cpu"), 12, 40.0, args.sdd, method, torch.float32, 2.0)
+    module, project = drr_speed.WarpRenderer(*cfg), drr_speed.ProjectRenderer(*cfg)
+    with torch.no_grad():
+        a = module.render(module.pose(E))
+        b = project.render(project.pose(E))
+    assert a.shape == b.shape == (2, 1, 12, 12) and float(a.abs().max()) > 0
+    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=1e-5 * float(a.abs().max()))
