@@ -467,7 +467,7 @@ def load_config_file(path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     suffix = path.suffix.lower()
-    text = path.read_text()
+    text = path.read_text(encoding="utf-8")
     try:
         if suffix == ".toml":
             try:

@@ -761,7 +761,7 @@ def run(args) -> dict[str, Any]:
 
 def _write_text_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
+    tmp.write_text(text, encoding="utf-8")  # tables hold non-ASCII (±, —): never the locale's codec
     os.replace(tmp, path)
 
 
@@ -805,6 +805,8 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError, ImportError) as exc:
         print(f"mvreg.evaluate: error: {exc}", file=sys.stderr)
         return 2
+    if hasattr(sys.stdout, "reconfigure"):  # a C locale's stdout is ASCII; the tables hold ± and —
+        sys.stdout.reconfigure(errors="replace")
     print(doc["tables_markdown"])
     print(f"[mvreg.evaluate] wrote {Path(args.out) / 'results.json'} and tables.md ({doc['wall_s']:.0f} s)")
     return 0

@@ -56,7 +56,7 @@ def _frame(value, path: Path, what: str) -> str:
 
 
 def _read_json(path: Path) -> tuple[list[tuple[str, object]], str | None]:
-    data = json.loads(path.read_text())
+    data = json.loads(path.read_text(encoding="utf-8"))
     frame = None
     if isinstance(data, dict) and "markups" in data:
         return _read_slicer_json(path, data)
@@ -123,7 +123,7 @@ def _read_fcsv(path: Path) -> tuple[list[tuple[str, object]], str]:
     """3D Slicer fiducial CSV (``.fcsv``): ``# CoordinateSystem = LPS | RAS | 0 (RAS) | 1 (LPS)`` (RAS when
     absent, as files before Slicer 4.11), columns by the ``# columns =`` header (Slicer's order when absent)."""
     frame, columns, out = "RAS", None, []
-    with path.open(newline="") as f:
+    with path.open(newline="", encoding="utf-8") as f:
         lines = f.read().splitlines()
     body = []
     for line in lines:
@@ -154,7 +154,7 @@ def _read_fcsv(path: Path) -> tuple[list[tuple[str, object]], str]:
 
 def _read_csv(path: Path) -> tuple[list[tuple[str, object]], str | None]:
     frame = None
-    with path.open(newline="") as f:
+    with path.open(newline="", encoding="utf-8") as f:
         text = f.read().splitlines()
     for line in text:  # an optional '# coordinate system = LPS' comment states the points' frame
         m = re.match(r"\s*#\s*coordinate[ _]?system\s*[=:]\s*(\S+)", line, re.I)

@@ -233,3 +233,19 @@ def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
     broken.write_text(json.dumps({"T_world_from_cam": truth["T_world_from_cam"], "physics": {"intensity": "x"}}))
     args[args.index("--init-poses") + 1] = str(broken)
     assert R.main(args) == 2
+
+
+def test_evaluate_writes_its_tables_under_an_ascii_locale(tmp_path):
+    """tables.md holds ± and —: it must be written as UTF-8 whatever the locale (a C locale's codec is ASCII)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C", "PYTHONUTF8": "0", "PYTHONCOERCECLOCALE": "0",
+           "PYTHONPATH": str(Path(__file__).resolve().parents[2])}  # fmt: skip
+    out = tmp_path / "ev"
+    cmd = [sys.executable, "-m", "mvreg.evaluate", "--init-noise", "1,5", "--pairs", "1", "--size", "16",
+           "--phantom-shape", "16", "--iterations", "1", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, encoding="utf-8", errors="replace")
+    assert proc.returncode == 0, proc.stderr
+    assert "±" in (out / "tables.md").read_text(encoding="utf-8")
