@@ -175,8 +175,8 @@ def test_register_config_file_and_precedence(sim24, tmp_path, capsys):
         f'images = ["{sim24 / "view0.npy"}", "{sim24 / "view1.npy"}"]\n'
         f'detector = "{sim24 / "detector.json"}"\n'
         f'init_poses = "{sim24 / "truth.json"}"\n'
-        "phantom-shape = 24\niterations = 4\nlr_rot = 0.002\nscales = [2, 1]\nlast_iterate = true\n"
-        'device = "cpu"\n'
+        "phantom-shape = 24\niterations = 4\nlr_rot = 0.002\nscales = [2, 1]\nreturn_iterate = \"last\"\n"
+        'device = "cpu"\nno_log = true\n'
     )
     out = tmp_path / "r.json"
     assert R.main(["--config", str(cfg), "--iterations", "2", "--out", str(out)]) in (0, 1)
@@ -188,7 +188,7 @@ def test_register_config_file_and_precedence(sim24, tmp_path, capsys):
     bad.write_text("iterationz = 3\n")
     assert R.main(["--config", str(bad)]) == 2
     assert "has no option 'iterationz'" in capsys.readouterr().err
-    bad.write_text("last_iterate = 3\n")
+    bad.write_text("no_log = 3\n")
     assert R.main(["--config", str(bad)]) == 2
     assert "is a flag" in capsys.readouterr().err
     assert R.main(["--config", str(tmp_path / "none.toml")]) == 2
