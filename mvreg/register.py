@@ -1124,8 +1124,9 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         **given,
         border=args.border,
         mode=args.mode,
-        intensity=args.drr_intensity,
-        bone_multiplier=args.bone_multiplier,
+        # unset (no option, no simulation physics record): the paper's DRRs
+        intensity=RegisterConfig.intensity if args.drr_intensity is None else args.drr_intensity,
+        bone_multiplier=RegisterConfig.bone_multiplier if args.bone_multiplier is None else args.bone_multiplier,
         trajectory_every=args.trajectory_every,
     )
 
@@ -1242,7 +1243,7 @@ def _read_json(path, what: str) -> Any:
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from exc
 
