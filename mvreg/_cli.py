@@ -33,7 +33,7 @@ def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, se
 
     The file holds ``option = value`` pairs, top level or under a ``[section]`` table (``[register]``,
     ``[evaluate]``), named like the long options with ``-`` or ``_`` (``lr_rot = 0.01``, ``images = ["a.npy",
-    "b.npy"]``, ``scales = [4, 2, 1]`` or ``"4,2,1"``, ``last_iterate = true``).
+    "b.npy"]``, ``scales = [4, 2, 1]`` or ``"4,2,1"``, ``no_log = true``).
 
     Raises:
         ValueError: the file is missing or unreadable, or names an option the command does not have, or a

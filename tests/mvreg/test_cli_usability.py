@@ -13,6 +13,7 @@ from mvreg import _cli
 from mvreg import evaluate as E
 from mvreg import register as R
 from mvreg import simulate as S
+from tests._extras import require
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +120,7 @@ def test_boxplot_figure_with_old_and_new_matplotlib(keyword, tmp_path, monkeypat
 
 @pytest.mark.extras
 def test_boxplot_figure_with_installed_matplotlib(tmp_path):
-    pytest.importorskip("matplotlib")
+    require("matplotlib")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a deprecated keyword fails too
         E._figures(tmp_path, _SUMMARY, _RECORDS)
