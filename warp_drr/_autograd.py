@@ -339,3 +339,62 @@ class RenderFunction(torch.autograd.Function):
             d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1)
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         return d_volume, None, d_pose, None, None
+
+
+class LabelRenderFunction(torch.autograd.Function):
+    """Per-structure detector images in one traversal per pixel:
+    ``(volume, index_from_world, poses (B,4,4), intrinsics (1|B,4), chan_of (X,Y,Z) int32, channels, plan)
+    -> (B*C*H*W,)`` in ``(B, C, H, W)`` order; channel ``c`` integrates the voxels with ``chan_of == c``.
+
+    Backward: one launch for all channels, the gradient of ``sum_c grad_c . image_c`` (see _kernels/siddon.py);
+    the pose gradient from per-ray source/target gradients as in ``RenderFunction``.
+    """
+
+    @staticmethod
+    def forward(ctx, volume, inv_affine, poses, intrinsics, chan_of, channels: int, plan: ImagePlan):
+        device, dtype = volume.device, poses.dtype
+        per_image = plan.height * plan.width
+        num = poses.shape[0] * per_image
+        out = torch.zeros(num * channels, device=device, dtype=dtype)  # the kernel accumulates into it
+        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        inputs += [None, _wp(chan_of), channels, _wp(out), _fast_axis(volume)]
+        _launch(_kernels(plan.method, dtype, volume)["render_labels_forward"], num, inputs, device)
+        ctx.save_for_backward(volume, inv_affine, poses, intrinsics, chan_of)
+        ctx.plan, ctx.channels = plan, channels
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        volume, inv_affine, poses, intrinsics, chan_of = ctx.saved_tensors
+        plan: ImagePlan = ctx.plan
+        want_vol, want_pose = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
+        if not (want_vol or want_pose):
+            return None, None, None, None, None, None, None
+        dtype, batch = poses.dtype, poses.shape[0]
+        num = batch * plan.height * plan.width
+        grad_out = grad_out.to(dtype).contiguous()
+        if want_vol:
+            alert_nondeterministic_volume_grad(volume.device)
+        grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
+        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        inputs += [_wp(chan_of), ctx.channels, _wp(grad_out), *grad_args, _fast_axis(volume)]
+        kernel = _kernels(plan.method, dtype, volume)["render_labels_backward"]
+        _launch(kernel, num, inputs, volume.device, threads_ok=not want_vol)
+        d_pose = None
+        if want_pose:
+            d_pose = _pose_grad(grads, poses, intrinsics, plan)
+        d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
+        return d_volume, None, d_pose, None, None, None, None
+
+
+def _pose_grad(grads: dict, poses: torch.Tensor, intrinsics: torch.Tensor, plan: ImagePlan) -> torch.Tensor:
+    """``dL/dT`` ``(B, 4, 4)`` from per-ray source/target gradients (see ``RenderFunction``)."""
+    batch = poses.shape[0]
+    d_src = grads["src"].view(batch, -1, 3)
+    d_tgt = grads["tgt"].view(batch, -1, 3)
+    points = camera_points(intrinsics, plan.height, plan.width, plan.sdd)  # (1|B, HW, 3)
+    d_pose = torch.zeros_like(poses)
+    d_pose[:, :3, :3] = d_tgt.transpose(1, 2) @ points.expand(batch, -1, -1)
+    d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1)
+    return d_pose

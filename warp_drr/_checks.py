@@ -166,3 +166,71 @@ def rigid_problem(T: torch.Tensor, name: str, tol: float = 1e-4) -> str | None:
     if det_min < 0:
         return f"{name} is a reflection (det R = {det_min:.3g}), not a proper rotation"
     return None
+
+
+# Each channel is a full image per pose: a cap keeps an accidental per-voxel "label map" (e.g. a float volume cast
+# to int) from allocating thousands of images.
+MAX_CHANNELS = 256
+
+
+def check_labels(labels, volume: torch.Tensor, name: str = "labels") -> torch.Tensor:
+    """An integer label volume matching ``volume`` in shape and device, without negative labels (reads values:
+    one host synchronisation on CUDA)."""
+    if not isinstance(labels, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of integer labels, shape (X, Y, Z), got {type(labels).__name__}")
+    if labels.dtype.is_floating_point or labels.dtype.is_complex:
+        raise TypeError(
+            f"{name} must hold integer labels (uint8/int16/int32/int64 or bool), got {labels.dtype}: round a "
+            "resampled segmentation with nearest-neighbour interpolation and cast it, e.g. labels.round().long()"
+        )
+    if labels.shape != volume.shape:
+        raise ValueError(f"{name} has shape {tuple(labels.shape)} but the volume has shape {tuple(volume.shape)}: "
+                         "the label volume must be in the CT's voxel grid")
+    if labels.device != volume.device:
+        raise ValueError(f"{name} is on {labels.device} but the volume is on {volume.device}")
+    if labels.dtype != torch.bool and labels.numel() and int(labels.min()) < 0:
+        raise ValueError(f"{name} holds negative labels (min {int(labels.min())}): labels must be >= 0 (0 = background)")
+    if labels.dtype == torch.int64 and labels.numel() and int(labels.max()) > MAX_VOXEL_INDEX:
+        raise ValueError(f"{name} holds labels above {MAX_VOXEL_INDEX} (max {int(labels.max())})")
+    return labels
+
+
+def check_channels(channels, present: list[int], name: str = "channels") -> list[int]:
+    """The requested labels as a list of distinct ints, each present in the label volume; ``None``: all present."""
+    if channels is None:
+        channels = list(present)
+    elif isinstance(channels, torch.Tensor):
+        if channels.dtype.is_floating_point or channels.dtype.is_complex or channels.ndim != 1:
+            raise TypeError(f"{name} must be a 1-D sequence of integer labels, got a {channels.dtype} tensor of "
+                            f"shape {tuple(channels.shape)}")
+        channels = channels.tolist()
+    elif isinstance(channels, (str, bytes)) or not hasattr(channels, "__iter__"):
+        raise TypeError(f"{name} must be a sequence of integer labels, got {type(channels).__name__}")
+    out = []
+    for c in channels:
+        if isinstance(c, bool) or not isinstance(c, numbers.Integral):
+            raise TypeError(f"{name} must hold integer labels, got {c!r} ({type(c).__name__})")
+        out.append(int(c))
+    if not out:
+        raise ValueError(f"{name} is empty: name at least one label to render")
+    if len(out) > MAX_CHANNELS:
+        raise ValueError(f"{name} asks for {len(out)} channels, more than {MAX_CHANNELS} (each channel is a full image "
+                         "per pose): render the structures in groups")
+    dupes = sorted({c for c in out if out.count(c) > 1})
+    if dupes:
+        raise ValueError(f"{name} lists label(s) {dupes} more than once")
+    missing = [c for c in out if c not in set(present)]
+    if missing:
+        shown = present if len(present) <= 20 else present[:20] + ["..."]
+        raise ValueError(f"{name} asks for label(s) {missing} absent from the label volume (present: {shown})")
+    return out
+
+
+def channel_map(labels: torch.Tensor, channels: list[int]) -> torch.Tensor:
+    """``(X, Y, Z)`` int32 contiguous: the output channel of each voxel, -1 for labels not asked for."""
+    wanted = torch.tensor(channels, dtype=torch.int64, device=labels.device)
+    ordered, perm = torch.sort(wanted)
+    flat = labels.to(torch.int64)
+    pos = torch.searchsorted(ordered, flat).clamp(max=len(channels) - 1)
+    hit = ordered[pos] == flat
+    return torch.where(hit, perm[pos], torch.full_like(pos, -1)).to(torch.int32).contiguous()

@@ -4,7 +4,7 @@ import torch
 from torch import nn
 
 from . import _checks
-from ._autograd import ImagePlan, RenderFunction
+from ._autograd import ImagePlan, LabelRenderFunction, RenderFunction
 from .camera import Detector, camera_points
 from .functional import METHODS, affine_inverse
 
@@ -30,8 +30,15 @@ class DRR(nn.Module):
             finite, in ``(0, 1024]``.
         check: validate each call's poses (finite, proper rigid) — one host synchronisation per call on CUDA.
             The volume and affine are validated once, here.
+        labels: optional ``(X, Y, Z)`` integer label volume (uint8/int16/int32/int64 or bool, labels >= 0) in the
+            volume's voxel grid and on its device: renders one channel per structure (see ``channels``).
+        channels: the labels to render, in output-channel order; default every label present in ``labels``,
+            background 0 included, ascending — so the channels add up to the unlabelled render. At most 256.
 
-    ``forward(T_world_from_cam)`` renders ``(B, 1, H, W)`` line integrals (volume units × mm).
+    ``forward(T_world_from_cam)`` renders ``(B, 1, H, W)`` line integrals (volume units × mm), or with ``labels``
+    ``(B, C, H, W)``: channel ``i`` is the render of ``volume * (labels == channels[i])`` (siddon; trilinear:
+    the trilinear interpolant of that masked volume), all channels in one traversal per pixel and differentiable
+    like the single-channel render. Labels not in ``channels`` are not rendered.
 
     State: ``affine`` and ``volume`` are buffers (in ``state_dict``); the inverse affine and the intrinsics are
     derived from ``affine`` and ``detector`` where used and recomputed whenever either changes, so
@@ -49,6 +56,8 @@ class DRR(nn.Module):
         method: str = "siddon",
         samples_per_voxel: float = 2.0,
         check: bool = True,
+        labels: torch.Tensor | None = None,
+        channels=None,
     ):
         super().__init__()
         if not isinstance(detector, Detector):
@@ -67,6 +76,16 @@ class DRR(nn.Module):
         # path (load_state_dict, set_volume, module.to, attribute assignment) can render a stale geometry.
         self._derived: dict = {}
         self.set_volume(volume)
+        self.channels: tuple[int, ...] | None = None
+        if labels is not None:
+            labels = _checks.check_labels(labels, self.volume)
+            present = torch.unique(labels).tolist()
+            chosen = _checks.check_channels(channels, [int(v) for v in present])
+            self.channels = tuple(chosen)
+            # The voxel -> output channel map is all the kernels need (a buffer: follows .to() and state_dict).
+            self.register_buffer("channel_of_voxel", _checks.channel_map(labels, chosen))
+        elif channels is not None:
+            raise ValueError("channels needs labels: pass the label volume as labels=...")
         self.to(volume.device)  # the module lives where its volume was given
 
     def set_volume(self, volume: torch.Tensor, *, check: bool = True) -> None:
@@ -185,7 +204,8 @@ class DRR(nn.Module):
         return torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1)
 
     def forward(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
-        """Render ``(B, 1, H, W)`` DRRs for poses ``T_world_from_cam`` ``(B, 4, 4)`` (mm), in one launch.
+        """Render ``(B, 1, H, W)`` DRRs (``(B, C, H, W)`` with labels) for poses ``T_world_from_cam``
+        ``(B, 4, 4)`` (mm), in one launch.
 
         ``K`` ``(B, 3, 3)``: optional per-pose intrinsics (pixels); the detector plane stays at ``z = sdd``.
         Differentiable w.r.t. the poses and the volume (not ``K``). Rays are made in the kernel: a render
@@ -199,6 +219,18 @@ class DRR(nn.Module):
         intrinsics = self._intrinsics(dtype, K)
         det = self.detector
         plan = ImagePlan(det.height, det.width, det.sdd, self.method, self.samples_per_voxel)
+        if self.channels is not None:
+            chan_of = self.channel_of_voxel
+            if chan_of.shape != self.volume.shape:
+                raise ValueError(
+                    f"the DRR's labels have shape {tuple(chan_of.shape)} but its volume now has shape "
+                    f"{tuple(self.volume.shape)}: build a new DRR with labels in the new grid"
+                )
+            C = len(self.channels)
+            flat = LabelRenderFunction.apply(
+                self.volume, self._index_from_world(dtype), T.contiguous(), intrinsics, chan_of, C, plan
+            )
+            return flat.view(T.shape[0], C, det.height, det.width)
         flat = RenderFunction.apply(
             self.volume, self._index_from_world(dtype), T.contiguous(), intrinsics, plan
         )

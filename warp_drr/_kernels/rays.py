@@ -1,14 +1,21 @@
 """Kernels built from a method's traversal: arbitrary segments (``project``) and detector images (``render``).
 
-Every method supplies ``(value, with_grads)`` traversals with one signature,
-``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol) -> (S, dS/ds, dS/dt)`` in
-shifted index space; this module turns them into world-space line integrals ``I = |t_w - s_w| S`` and their
-world-space gradients, and launches them over rays.
+Every method supplies ``(value, with_grads, labelled_value, labelled_grads)`` traversals with one signature,
+``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base, stride)
+-> (S, dS/ds, dS/dt)`` in shifted index space; this module turns them into world-space line integrals
+``I = |t_w - s_w| S`` and their world-space gradients, and launches them over rays. The single-channel kernels
+pass placeholders (0) for the four label arguments, which only the labelled variants read.
+
+``render_labels_*`` render C channels in one traversal per pixel (see siddon.py): ``chan_of`` ``(X, Y, Z)`` int32
+maps each voxel to its channel (-1: none); images are ``(B, C, H, W)`` flat, so channel ``c`` of a pixel sits at
+``base + c * H * W``.
 
 ``render`` kernels generate each pixel's ray from the pose and intrinsics in the kernel, so a render allocates
 nothing but its image: pixel ``(row, col)`` of pose ``b`` runs from the source ``o = T[b, :3, 3]`` to
 ``R ((col - cx) sdd / fx, (row - cy) sdd / fy, sdd) + o``.
 """
+
+import typing
 
 import warp as wp
 
@@ -16,7 +23,7 @@ from .geometry import make_geometry
 
 
 def make_kernels(traversals, scalar, storage) -> dict:
-    traverse_value, traverse_grads = traversals
+    traverse_value, traverse_grads, traverse_label_value, traverse_label_grads = traversals
     geo = make_geometry(scalar)
     vec3 = geo["vec3"]
     mat33 = wp.types.matrix(shape=(3, 3), dtype=scalar)
@@ -27,55 +34,80 @@ def make_kernels(traversals, scalar, storage) -> dict:
     ray_for_thread = geo["ray_for_thread"]
     index_direction = geo["index_direction"]
 
-    @wp.func
-    def segment_value(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        s_w: vec3,
-        t_w: vec3,
-        samples_per_voxel: scalar,
-        dummy_grad: wp.array3d(dtype=scalar),
-    ):
-        length = wp.length(t_w - s_w)
-        result = scalar(0.0)
-        if length > scalar(0.0):
-            s = to_index(inv_affine, s_w)
-            d = to_index(inv_affine, t_w) - s
-            total, gs, gt = traverse_value(vol, shape, strides, s, d, samples_per_voxel, dummy_grad, scalar(0.0), 0)
-            result = length * total
-        return result
+    def make_segment_value(traverse):
+        @wp.func
+        def segment_value(
+            vol: wp.array(dtype=storage),
+            shape: wp.vec3i,
+            strides: wp.vec3i,
+            inv_affine: wp.array2d(dtype=scalar),
+            s_w: vec3,
+            t_w: vec3,
+            samples_per_voxel: scalar,
+            dummy_grad: wp.array3d(dtype=scalar),
+            chan_of: typing.Any,
+            chan_w: typing.Any,
+            base: int,
+            stride: int,
+        ):
+            """I; labelled: adds each channel's I to chan_w (vol_weight = |t - s| scales what is emitted)."""
+            length = wp.length(t_w - s_w)
+            result = scalar(0.0)
+            if length > scalar(0.0):
+                s = to_index(inv_affine, s_w)
+                d = to_index(inv_affine, t_w) - s
+                total, gs, gt = traverse(
+                    vol, shape, strides, s, d, samples_per_voxel, dummy_grad, length, 0, chan_of, chan_w, base, stride
+                )
+                result = length * total
+            return result
 
-    @wp.func
-    def segment_grads(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        s_w: vec3,
-        t_w: vec3,
-        samples_per_voxel: scalar,
-        g: scalar,
-        grad_vol: wp.array3d(dtype=scalar),
-        want_vol: int,
-    ):
-        """g * (dI/ds_w, dI/dt_w); scatters g * dI/dV into grad_vol when want_vol."""
-        diff = t_w - s_w
-        length = wp.length(diff)
-        ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
-        dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
-        if length > scalar(0.0):
-            s = to_index(inv_affine, s_w)
-            d = to_index(inv_affine, t_w) - s
-            total, gs, gt = traverse_grads(
-                vol, shape, strides, s, d, samples_per_voxel, grad_vol, g * length, want_vol
-            )
-            # I = |t - s| S:  dI/ds = -S u + |t - s| M^T dS/ds_index,  u = (t - s) / |t - s|
-            u = diff / length
-            ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))
-            dt_w = g * (total * u + length * index_grad_to_world(inv_affine, gt))
-        return ds_w, dt_w
+        return segment_value
+
+    segment_value = make_segment_value(traverse_value)
+    label_segment_value = make_segment_value(traverse_label_value)
+
+    def make_segment_grads(traverse):
+        @wp.func
+        def segment_grads(
+            vol: wp.array(dtype=storage),
+            shape: wp.vec3i,
+            strides: wp.vec3i,
+            inv_affine: wp.array2d(dtype=scalar),
+            s_w: vec3,
+            t_w: vec3,
+            samples_per_voxel: scalar,
+            g: scalar,
+            grad_vol: wp.array3d(dtype=scalar),
+            want_vol: int,
+            chan_of: typing.Any,
+            chan_w: typing.Any,
+            base: int,
+            stride: int,
+        ):
+            """g * (dI/ds_w, dI/dt_w); scatters g * dI/dV into grad_vol when want_vol. Labelled: I is
+            sum_c chan_w[c] I_c (pass g = 1)."""
+            diff = t_w - s_w
+            length = wp.length(diff)
+            ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+            dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+            if length > scalar(0.0):
+                s = to_index(inv_affine, s_w)
+                d = to_index(inv_affine, t_w) - s
+                total, gs, gt = traverse(
+                    vol, shape, strides, s, d, samples_per_voxel, grad_vol, g * length, want_vol,
+                    chan_of, chan_w, base, stride,
+                )
+                # I = |t - s| S:  dI/ds = -S u + |t - s| M^T dS/ds_index,  u = (t - s) / |t - s|
+                u = diff / length
+                ds_w = g * (-total * u + length * index_grad_to_world(inv_affine, gs))
+                dt_w = g * (total * u + length * index_grad_to_world(inv_affine, gt))
+            return ds_w, dt_w
+
+        return segment_grads
+
+    segment_grads = make_segment_grads(traverse_grads)
+    label_segment_grads = make_segment_grads(traverse_label_grads)
 
     @wp.func
     def store3(out: wp.array2d(dtype=scalar), row: int, v: vec3):
@@ -127,7 +159,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
         ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
-        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad)
+        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_backward(
@@ -158,7 +190,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
         s_w = load_point(src, ray, src_rep, src_count)
         t_w = load_point(tgt, ray, tgt_rep, tgt_count)
         ds_w, dt_w = segment_grads(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0
         )
         if want_rays != 0:
             store3(grad_src, ray, ds_w)
@@ -287,7 +319,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
         b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
         s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
         ray = (b * height + row) * width + col
-        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad)
+        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_backward(
@@ -316,13 +348,84 @@ def make_kernels(traversals, scalar, storage) -> dict:
         s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
         ray = (b * height + row) * width + col
         ds_w, dt_w = segment_grads(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0
+        )
+        if want_rays != 0:
+            store3(grad_src, ray, ds_w)
+            store3(grad_tgt, ray, dt_w)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def render_labels_forward(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        poses: wp.array3d(dtype=scalar),
+        intrinsics: wp.array2d(dtype=scalar),
+        height: int,
+        width: int,
+        sdd: scalar,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+        chan_of: wp.array3d(dtype=wp.int32),
+        channels: int,
+        out: wp.array(dtype=scalar),
+        fast_axis: int,
+        ray_offset: int,
+    ):
+        """out (B, C, H, W) flat, zeroed by the caller: each pixel's channels accumulate along its one traversal."""
+        tid = wp.tid() + ray_offset
+        b = tid // (height * width)
+        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
+        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        per_image = height * width
+        base = b * channels * per_image + row * width + col
+        label_segment_value(
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, chan_of, out, base, per_image
+        )
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def render_labels_backward(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        poses: wp.array3d(dtype=scalar),
+        intrinsics: wp.array2d(dtype=scalar),
+        height: int,
+        width: int,
+        sdd: scalar,
+        samples_per_voxel: scalar,
+        chan_of: wp.array3d(dtype=wp.int32),
+        channels: int,
+        grad_out: wp.array(dtype=scalar),
+        want_rays: int,
+        want_vol: int,
+        grad_src: wp.array2d(dtype=scalar),
+        grad_tgt: wp.array2d(dtype=scalar),
+        grad_vol: wp.array3d(dtype=scalar),
+        fast_axis: int,
+        ray_offset: int,
+    ):
+        """Gradients of sum over channels of grad_out (B, C, H, W) x image, per ray as render_backward's."""
+        tid = wp.tid() + ray_offset
+        b = tid // (height * width)
+        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
+        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        per_image = height * width
+        ray = (b * height + row) * width + col
+        base = b * channels * per_image + row * width + col
+        ds_w, dt_w = label_segment_grads(
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, scalar(1.0), grad_vol, want_vol,
+            chan_of, grad_out, base, per_image,
         )
         if want_rays != 0:
             store3(grad_src, ray, ds_w)
             store3(grad_tgt, ray, dt_w)
 
     return {
+        "render_labels_forward": render_labels_forward,
+        "render_labels_backward": render_labels_backward,
         "project_forward": project_forward,
         "project_backward": project_backward,
         "project_keys": project_keys,

@@ -10,7 +10,14 @@ between the voxels before and after it contributes ``(V_before - V_after) * d a_
 V = 0); a crossing of the plane ``p`` on axis ``x`` sits at ``a = (p - s_x) / d_x`` so
 ``da/ds_x = (a - 1) / d_x`` and ``da/dt_x = -a / d_x``. Ends that are the segment's own end points (a = 0 or 1)
 do not move. The volume gradient is ``dI/dV_k = |t - s| (a_{k+1} - a_k)``, scattered only when asked for.
+
+Labelled variants (one traversal for C channels): channel ``c`` integrates the masked volume ``V [chan(k) = c]``.
+Forward adds ``|t - s| V_k (a_{k+1} - a_k)`` to the ray's entry of channel ``chan(k)``. Backward of
+``sum_c g_c I_c`` is the single-channel backward of the effective volume ``W_k = g_{chan(k)} V_k`` (``g = 0`` for
+voxels in no channel): the same boundary jumps and scatter, with ``W`` read in place of ``V``.
 """
+
+import typing
 
 import warp as wp
 
@@ -18,11 +25,13 @@ from .geometry import make_geometry
 
 
 def make_siddon(scalar, storage):
-    """Siddon traversals ``(value, with_grads)`` for compute dtype ``scalar`` and volume storage ``storage``.
+    """Siddon traversals ``(value, with_grads, labelled_value, labelled_grads)`` for compute dtype ``scalar`` and
+    volume storage ``storage``.
 
-    Both have the signature shared by every method (see rays.py):
-    ``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol) -> (S, dS/ds, dS/dt)``;
-    ``samples_per_voxel`` is unused here.
+    All have the signature shared by every method (see rays.py):
+    ``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base,
+    stride) -> (S, dS/ds, dS/dt)``; ``samples_per_voxel`` is unused here, and the last four only by the labelled
+    variants.
     """
     geo = make_geometry(scalar)
     vec3 = geo["vec3"]
@@ -31,7 +40,22 @@ def make_siddon(scalar, storage):
     plane_param_grads = geo["plane_param_grads"]
     big = scalar(1.0e30)
 
-    def make_traverse(with_grads: bool):
+    @wp.func
+    def channel_weight(chan_w: typing.Any, base: int, stride: int, chan: int):
+        """The ray's weight of channel ``chan`` (its upstream gradient); 0 for voxels in no channel."""
+        w = scalar(0.0)
+        if chan >= 0:
+            w = chan_w[base + chan * stride]
+        return w
+
+    @wp.func
+    def emit(chan_w: typing.Any, base: int, stride: int, chan: int, amount: scalar):
+        # Each ray owns its entries: a plain read-modify-write, no atomics.
+        if chan >= 0:
+            k = base + chan * stride
+            chan_w[k] = chan_w[k] + amount
+
+    def make_traverse(with_grads: bool, labelled: bool):
         @wp.func
         def traverse(
             vol: wp.array(dtype=storage),
@@ -43,8 +67,15 @@ def make_siddon(scalar, storage):
             vol_grad: wp.array3d(dtype=scalar),
             vol_weight: scalar,
             want_vol: int,
+            chan_of: typing.Any,
+            chan_w: typing.Any,
+            base: int,
+            stride: int,
         ):
             """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * segment into vol_grad if asked.
+
+            Labelled: ``chan_of[i, j, k]`` is voxel (i, j, k)'s channel (-1: none); ``chan_w[base + c * stride]`` is
+            channel c's output (forward: vol_weight * segment * V is added) or upstream gradient (backward).
 
             ``vol`` is the volume's storage as a flat array read at ``i*strides[0] + j*strides[1] + k*strides[2]``;
             the loop keeps that offset up to date instead of recomputing it, and keeps each axis in its own
@@ -90,6 +121,13 @@ def make_siddon(scalar, storage):
             off_z = step_dir[2] * strides[2]
 
             value = scalar(vol[offset])
+            chan = int(-1)
+            wc = scalar(1.0)
+            if wp.static(labelled):
+                chan = chan_of[ix, iy, iz]
+                if wp.static(with_grads):
+                    wc = channel_weight(chan_w, base, stride, chan)
+                    value = value * wc
             if wp.static(with_grads):
                 # Entry boundary: outside (0) before, first voxel after.
                 es, et = plane_param_grads(enter_axis, a_enter, d)
@@ -119,18 +157,28 @@ def make_siddon(scalar, storage):
                     # Last segment ends at the exit boundary: last voxel before, outside (0) after.
                     seg = a_exit - a
                     total += seg * value
+                    if wp.static(labelled and not with_grads):
+                        emit(chan_w, base, stride, chan, vol_weight * seg * value)
                     if wp.static(with_grads):
                         if want_vol != 0:
-                            wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
+                            if wp.static(labelled):
+                                wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg * wc)
+                            else:
+                                wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
                         xs, xt = plane_param_grads(exit_axis, a_exit, d)
                         gs += value * xs
                         gt += value * xt
                     break
                 seg = wp.max(a_next - a, scalar(0.0))
                 total += seg * value
+                if wp.static(labelled and not with_grads):
+                    emit(chan_w, base, stride, chan, vol_weight * seg * value)
                 if wp.static(with_grads):
                     if want_vol != 0:
-                        wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
+                        if wp.static(labelled):
+                            wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg * wc)
+                        else:
+                            wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
                 inside = bool(True)
                 if axis == 0:
                     ix += step_dir[0]
@@ -148,8 +196,15 @@ def make_siddon(scalar, storage):
                     nza += dza
                     inside = iz >= 0 and iz < shape[2]
                 after = scalar(0.0)
+                chan_after = int(-1)
+                wc_after = scalar(1.0)
                 if inside:
                     after = scalar(vol[offset])
+                    if wp.static(labelled):
+                        chan_after = chan_of[ix, iy, iz]
+                        if wp.static(with_grads):
+                            wc_after = channel_weight(chan_w, base, stride, chan_after)
+                            after = after * wc_after
                 if wp.static(with_grads):
                     jump = value - after
                     if axis == 0:
@@ -165,6 +220,9 @@ def make_siddon(scalar, storage):
                     # Left through a face a rounding error away from a_exit: that crossing was the exit.
                     break
                 value = after
+                if wp.static(labelled):
+                    chan = chan_after
+                    wc = wc_after
                 a = wp.max(a, a_next)
             if wp.static(with_grads):
                 # Axes with no crossings have zero accumulators; guard the division for parallel axes.
@@ -181,4 +239,4 @@ def make_siddon(scalar, storage):
 
         return traverse
 
-    return make_traverse(False), make_traverse(True)
+    return make_traverse(False, False), make_traverse(True, False), make_traverse(False, True), make_traverse(True, True)

@@ -11,7 +11,15 @@ Siddon's piecewise-constant volume and both methods agree on a constant volume. 
 Backward by hand (the sample count is data-dependent): with ``u_m = (m + 1/2) / n``,
 ``dS/ds = dh/ds * F + h * sum_m [(1 - a_m) grad f_m + (grad f_m . d) ((1 - u_m) da_s/ds + u_m da_e/ds)]``
 and likewise for ``t`` with ``a_m`` in place of ``1 - a_m``; ``dh = (da_e - da_s) / n``.
+
+Labelled variants: channel ``c`` integrates the trilinear interpolant of the masked volume ``V [chan = c]`` (per-
+channel masked interpolation, not nearest label), on the same samples. Each sample's eight corner terms
+``w_corner V_corner`` go to their corners' channels, so by linearity the channels add up to the single-channel
+integral exactly (up to rounding). Backward of ``sum_c g_c I_c`` reads ``W = g_{chan} V`` at the corners, as in
+siddon.py.
 """
+
+import typing
 
 import warp as wp
 
@@ -19,7 +27,8 @@ from .geometry import make_geometry
 
 
 def make_trilinear(scalar, storage):
-    """Trilinear marches ``(value, with_grads)`` with the traversal signature shared by every method (rays.py)."""
+    """Trilinear marches ``(value, with_grads, labelled_value, labelled_grads)`` with the traversal signature
+    shared by every method (rays.py)."""
     geo = make_geometry(scalar)
     vec3 = geo["vec3"]
     clip_to_box = geo["clip_to_box"]
@@ -39,7 +48,24 @@ def make_trilinear(scalar, storage):
             slope = scalar(1.0)
         return i0, i1, frac, slope
 
-    def make_march(with_grads: bool):
+    @wp.func
+    def corner(chan_of: typing.Any, chan_w: typing.Any, base: int, stride: int, i: int, j: int, k: int):
+        """The ray's weight of voxel (i, j, k)'s channel (its upstream gradient); 0 for voxels in no channel."""
+        chan = chan_of[i, j, k]
+        w = scalar(0.0)
+        if chan >= 0:
+            w = chan_w[base + chan * stride]
+        return w
+
+    @wp.func
+    def emit(chan_of: typing.Any, chan_w: typing.Any, base: int, stride: int, i: int, j: int, k: int, amount: scalar):
+        # Each ray owns its entries: a plain read-modify-write, no atomics.
+        chan = chan_of[i, j, k]
+        if chan >= 0:
+            e = base + chan * stride
+            chan_w[e] = chan_w[e] + amount
+
+    def make_march(with_grads: bool, labelled: bool):
         @wp.func
         def march(
             vol: wp.array(dtype=storage),
@@ -51,8 +77,15 @@ def make_trilinear(scalar, storage):
             vol_grad: wp.array3d(dtype=scalar),
             vol_weight: scalar,
             want_vol: int,
+            chan_of: typing.Any,
+            chan_w: typing.Any,
+            chan_base: int,
+            stride: int,
         ):
-            """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * h * weights if asked."""
+            """Returns (S, dS/ds, dS/dt) in index space; scatters vol_weight * h * weights if asked.
+
+            Labelled (see siddon.py for ``chan_of``, ``chan_w``): forward adds vol_weight * h * w_corner * V_corner
+            to each corner's channel; backward reads g_chan * V at the corners."""
             size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
             zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
             a_s, a_e, axis_s, axis_e = clip_to_box(s, d, size)
@@ -91,6 +124,36 @@ def make_trilinear(scalar, storage):
                 v011 = scalar(vol[base + oy + oz])
                 v111 = scalar(vol[base + ox + oy + oz])
                 one = scalar(1.0)
+                if wp.static(labelled and with_grads):
+                    w000 = corner(chan_of, chan_w, chan_base, stride, i0, j0, k0)
+                    w100 = corner(chan_of, chan_w, chan_base, stride, i1, j0, k0)
+                    w010 = corner(chan_of, chan_w, chan_base, stride, i0, j1, k0)
+                    w110 = corner(chan_of, chan_w, chan_base, stride, i1, j1, k0)
+                    w001 = corner(chan_of, chan_w, chan_base, stride, i0, j0, k1)
+                    w101 = corner(chan_of, chan_w, chan_base, stride, i1, j0, k1)
+                    w011 = corner(chan_of, chan_w, chan_base, stride, i0, j1, k1)
+                    w111 = corner(chan_of, chan_w, chan_base, stride, i1, j1, k1)
+                    v000 = v000 * w000
+                    v100 = v100 * w100
+                    v010 = v010 * w010
+                    v110 = v110 * w110
+                    v001 = v001 * w001
+                    v101 = v101 * w101
+                    v011 = v011 * w011
+                    v111 = v111 * w111
+                if wp.static(labelled and not with_grads):
+                    e = vol_weight * h
+                    ex0 = one - fx
+                    ey0 = one - fy
+                    ez0 = one - fz
+                    emit(chan_of, chan_w, chan_base, stride, i0, j0, k0, e * ex0 * ey0 * ez0 * v000)
+                    emit(chan_of, chan_w, chan_base, stride, i1, j0, k0, e * fx * ey0 * ez0 * v100)
+                    emit(chan_of, chan_w, chan_base, stride, i0, j1, k0, e * ex0 * fy * ez0 * v010)
+                    emit(chan_of, chan_w, chan_base, stride, i1, j1, k0, e * fx * fy * ez0 * v110)
+                    emit(chan_of, chan_w, chan_base, stride, i0, j0, k1, e * ex0 * ey0 * fz * v001)
+                    emit(chan_of, chan_w, chan_base, stride, i1, j0, k1, e * fx * ey0 * fz * v101)
+                    emit(chan_of, chan_w, chan_base, stride, i0, j1, k1, e * ex0 * fy * fz * v011)
+                    emit(chan_of, chan_w, chan_base, stride, i1, j1, k1, e * fx * fy * fz * v111)
                 # Interpolate along x, then y, then z.
                 v00 = v000 + fx * (v100 - v000)
                 v10 = v010 + fx * (v110 - v010)
@@ -115,14 +178,24 @@ def make_trilinear(scalar, storage):
                         gx0 = one - fx
                         gy0 = one - fy
                         gz0 = one - fz
-                        wp.atomic_add(vol_grad, i0, j0, k0, w * gx0 * gy0 * gz0)
-                        wp.atomic_add(vol_grad, i1, j0, k0, w * fx * gy0 * gz0)
-                        wp.atomic_add(vol_grad, i0, j1, k0, w * gx0 * fy * gz0)
-                        wp.atomic_add(vol_grad, i1, j1, k0, w * fx * fy * gz0)
-                        wp.atomic_add(vol_grad, i0, j0, k1, w * gx0 * gy0 * fz)
-                        wp.atomic_add(vol_grad, i1, j0, k1, w * fx * gy0 * fz)
-                        wp.atomic_add(vol_grad, i0, j1, k1, w * gx0 * fy * fz)
-                        wp.atomic_add(vol_grad, i1, j1, k1, w * fx * fy * fz)
+                        if wp.static(labelled):
+                            wp.atomic_add(vol_grad, i0, j0, k0, w * gx0 * gy0 * gz0 * w000)
+                            wp.atomic_add(vol_grad, i1, j0, k0, w * fx * gy0 * gz0 * w100)
+                            wp.atomic_add(vol_grad, i0, j1, k0, w * gx0 * fy * gz0 * w010)
+                            wp.atomic_add(vol_grad, i1, j1, k0, w * fx * fy * gz0 * w110)
+                            wp.atomic_add(vol_grad, i0, j0, k1, w * gx0 * gy0 * fz * w001)
+                            wp.atomic_add(vol_grad, i1, j0, k1, w * fx * gy0 * fz * w101)
+                            wp.atomic_add(vol_grad, i0, j1, k1, w * gx0 * fy * fz * w011)
+                            wp.atomic_add(vol_grad, i1, j1, k1, w * fx * fy * fz * w111)
+                        else:
+                            wp.atomic_add(vol_grad, i0, j0, k0, w * gx0 * gy0 * gz0)
+                            wp.atomic_add(vol_grad, i1, j0, k0, w * fx * gy0 * gz0)
+                            wp.atomic_add(vol_grad, i0, j1, k0, w * gx0 * fy * gz0)
+                            wp.atomic_add(vol_grad, i1, j1, k0, w * fx * fy * gz0)
+                            wp.atomic_add(vol_grad, i0, j0, k1, w * gx0 * gy0 * fz)
+                            wp.atomic_add(vol_grad, i1, j0, k1, w * fx * gy0 * fz)
+                            wp.atomic_add(vol_grad, i0, j1, k1, w * gx0 * fy * fz)
+                            wp.atomic_add(vol_grad, i1, j1, k1, w * fx * fy * fz)
             gs = zero3
             gt = zero3
             if wp.static(with_grads):
@@ -134,4 +207,4 @@ def make_trilinear(scalar, storage):
 
         return march
 
-    return make_march(False), make_march(True)
+    return make_march(False, False), make_march(True, False), make_march(False, True), make_march(True, True)
