@@ -46,7 +46,7 @@ SCHEMA = "gpu_campaign/1"
 STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")
 # Shares of the budget among the steps run (renormalised when some are left out); a step that ends early hands
 # its remainder to the next one, and the last step takes whatever is left.
-SHARES = {"cuda_tests": 0.16, "drr_speed": 0.34, "train_speed": 0.09, "register_speed": 0.07, "train_eval": 0.34}
+SHARES = {"cuda_tests": 0.2, "drr_speed": 0.32, "train_speed": 0.09, "register_speed": 0.07, "train_eval": 0.32}
 TAIL_CHARS = 4000  # output kept per command in DIR (the full log stays in --work)
 KILL_GRACE_S = 10.0  # after SIGTERM, before SIGKILL (mvreg.train checkpoints on SIGTERM)
 
@@ -177,10 +177,11 @@ class Context:
 def step_cuda_tests(ctx: Context, deadline: float) -> dict:
     xml = ctx.work / "cuda_tests.xml"
     xml.unlink(missing_ok=True)
-    argv = [ctx.python, "-m", "pytest", "-m", "cuda", "-q", "-rA", "-p", "no:cacheprovider", f"--junitxml={xml}"]
+    argv = [ctx.python, "-m", "pytest", "-m", "cuda", "-v", "-rA", "-p", "no:cacheprovider", f"--junitxml={xml}"]
     argv.append(str(ROOT / "tests"))
     cmds = [run_command(Command("cuda_tests", argv), deadline, ctx.work)]
-    tests = parse_junit(xml) if xml.exists() else []
+    # The XML report is written when pytest ends; a run cut at the deadline leaves only its verbose log.
+    tests = parse_junit(xml) if xml.exists() else parse_verbose_log(ctx.work / "cuda_tests.log")
     counts: dict[str, int] = {}
     for t in tests:
         counts[t["outcome"]] = counts.get(t["outcome"], 0) + 1
@@ -211,6 +212,25 @@ def _git_commit() -> str | None:
     except OSError:
         return None
     return r.stdout.strip() or None
+
+
+_VERBOSE_OUTCOMES = {"PASSED": "passed", "FAILED": "failed", "ERROR": "error", "SKIPPED": "skipped",
+                     "XFAIL": "xfailed", "XPASS": "xpassed"}
+
+
+def parse_verbose_log(path: Path) -> list[dict]:
+    """Per-test outcomes from ``pytest -v`` lines (``path::test PASSED [ 3%]``), for a run that did not finish."""
+    out, seen = [], set()
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        parts = line.split()
+        if len(parts) >= 2 and "::" in parts[0] and parts[1] in _VERBOSE_OUTCOMES and parts[0] not in seen:
+            seen.add(parts[0])
+            out.append({"test": parts[0], "outcome": _VERBOSE_OUTCOMES[parts[1]], "time_s": None, "message": ""})
+    return out
 
 
 def _environment() -> dict:

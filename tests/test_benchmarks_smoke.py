@@ -223,6 +223,21 @@ def test_campaign_reads_junit_reports(campaign, tmp_path):
     assert rows[1]["message"].startswith("boom") and rows[0]["time_s"] == 0.5
 
 
+def test_campaign_reads_a_cut_verbose_pytest_log(campaign, tmp_path):
+    log = tmp_path / "cuda_tests.log"
+    log.write_text(
+        "tests/warp_drr/test_cuda.py::test_a[siddon] PASSED [  4%]\n"
+        "tests/warp_drr/test_cuda.py::test_b FAILED [  8%]\n"
+        "some other line\n"
+        "tests/mvreg/test_train.py::test_c SKIPPED (needs a GPU) [ 12%]\n"
+    )
+    rows = campaign.parse_verbose_log(log)
+    assert [(r["test"].split("::")[1], r["outcome"]) for r in rows] == [
+        ("test_a[siddon]", "passed"), ("test_b", "failed"), ("test_c", "skipped")
+    ]
+    assert campaign.parse_verbose_log(tmp_path / "missing.log") == []
+
+
 def test_campaign_command_stops_at_its_deadline(campaign, tmp_path):
     import time
 
