@@ -46,19 +46,19 @@ from .register import (
     PoseModel,
     RegisterConfig,
     _add_register_options,
-    _detector_from_dict,
     _volume_box,
     check_ct,
     check_geometry,
-    load_checkpoint,
-    load_regressor,
     predict_twists,
     register,
     register_config_from_args,
     register_preset,
     registration_volume,
 )
-from .simulate import Degradation, degrade, write_json_atomic
+from .io.atomic import write_json_atomic, write_text_atomic
+from .io.checkpoints import load_checkpoint, load_regressor
+from .io.files import detector_from_dict
+from .simulate import Degradation, degrade
 
 __all__ = [
     "METRICS",
@@ -707,7 +707,7 @@ def _cases(args, device) -> list[_Case]:
                 continue
             check_ct(ck["reference"], scene, ck["path"])
             check_geometry(
-                _detector_from_dict(ck["reference"]["detector"]),
+                detector_from_dict(ck["reference"]["detector"]),
                 scene.detector,
                 what=f"{cfg.data.volume or 'the phantom'}",
             )
@@ -728,7 +728,7 @@ def _cases(args, device) -> list[_Case]:
             for ck in methods.values():
                 if ck is not None:
                     check_geometry(
-                        _detector_from_dict(ck["reference"]["detector"]), det, what="the preprocessed X-rays"
+                        detector_from_dict(ck["reference"]["detector"]), det, what="the preprocessed X-rays"
                     )
             cases.append(_Case(label, scene, det, images, T, None, counted, names, methods, False))
             continue
@@ -848,19 +848,13 @@ def run(args) -> dict[str, Any]:
         f"<!-- python -m mvreg.evaluate {' '.join(sys.argv[1:])} | {doc['machine']['device_name']} | "
         f"{doc['created']} -->\n\n"
     )
-    _write_text_atomic(out / "tables.md", header + tables)
+    write_text_atomic(out / "tables.md", header + tables)
     if args.figures:
         try:
             _figures(out, summary, records)
         except ImportError as exc:
             print(f"mvreg.evaluate: figures skipped: {exc}", file=sys.stderr)
     return doc
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")  # tables hold non-ASCII (±, —): never the locale's codec
-    os.replace(tmp, path)
 
 
 def _machine(device: torch.device) -> dict[str, Any]:

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -47,6 +46,9 @@ import torch.nn.functional as F
 
 from . import se3
 from ._cli import Progress, argv_with_config
+from .io.atomic import write_json_atomic
+from .io.checkpoints import load_checkpoint, load_regressor
+from .io.files import detector_dict, detector_from_dict, read_json, read_poses, read_twists
 from .preprocess import border_mask, check_image, resize, resize_detector
 
 __all__ = [
@@ -898,71 +900,6 @@ def registration_volume(scene, cfg: RegisterConfig) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def load_checkpoint(path) -> dict[str, Any]:
-    """Read a ``mvreg.train`` checkpoint (``model.pt`` or ``last.pt``).
-
-    Returns:
-        ``{"config": Config, "model": state dict, "reference": dict, "path": str, "step": int}``.
-
-    Raises:
-        FileNotFoundError: no such file. ValueError: not an mvreg checkpoint.
-    """
-    from . import config as C
-    from .train import CHECKPOINT_FORMAT, MODEL_FORMAT
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"could not read checkpoint {path}: {exc}") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") not in (MODEL_FORMAT, CHECKPOINT_FORMAT):
-        raise ValueError(f"{path} is not an mvreg.train checkpoint ({MODEL_FORMAT} or {CHECKPOINT_FORMAT})")
-    for key in ("config", "model", "reference"):
-        if key not in ckpt:
-            raise ValueError(f"{path}: checkpoint lacks '{key}'")
-    return {
-        "config": C.from_dict(ckpt["config"]),
-        "model": ckpt["model"],
-        "reference": ckpt["reference"],
-        "path": str(path),
-        "step": int(ckpt.get("step", 0)),
-    }
-
-
-def load_regressor(ckpt: dict[str, Any], device) -> torch.nn.Module:
-    """The :class:`~mvreg.model.PoseRegressor` of a loaded checkpoint, in eval mode on ``device``."""
-    from .model import PoseRegressor
-
-    cfg = ckpt["config"]
-    model = PoseRegressor(norm=cfg.model.norm, norm_groups=cfg.model.norm_groups, hidden=cfg.model.hidden)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as exc:
-        raise ValueError(f"{ckpt['path']}: the weights do not fit the configured model: {exc}") from exc
-    return model.to(device).eval()
-
-
-def _detector_from_dict(d: dict):
-    import warp_drr
-
-    try:
-        return warp_drr.Detector(
-            int(d["height"]),
-            int(d["width"]),
-            float(d["sdd"]),
-            float(d["row_spacing"]),
-            float(d["col_spacing"]),
-            None if d.get("cx") is None else float(d["cx"]),
-            None if d.get("cy") is None else float(d["cy"]),
-        )
-    except KeyError as exc:
-        raise ValueError(
-            f"detector description lacks {exc} (height, width, sdd, row_spacing, col_spacing)"
-        ) from None
-
-
 def check_geometry(trained, detector, *, what: str = "the images", tol_mm: float = 0.05) -> None:
     """Raise ``ValueError`` unless ``detector`` covers the same field as the ``trained`` one (any resolution):
     the same source-to-detector distance, detector extent and principal point, in mm."""
@@ -1238,48 +1175,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _read_json(path, what: str) -> Any:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} not found: {path}")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-
-
-def read_poses(path, n_views: int | None = None) -> torch.Tensor:
-    """Poses ``(N, 4, 4)`` float64 from ``{"T_world_from_cam": [...]}`` (mvreg.simulate), a register result
-    (``{"views": [{"T_world_from_cam"}]}``) or a bare list of 4 × 4 matrices; checked rigid."""
-    data = _read_json(path, "poses file")
-    if isinstance(data, dict) and "views" in data:
-        data = [v["T_world_from_cam"] for v in data["views"]]
-    elif isinstance(data, dict) and "T_world_from_cam" in data:
-        data = data["T_world_from_cam"]
-    try:
-        T = torch.tensor(data, dtype=torch.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: poses must be a list of 4x4 matrices ({exc})") from None
-    if T.ndim == 2:
-        T = T[None]
-    if T.ndim != 3 or T.shape[-2:] != (4, 4):
-        raise ValueError(f"{path}: poses must be a list of 4x4 matrices, got shape {tuple(T.shape)}")
-    if n_views is not None and T.shape[0] != n_views:
-        raise ValueError(f"{path} holds {T.shape[0]} pose(s) for {n_views} image(s)")
-    se3.check_transform(T, f"{path}")
-    return T
-
-
-def _read_twists(path, n_views: int) -> torch.Tensor:
-    data = _read_json(path, "twists file")
-    if isinstance(data, dict):
-        data = data.get("twists")
-    T = torch.tensor(data, dtype=torch.float64) if data is not None else None
-    if T is None or T.shape != (n_views, 6):
-        raise ValueError(f"{path}: needs 'twists', {n_views} x 6 numbers (rad, mm)")
-    return T
-
-
 def _device(name: str) -> torch.device:
     from ._cli import parse_device
 
@@ -1345,7 +1240,7 @@ def _load_views(args, scene, ckpt):
         if len(shapes) != 1:
             raise ValueError(f"the images must share one size, got {sorted(shapes)}")
         if args.detector is not None:
-            detector = _detector_from_dict(_read_json(args.detector, "detector file"))
+            detector = detector_from_dict(read_json(args.detector, "detector file"))
         elif all("sdd" in m and "row_spacing" in m for _, m in loaded):
             import warp_drr
 
@@ -1414,7 +1309,7 @@ def _poses_from_dicom(args, scene) -> torch.Tensor:
 def simulation_physics(path) -> dict[str, Any] | None:
     """The ``"physics"`` record of an ``mvreg.simulate`` ``truth.json`` (``{"intensity": "mu",
     "bone_multiplier": 1.0, ...}``: what its X-rays integrate), or ``None`` when the file has none."""
-    data = _read_json(path, "poses file")
+    data = read_json(path, "poses file")
     phys = data.get("physics") if isinstance(data, dict) else None
     if phys is None:
         return None
@@ -1444,7 +1339,6 @@ def _physics_defaults(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The command: returns the result document (also written to ``args.out``)."""
     from .scene import build_scene_from_config
-    from .simulate import detector_dict, write_json_atomic
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -1472,7 +1366,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"fixed PA + LAT views need exactly 2 images, got {N}")
     eps_hat = None
     if ckpt is not None:
-        trained = _detector_from_dict(ckpt["reference"]["detector"])
+        trained = detector_from_dict(ckpt["reference"]["detector"])
         check_geometry(trained, det, what="the preprocessed images")
         model = load_regressor(ckpt, device)
         eps_hat = predict_twists(model, images[:, None].to(device), trained.height).cpu()
@@ -1500,7 +1394,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(
                 "--mode joint for temporal views needs their known twists (--twists JSON), or --fixed-views"
             )
-        tw = _read_twists(args.twists, N)
+        tw = read_twists(args.twists, N)
         d = (tw - tw[:1])[None]
         refs = scene.view_references(N).cpu()
         pm = (

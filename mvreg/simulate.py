@@ -22,7 +22,6 @@ sampled poses — images (``.npy``, optionally 16-bit PNG), their detector and t
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from dataclasses import asdict, dataclass
@@ -30,6 +29,8 @@ from pathlib import Path
 
 import torch
 
+from .io.atomic import write_json_atomic
+from .io.files import detector_dict
 from .preprocess import gaussian_blur, minmax
 
 __all__ = ["Degradation", "collimation_mask", "degrade", "main", "write_json_atomic"]
@@ -140,22 +141,6 @@ def degrade(
     return out.float()
 
 
-def write_json_atomic(path, obj) -> Path:
-    """Write JSON to a temporary file next to ``path``, then ``os.replace`` it into place."""
-    import os
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(obj, indent=2))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
 def _save_npy_atomic(path: Path, array) -> None:
     import os
 
@@ -181,11 +166,6 @@ def _save_png16_atomic(path: Path, image: torch.Tensor) -> None:
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
     Image.fromarray(arr).save(tmp)
     os.replace(tmp, path)
-
-
-def detector_dict(det) -> dict:
-    """A ``warp_drr.Detector`` as the JSON object ``mvreg.register --detector`` reads."""
-    return asdict(det)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -221,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from . import config as C
-    from .register import load_checkpoint
+    from .io.checkpoints import load_checkpoint
     from .scene import build_scene_from_config
 
     args = build_parser().parse_args(argv)

@@ -26,6 +26,8 @@ from . import config as C
 from . import metrics as M
 from .losses import LossWeights, multiview_loss, ncc
 from .model import PoseRegressor
+from .io.atomic import save_atomic, write_text_atomic
+from .io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
 from .sampling import sample_twists
 
 __all__ = [
@@ -39,9 +41,6 @@ __all__ = [
     "training_step",
     "validate",
 ]
-
-CHECKPOINT_FORMAT = "mvreg-train-checkpoint-v1"
-MODEL_FORMAT = "mvreg-pose-regressor-v1"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -70,29 +69,6 @@ def step_seed(seed: int, rank: int, step: int) -> int:
     x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & mask
     x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & mask
     return (x ^ (x >> 31)) >> 1
-
-
-def save_atomic(obj: Any, path: Path) -> None:
-    """``torch.save`` to a temporary file in the same folder, flush it to disk, then ``os.replace`` it onto
-    ``path``: a crash mid-write never leaves a truncated checkpoint behind."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _fmt_time(seconds: float) -> str:
@@ -383,7 +359,7 @@ class RunLog:
         if self.jsonl.exists():
             lines = [ln for ln in self.jsonl.read_text().splitlines() if ln.strip()]
             kept = [ln for ln in lines if json.loads(ln).get("step", 0) <= step]
-            _write_text_atomic(self.jsonl, "".join(k + "\n" for k in kept))
+            write_text_atomic(self.jsonl, "".join(k + "\n" for k in kept))
         for p in self.csv.values():
             if p.exists():
                 with p.open(newline="") as f:
@@ -593,18 +569,6 @@ def _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_: D
     return state
 
 
-def _load_checkpoint(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint to resume from not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"could not read checkpoint {path}: {exc}") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not an mvreg training checkpoint (format {CHECKPOINT_FORMAT})")
-    return ckpt
-
-
 def _resume_config(
     saved: dict[str, Any], overrides: dict[str, dict[str, Any]], file_data: dict[str, Any]
 ) -> C.Config:
@@ -729,7 +693,7 @@ def train(
     ckpt = None
     if resume is not None:
         path = Path(cfg.train.out) / "last.pt" if resume == "auto" else Path(resume)
-        ckpt = _load_checkpoint(path)
+        ckpt = load_training_state(path)
         cfg = _resume_config(ckpt["config"], overrides or {}, file_data or {})
     dist_, device = _setup_distributed(cfg.train.device)
     try:
@@ -827,7 +791,7 @@ def _train(
 
     if dist_.main:
         out.mkdir(parents=True, exist_ok=True)
-        _write_text_atomic(out / "config.toml", C.dump_toml(cfg))
+        write_text_atomic(out / "config.toml", C.dump_toml(cfg))
     log = RunLog(out, dist_.main, start_step if ckpt is not None else None)
     weights = LossWeights(cfg.loss.beta_local, cfg.loss.beta_cross, cfg.loss.gamma, cfg.loss.single_view)
     val = _validation_set(cfg, scene, dist_)
@@ -1014,7 +978,7 @@ def _train(
     }
     if dist_.main and not interrupted:
         _say(dist_, _summary_table(history, rate, device))
-        _write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
+        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     summary["model"] = _unwrap(model)
     return summary
 
@@ -1033,7 +997,7 @@ def _record_replicas(model: torch.nn.Module, out: Path, dist_: Dist) -> None:
     gathered: list[Any] = [None] * dist_.world
     dist.all_gather_object(gathered, mine)
     if dist_.main:
-        _write_text_atomic(out / "ddp_replicas.json", json.dumps(gathered))
+        write_text_atomic(out / "ddp_replicas.json", json.dumps(gathered))
 
 
 def _val_line(step: int, m: dict[str, float]) -> str:

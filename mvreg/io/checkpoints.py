@@ -1,0 +1,76 @@
+"""``mvreg.train`` checkpoints: their formats, and reading them back (for resuming, registration, evaluation and
+simulation). Saving is :func:`mvreg.io.atomic.save_atomic`; what a checkpoint holds is written by
+:mod:`mvreg.train`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["CHECKPOINT_FORMAT", "MODEL_FORMAT", "load_checkpoint", "load_regressor", "load_training_state"]
+
+
+CHECKPOINT_FORMAT = "mvreg-train-checkpoint-v1"
+
+
+MODEL_FORMAT = "mvreg-pose-regressor-v1"
+
+
+def load_training_state(path: Path) -> dict[str, Any]:
+    """The raw ``last.pt`` dict of a training run, to resume it (``mvreg.train --resume``)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint to resume from not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"could not read checkpoint {path}: {exc}") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not an mvreg training checkpoint (format {CHECKPOINT_FORMAT})")
+    return ckpt
+
+
+def load_checkpoint(path) -> dict[str, Any]:
+    """Read a ``mvreg.train`` checkpoint (``model.pt`` or ``last.pt``).
+
+    Returns:
+        ``{"config": Config, "model": state dict, "reference": dict, "path": str, "step": int}``.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: not an mvreg checkpoint.
+    """
+    from .. import config as C
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"could not read checkpoint {path}: {exc}") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") not in (MODEL_FORMAT, CHECKPOINT_FORMAT):
+        raise ValueError(f"{path} is not an mvreg.train checkpoint ({MODEL_FORMAT} or {CHECKPOINT_FORMAT})")
+    for key in ("config", "model", "reference"):
+        if key not in ckpt:
+            raise ValueError(f"{path}: checkpoint lacks '{key}'")
+    return {
+        "config": C.from_dict(ckpt["config"]),
+        "model": ckpt["model"],
+        "reference": ckpt["reference"],
+        "path": str(path),
+        "step": int(ckpt.get("step", 0)),
+    }
+
+
+def load_regressor(ckpt: dict[str, Any], device) -> torch.nn.Module:
+    """The :class:`~mvreg.model.PoseRegressor` of a loaded checkpoint, in eval mode on ``device``."""
+    from ..model import PoseRegressor
+
+    cfg = ckpt["config"]
+    model = PoseRegressor(norm=cfg.model.norm, norm_groups=cfg.model.norm_groups, hidden=cfg.model.hidden)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as exc:
+        raise ValueError(f"{ckpt['path']}: the weights do not fit the configured model: {exc}") from exc
+    return model.to(device).eval()
