@@ -58,7 +58,7 @@ from .register import (
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.checkpoints import load_checkpoint, load_regressor
 from .io.files import detector_from_dict
-from .simulate import Degradation, degrade
+from .degrade import Degradation, degrade
 
 __all__ = [
     "METRICS",

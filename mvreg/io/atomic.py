@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["save_atomic", "write_json_atomic", "write_text_atomic"]
+__all__ = ["save_atomic", "save_npy_atomic", "save_png16_atomic", "write_json_atomic", "write_text_atomic"]
 
 
 def save_atomic(obj: Any, path: Path) -> None:
@@ -49,3 +49,29 @@ def write_json_atomic(path, obj) -> Path:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def save_npy_atomic(path: Path, array) -> None:
+    """``numpy.save`` of ``array`` to ``path`` (``.npy``), atomically."""
+    import numpy as np
+
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
+def save_png16_atomic(path: Path, image: torch.Tensor) -> None:
+    """A 16-bit grayscale PNG of ``(H, W)`` scaled to the full range (min → 0, max → 65535)."""
+    import numpy as np
+
+    from ..preprocess import minmax
+
+    try:
+        from PIL import Image
+    except ImportError:
+        raise ImportError("writing 16-bit PNGs needs Pillow (pip install pillow)") from None
+    x = minmax(image.float()).cpu().numpy()
+    arr = np.round(x * 65535).astype(np.uint16)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
+    Image.fromarray(arr).save(tmp)
+    os.replace(tmp, path)
