@@ -1,12 +1,5 @@
-"""Simulated X-rays with realistic degradations, for evaluation at known poses (and ``python -m mvreg.simulate``).
-
-The degradations themselves (Beer–Lambert, collimation, quantum noise, blur, contrast / gamma) are
-:mod:`mvreg.degrade`.
-
-``python -m mvreg.simulate --out DIR`` writes simulated views of the built-in phantom (or a checkpoint's CT) at
-sampled poses — images (``.npy``, optionally 16-bit PNG), their detector and the true poses — that
-``python -m mvreg.register`` reads (docs/registration.md).
-"""
+"""The ``python -m mvreg.simulate`` command line: simulated views of a CT at sampled poses, for
+``python -m mvreg.register`` (docs/registration.md)."""
 
 from __future__ import annotations
 
@@ -17,11 +10,11 @@ from pathlib import Path
 
 import torch
 
-from .degrade import Degradation, collimation_mask, degrade
-from .io.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
-from .io.files import detector_dict
+from ..degrade import Degradation, degrade
+from ..io.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
+from ..io.files import detector_dict
 
-__all__ = ["Degradation", "collimation_mask", "degrade", "main", "write_json_atomic"]
+__all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,13 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import config as C
-    from .io.checkpoints import load_checkpoint
-    from .scene import build_scene_from_config
+    from .. import config as C
+    from ..io.checkpoints import load_checkpoint
+    from ..scene import build_scene_from_config
 
     args = build_parser().parse_args(argv)
     try:
-        from ._cli import parse_device
+        from .._cli import parse_device
 
         device = parse_device(args.device)
         if args.checkpoint:
@@ -81,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.clean
             else Degradation(photons=args.photons or None, blur_sigma=args.blur or None)
         )
-        from .sampling import sample_twists
+        from ..sampling import sample_twists
 
         gen = torch.Generator().manual_seed(args.seed)
         eps = sample_twists(1, args.views, cfg.sampling.distribution(), generator=gen, dtype=torch.float64)
@@ -128,6 +121,3 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mvreg.simulate: wrote {args.views} views of {scene.source} to {out} (truth.json, detector.json)")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m mvreg.simulate``."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
