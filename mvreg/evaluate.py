@@ -42,23 +42,22 @@ import torch
 
 from . import metrics as M
 from ._cli import Progress, argv_with_config
+from .degrade import Degradation, degrade
+from .io.atomic import write_json_atomic, write_text_atomic
+from .io.checkpoints import load_checkpoint, load_regressor
+from .io.files import detector_from_dict
 from .register import (
     PoseModel,
     RegisterConfig,
-    _add_register_options,
     _volume_box,
     check_ct,
     check_geometry,
     predict_twists,
     register,
-    register_config_from_args,
     register_preset,
     registration_volume,
 )
-from .io.atomic import write_json_atomic, write_text_atomic
-from .io.checkpoints import load_checkpoint, load_regressor
-from .io.files import detector_from_dict
-from .degrade import Degradation, degrade
+from .register.options import _add_register_options, register_config_from_args
 
 __all__ = [
     "METRICS",
@@ -776,7 +775,7 @@ def _figures(out: Path, summary, records) -> None:
 
 
 def run(args) -> dict[str, Any]:
-    from .register import _device
+    from ._cli import parse_device as _device
 
     if args.threads:
         torch.set_num_threads(args.threads)

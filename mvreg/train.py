@@ -24,10 +24,10 @@ import torch
 
 from . import config as C
 from . import metrics as M
-from .losses import LossWeights, multiview_loss, ncc
-from .model import PoseRegressor
 from .io.atomic import save_atomic, write_text_atomic
 from .io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
+from .losses import LossWeights, multiview_loss, ncc
+from .model import PoseRegressor
 from .sampling import sample_twists
 
 __all__ = [

@@ -1,0 +1,140 @@
+"""Fine registration's configuration: :class:`RegisterConfig` and its named presets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+RESULT_FORMAT = "mvreg-registration-v1"
+
+
+@dataclass
+class RegisterConfig:
+    """Fine-registration settings (defaults: the paper's §3B.3).
+
+    Attributes:
+        iterations: optimisation steps in total (split over ``scales``: equal shares, the remainder to the last).
+        lr_rot, lr_trans: Adam learning rates of the rotation (rad) and translation (mm) parameters.
+        similarity: ``"ncc"`` (global NCC, the paper's) or ``"mncc"`` (DiffPose's multiscale NCC: global and the
+            mean NCC of every ``patch_size²`` window, weighted ``1 − patch_weight`` and ``patch_weight``).
+        patch_size, patch_weight: the patch term of ``"mncc"``.
+        weighting: ``"paper"`` — per iteration the view with the lowest similarity of its group weighted
+            ``worst_weight``, the others sharing the rest; ``"equal"`` — every view ``1/N``.
+        worst_weight: the paper's 0.8.
+        schedule: ``"none"`` (the paper's constant rates), ``"step"`` (× ``step_gamma`` every ``step_size``
+            iterations, DiffPose's StepLR(25, 0.9)) or ``"plateau"`` (× ``plateau_factor`` after ``patience``
+            iterations without a relative loss improvement of ``plateau_threshold``; a group stops after
+            ``max_plateaus`` plateaus: early stopping, as xvr).
+        border: the outer fraction of each image side that the similarity ignores (e.g. where collimator
+            shutters may lie; DiffPose crops 50 of 1536 px, 3.3 %); 0 counts every pixel.
+        scales: coarse-to-fine downsampling factors, e.g. ``(4, 2, 1)``; ``(1,)`` registers at the image size.
+        mode: ``"independent"`` or ``"joint"`` (module docstring).
+        intensity: what the DRRs integrate: ``"diffdrr"`` (DiffDRR's bone-weighted density, DiffPose's choice
+            for real X-rays) or ``"mu"`` (linear attenuation, mm⁻¹) — see :func:`mvreg.scene.intensity_volume`.
+        bone_multiplier: bone contrast of the DRRs (DiffPose's test-time 2.5).
+        return_best: return each pose at its best similarity of the last scale; ``False`` (the paper's method)
+            returns the last iterate.
+        fail_drop: a view fails when its final similarity is below its initial one by more than this.
+        check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
+        trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
+    """
+
+    iterations: int = 500
+    lr_rot: float = 7e-3
+    lr_trans: float = 7.0
+    similarity: str = "ncc"
+    patch_size: int = 13
+    patch_weight: float = 0.5
+    weighting: str = "paper"
+    worst_weight: float = 0.8
+    schedule: str = "none"
+    step_size: int = 25
+    step_gamma: float = 0.9
+    plateau_patience: int = 20
+    plateau_factor: float = 0.5
+    plateau_threshold: float = 1e-4
+    max_plateaus: int = 3
+    scales: tuple[int, ...] = (1,)
+    border: float = 0.0
+    mode: str = "independent"
+    intensity: str = "diffdrr"
+    bone_multiplier: float = 2.5
+    return_best: bool = False
+    fail_drop: float = 0.0
+    check_every: int = 50
+    trajectory_every: int = 1
+
+    def __post_init__(self):
+        self.scales = tuple(int(s) for s in self.scales)
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"iterations must be a positive integer, got {self.iterations!r}")
+        for name in ("lr_rot", "lr_trans", "bone_multiplier"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        choices = {
+            "similarity": ("ncc", "mncc"),
+            "weighting": ("paper", "equal"),
+            "schedule": ("none", "step", "plateau"),
+            "mode": ("independent", "joint"),
+            "intensity": ("diffdrr", "mu"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0 <= self.worst_weight <= 1:
+            raise ValueError(f"worst_weight must be in [0, 1], got {self.worst_weight}")
+        if not 0 <= self.patch_weight <= 1:
+            raise ValueError(f"patch_weight must be in [0, 1], got {self.patch_weight}")
+        if self.patch_size < 2:
+            raise ValueError(f"patch_size must be >= 2, got {self.patch_size}")
+        if not 0 <= self.border < 0.5:
+            raise ValueError(f"border must be a fraction in [0, 0.5), got {self.border}")
+        if not self.scales or any(s < 1 for s in self.scales):
+            raise ValueError(f"scales must be downsampling factors >= 1, got {self.scales}")
+        if len(self.scales) > self.iterations:
+            raise ValueError(
+                f"{len(self.scales)} scales need at least as many iterations, got {self.iterations}"
+            )
+        for name in ("step_size", "plateau_patience", "max_plateaus", "check_every", "trajectory_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (0 < self.step_gamma <= 1 and 0 < self.plateau_factor < 1):
+            raise ValueError("step_gamma must be in (0, 1] and plateau_factor in (0, 1)")
+
+    @property
+    def returned_iterate(self) -> str:
+        """``"last iterate"`` or ``"best-similarity iterate"``: which pose a registration returns."""
+        return "best-similarity iterate" if self.return_best else "last iterate"
+
+    def iterations_per_scale(self) -> list[int]:
+        n = len(self.scales)
+        base = self.iterations // n
+        return [base] * (n - 1) + [self.iterations - base * (n - 1)]
+
+
+#: Named fine-registration recipes (:func:`register_preset`); every field not named is the paper's default.
+#: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
+#: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
+#: ``robust``: multiscale NCC, coarse-to-fine (4, 2, 1) and StepLR; on simulated X-rays with another physics than
+#: the DRRs' it lowered the paper's median error, without reaching its goal yet (docs/results.md).
+REGISTER_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "diffpose": {"similarity": "mncc", "schedule": "step", "lr_rot": 7.5e-3, "lr_trans": 7.5, "weighting": "equal"},
+    "robust": {"similarity": "mncc", "scales": (4, 2, 1), "schedule": "step"},
+}
+
+
+#: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
+_PRESET_FIELDS = (
+    "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
+    "scales", "return_best",
+)  # fmt: skip
+
+
+def register_preset(name: str, **overrides) -> RegisterConfig:
+    """The :class:`RegisterConfig` of a named preset (:data:`REGISTER_PRESETS`), then ``overrides``."""
+    if name not in REGISTER_PRESETS:
+        raise ValueError(f"unknown registration preset {name!r}; choose one of {sorted(REGISTER_PRESETS)}")
+    return RegisterConfig(**{**REGISTER_PRESETS[name], **overrides})

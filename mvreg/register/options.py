@@ -1,0 +1,114 @@
+"""Registration's command-line options and the :class:`RegisterConfig` they give (shared by the
+``mvreg.register`` and ``mvreg.evaluate`` command lines)."""
+
+from __future__ import annotations
+
+import argparse
+
+from .config import _PRESET_FIELDS, REGISTER_PRESETS, RegisterConfig, register_preset
+
+
+def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False) -> None:
+    """The :class:`RegisterConfig` options (shared with ``mvreg.evaluate``; ``simulated=True`` leaves the DRR
+    intensity and bone multiplier unset, for the caller to match them to its simulation)."""
+    d = RegisterConfig()
+    g = p.add_argument_group("fine registration (defaults: the --preset's; paper: the paper's)")
+    g.add_argument(
+        "--preset",
+        choices=tuple(REGISTER_PRESETS),
+        default="paper",
+        help="paper: the paper's refinement (reproducible default); diffpose: DiffPose's (mncc, StepLR, "
+        "7.5e-3 / 7.5); robust: measured best on X-rays whose physics differ from the DRRs'. Options below "
+        "override single settings",
+    )
+    g.add_argument("--iterations", type=int, help=f"optimisation steps (over all scales; paper: {d.iterations})")
+    g.add_argument("--lr-rot", type=float, help=f"Adam learning rate of the rotation, rad (paper: {d.lr_rot})")
+    g.add_argument(
+        "--lr-trans", type=float, help=f"Adam learning rate of the translation, mm (paper: {d.lr_trans})"
+    )
+    g.add_argument(
+        "--similarity", choices=("ncc", "mncc"), help="NCC (paper) or DiffPose's multiscale NCC"
+    )
+    g.add_argument("--patch-size", type=int, help=f"window of the mncc patch term, px ({d.patch_size})")
+    g.add_argument(
+        "--weighting",
+        choices=("paper", "equal"),
+        help="paper: per iteration the view with the lower similarity weighted --worst-weight, the other the rest",
+    )
+    g.add_argument("--worst-weight", type=float, help=f"the paper's {d.worst_weight}")
+    g.add_argument(
+        "--schedule",
+        choices=("none", "step", "plateau"),
+        help="learning-rate schedule: none (the paper), step (StepLR 25, 0.9: DiffPose), plateau (+ early stop)",
+    )
+    g.add_argument(
+        "--border",
+        type=float,
+        default=None if simulated else d.border,
+        help="outer fraction of each side the similarity ignores (collimator shutters)"
+        + ("; default: the simulation's maximum --collimation" if simulated else ""),
+    )
+    g.add_argument(
+        "--scales",
+        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (iterations split equally; paper: 1)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("independent", "joint"),
+        default=d.mode,
+        help="independent: one pose per view (the paper); joint: one shared pose tied through the views' known "
+        "relation (the rig for fixed PA + LAT views; for temporal views --twists, oracle twists: the true twists "
+        "between the views, which real pairs do not have)",
+    )
+    g.add_argument(
+        "--drr-intensity",
+        choices=("diffdrr", "mu"),
+        default=None if simulated else d.intensity,
+        help="what the DRRs integrate: DiffDRR's bone-weighted density or linear attenuation (mm^-1)"
+        + (
+            "; default: the simulation's model on simulated X-rays, diffdrr on DeepFluoro"
+            if simulated
+            else ""
+        ),
+    )
+    g.add_argument(
+        "--bone-multiplier",
+        type=float,
+        default=None if simulated else d.bone_multiplier,
+        help="bone contrast of the DRRs"
+        + ("; default: --sim-bone on simulated X-rays, 2.5 on DeepFluoro" if simulated else ""),
+    )
+    g.add_argument(
+        "--return-iterate",
+        choices=("last", "best"),
+        help="the pose returned: the last iterate (the paper's method) or the one with the best similarity of "
+        "the last scale",
+    )
+    g.add_argument(
+        "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"
+    )
+
+
+def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
+    """The :class:`RegisterConfig` of ``--preset``, with every option given on the command line applied over it."""
+    given = {}
+    if args.scales is not None:
+        try:
+            given["scales"] = tuple(int(s) for s in str(args.scales).split(",") if s.strip())
+        except ValueError:
+            raise ValueError(f"--scales must be comma-separated integers, got {args.scales!r}") from None
+    if args.return_iterate is not None:
+        given["return_best"] = args.return_iterate == "best"
+    for name in _PRESET_FIELDS:
+        if name not in given and getattr(args, name, None) is not None:
+            given[name] = getattr(args, name)
+    return register_preset(
+        args.preset,
+        **given,
+        border=args.border,
+        mode=args.mode,
+        # unset (no option, no simulation physics record): the paper's DRRs
+        intensity=RegisterConfig.intensity if args.drr_intensity is None else args.drr_intensity,
+        bone_multiplier=RegisterConfig.bone_multiplier if args.bone_multiplier is None else args.bone_multiplier,
+        trajectory_every=args.trajectory_every,
+    )

@@ -1,0 +1,88 @@
+"""The pose parametrisations of fine registration (:class:`PoseModel`; the package docstring gives the
+formulas)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .. import se3
+
+
+@dataclass
+class PoseModel:
+    """``T[g, i] = A[g, i] · Exp(x[g, k] + d[g, i]) · B[g, i]`` (module docstring); mm and rad.
+
+    Attributes:
+        A, B: ``(G, N, 4, 4)`` float64 frames.
+        offsets: ``(G, N, 6)`` known twists ``d`` (ω rad, v mm).
+        x0: ``(G, K, 6)`` initial parameters; ``K = N`` (independent) or 1 (tied).
+        center: ``(3,)`` world mm, set by :meth:`independent`: the rotation centre of its local frames (such a
+            model is optimised by the closed-form tangent-space step).
+    """
+
+    A: torch.Tensor
+    B: torch.Tensor
+    offsets: torch.Tensor
+    x0: torch.Tensor
+    center: torch.Tensor | None = None
+
+    @property
+    def tied(self) -> bool:
+        return self.x0.shape[1] == 1 and self.A.shape[1] > 1
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.A.shape[:2])
+
+    def poses(self, x: torch.Tensor) -> torch.Tensor:
+        """Parameters ``(G, K, 6)`` → poses ``T_world_from_cam (G, N, 4, 4)`` in ``x``'s dtype and device."""
+        G, N = self.shape
+        xi = x.expand(G, N, 6) + self.offsets.to(x)
+        return self.A.to(x) @ se3.se3_exp(xi) @ self.B.to(x)
+
+    def initial_poses(self) -> torch.Tensor:
+        return self.poses(self.x0.double())
+
+    @classmethod
+    def independent(cls, T0: torch.Tensor, center) -> PoseModel:
+        """One twist per view around ``T0 (G, N, 4, 4)``, rotating about ``center`` (world mm)."""
+        T0 = torch.as_tensor(T0, dtype=torch.float64)
+        if T0.ndim != 4 or T0.shape[-2:] != (4, 4):
+            raise ValueError(f"initial poses must be (G, N, 4, 4), got {tuple(T0.shape)}")
+        se3.check_transform(T0, "initial T_world_from_cam")
+        c = torch.as_tensor(center, dtype=torch.float64, device=T0.device).reshape(1, 1, 3)
+        A = se3.make_transform(T0[..., :3, :3], c.expand(*T0.shape[:2], 3))
+        B = se3.inverse(A) @ T0
+        G, N = T0.shape[:2]
+        zeros = torch.zeros(G, N, 6, dtype=torch.float64, device=T0.device)
+        return cls(A=A, B=B, offsets=zeros, x0=zeros.clone(), center=c.reshape(3).clone())
+
+    @classmethod
+    def tied_from_poses(cls, T0, A, B, offsets=None) -> PoseModel:
+        """One shared twist per group: ``A (4, 4)`` or ``(G, N, 4, 4)``, ``B (N, 4, 4)`` or ``(G, N, 4, 4)``,
+        ``offsets (G, N, 6)`` (default 0); ``x0`` = the mean over views of ``Log(A⁻¹ T0_i B_i⁻¹) − d_i`` for initial
+        poses ``T0 (G, N, 4, 4)`` (each view's own estimate of the shared twist)."""
+        T0 = torch.as_tensor(T0, dtype=torch.float64)
+        G, N = T0.shape[:2]
+        A = torch.as_tensor(A, dtype=torch.float64, device=T0.device).expand(G, N, 4, 4)
+        B = torch.as_tensor(B, dtype=torch.float64, device=T0.device).expand(G, N, 4, 4)
+        d = (
+            torch.zeros(G, N, 6, dtype=torch.float64, device=T0.device)
+            if offsets is None
+            else offsets.double()
+        )
+        est = se3.se3_log(se3.inverse(A) @ T0 @ se3.inverse(B)) - d
+        return cls(A=A.clone(), B=B.clone(), offsets=d.clone(), x0=est.mean(1, keepdim=True))
+
+    @classmethod
+    def tied_from_twists(cls, eps_hat, A, B, offsets=None) -> PoseModel:
+        """One shared twist per group from per-view twist estimates ``ε̂ (G, N, 6)`` in ``A``'s frame:
+        ``x0 = mean_i(ε̂_i − d_i)``."""
+        eps_hat = torch.as_tensor(eps_hat, dtype=torch.float64)
+        G, N = eps_hat.shape[:2]
+        A = torch.as_tensor(A, dtype=torch.float64, device=eps_hat.device).expand(G, N, 4, 4)
+        B = torch.as_tensor(B, dtype=torch.float64, device=eps_hat.device).expand(G, N, 4, 4)
+        d = torch.zeros_like(eps_hat) if offsets is None else offsets.double()
+        return cls(A=A.clone(), B=B.clone(), offsets=d.clone(), x0=(eps_hat - d).mean(1, keepdim=True))

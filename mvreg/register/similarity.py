@@ -1,0 +1,109 @@
+"""The image similarity registration ascends: z-scored NCC, DiffPose's multiscale NCC, and the per-view
+weights."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def _zscore(x: torch.Tensor, eps: float = 1e-8, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-image z-score of ``(M, 1, H, W)`` (population std); with a ``mask`` (broadcast, float 0 / 1) the
+    statistics come from the masked pixels and the result is 0 outside them."""
+    flat = x.flatten(1)
+    if mask is None:
+        mu = flat.mean(1, keepdim=True)
+        var = flat.var(1, unbiased=False, keepdim=True)
+        return ((flat - mu) / torch.sqrt(var + eps)).view_as(x)
+    w = mask.expand_as(x).flatten(1)
+    n = w.sum(1, keepdim=True)
+    mu = (flat * w).sum(1, keepdim=True) / n
+    var = (((flat - mu) * w) ** 2).sum(1, keepdim=True) / n
+    return ((flat - mu) * w / torch.sqrt(var + eps)).view_as(x)
+
+
+def similarity_target(
+    target: torch.Tensor,
+    kind: str = "ncc",
+    patch_size: int = 13,
+    patch_weight: float = 0.5,
+    mask: torch.Tensor | None = None,
+):
+    """Prepare fixed images once; returns ``sim(moving (M, 1, H, W)) → (M,)`` in ``[−1, 1]``.
+
+    ``"ncc"``: the mean of the product of the z-scored images (population std), as :func:`mvreg.losses.ncc`.
+    ``"mncc"``: ``(1 − w)·NCC + w·mean over every patch_size² window (stride 1) of the window's NCC``, both
+    images z-scored globally first; window statistics by box filters (DiffDRR's patch NCC, computed without
+    unfolding). Windows with no contrast contribute 0.
+
+    Args:
+        target: ``(M, 1, H, W)`` fixed images.
+        mask: optional ``(H, W)`` bool: only these pixels count (statistics and sums; for ``"mncc"`` only the
+            windows lying wholly inside it), e.g. :func:`mvreg.preprocess.border_mask` against collimators.
+    """
+    if target.ndim != 4 or target.shape[1] != 1:
+        raise ValueError(f"target must be (M, 1, H, W), got {tuple(target.shape)}")
+    m = None
+    if mask is not None:
+        if tuple(mask.shape) != tuple(target.shape[-2:]):
+            raise ValueError(f"mask must be {tuple(target.shape[-2:])}, got {tuple(mask.shape)}")
+        if not bool(mask.any()):
+            raise ValueError("the similarity mask keeps no pixel")
+        m = mask.to(device=target.device, dtype=torch.float32)[None, None]
+    zt = _zscore(target.float(), mask=m)
+    count = float(m.sum()) if m is not None else float(target.shape[-1] * target.shape[-2])
+    if kind == "ncc":
+
+        def sim(moving: torch.Tensor) -> torch.Tensor:
+            return (_zscore(moving, mask=m) * zt).flatten(1).sum(1) / count
+
+        return sim
+    if kind != "mncc":
+        raise ValueError(f"similarity must be 'ncc' or 'mncc', got {kind!r}")
+    p = int(patch_size)
+    if p > min(target.shape[-2:]):
+        raise ValueError(
+            f"patch size {p} exceeds the {target.shape[-2]}x{target.shape[-1]} image (choose a smaller --patch-size)"
+        )
+    eps = 1e-5  # DiffDRR's InstanceNorm eps, in units of the global variance (the images are z-scored)
+
+    def box(x):
+        return F.avg_pool2d(x, p, stride=1)
+
+    mt = box(zt)
+    vt = (box(zt * zt) - mt * mt).clamp_min(0)
+    w = float(patch_weight)
+    # windows wholly inside the mask (all of them without one)
+    inside = None if m is None else (box(m) > 1 - 1e-6).float()
+    n_windows = float(inside.sum()) if inside is not None else float(mt.shape[-1] * mt.shape[-2])
+    if n_windows == 0:
+        raise ValueError(f"no {p}x{p} window fits inside the similarity mask")
+
+    def sim(moving: torch.Tensor) -> torch.Tensor:
+        zm = _zscore(moving, mask=m)
+        glob = (zm * zt).flatten(1).sum(1) / count
+        mm = box(zm)
+        vm = (box(zm * zm) - mm * mm).clamp_min(0)
+        cov = box(zm * zt) - mm * mt
+        local = cov / torch.sqrt((vm + eps) * (vt + eps))
+        if inside is not None:
+            local = local * inside
+        return (1 - w) * glob + w * local.flatten(1).sum(1) / n_windows
+
+    return sim
+
+
+def view_weights(sim: torch.Tensor, kind: str = "paper", worst_weight: float = 0.8) -> torch.Tensor:
+    """Per-view loss weights ``(G, N)`` from the similarities ``(G, N)`` (no gradient).
+
+    ``"paper"``: the view with the lowest similarity of its group gets ``worst_weight`` (0.8), the others share
+    ``1 − worst_weight`` (0.2 for two views); a single view gets 1. ``"equal"``: ``1/N`` each.
+    """
+    N = sim.shape[1]
+    if kind == "equal" or N == 1:
+        return torch.full_like(sim, 1.0 / N)
+    if kind != "paper":
+        raise ValueError(f"weighting must be 'paper' or 'equal', got {kind!r}")
+    # (exact ties, which do not occur with real images, would give every tied view the larger weight)
+    worst = sim <= sim.amin(1, keepdim=True)
+    return torch.where(worst, worst_weight, (1 - worst_weight) / (N - 1)).to(sim.dtype)
