@@ -1,0 +1,44 @@
+"""``python -m mvreg.train``: train the multi-view pose regressor on DRRs rendered on the fly (paper §3B).
+
+With no arguments it trains on the built-in pelvis phantom with the CPU preset (under 10 minutes on 2 cores)
+and writes checkpoints, logs and the resolved config to ``runs/mvreg``. ``--preset gpu`` is the paper's scale.
+Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel (NCCL on GPUs,
+gloo on CPU); every process renders its own samples. See docs/training.md.
+
+The package, by concern: :mod:`.step` (one training step, the schedule), :mod:`.loop` (:func:`train`),
+:mod:`.validation`, :mod:`.log`, :mod:`.dist` (distributed set-up), :mod:`.resume`, and the command line
+(:mod:`.cli`), which loads only when asked for.
+"""
+
+from ..io.atomic import save_atomic
+
+# Internals the tests reach for, kept at the path they had when training was one module.
+from .loop import (
+    _Budget,  # noqa: F401
+    train,
+)
+from .step import lr_factor, step_seed, training_step
+from .validation import validate
+
+__all__ = [
+    "build_parser",
+    "config_from_args",
+    "lr_factor",
+    "main",
+    "save_atomic",
+    "step_seed",
+    "train",
+    "training_step",
+    "validate",
+]
+
+_CLI = ("build_parser", "config_from_args", "main")
+
+
+def __getattr__(name):
+    # The command line (argparse) loads on first use: the engine imports and runs without it.
+    if name in _CLI:
+        from . import cli
+
+        return getattr(cli, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

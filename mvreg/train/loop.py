@@ -1,0 +1,411 @@
+"""The training loop (:func:`train`): set-up, the steps, validation, checkpoints, the time budget and Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .. import config as C
+from ..io.atomic import save_atomic, write_text_atomic
+from ..io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
+from ..losses import LossWeights
+from ..model import PoseRegressor
+from .dist import Dist, _record_replicas, _setup_distributed, _unwrap
+from .log import RunLog, _fmt_time, _say, _summary_table, _val_line
+from .resume import _resume_config
+from .step import _sync_time, lr_factor, step_seed, training_step
+from .validation import _validation_set, validate
+
+
+class _Interrupt:
+    """SIGINT / SIGTERM set a flag that the loop checks between steps (a checkpoint is then written); a second
+    signal interrupts at once."""
+
+    def __init__(self):
+        self.flag = False
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: leave the default handlers
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        if self.flag:
+            raise KeyboardInterrupt
+        self.flag = True
+        print(
+            f"\n[mvreg.train] received signal {signum}: finishing this step, writing a checkpoint, stopping "
+            "(send it again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+def _reference_info(scene) -> dict[str, Any]:
+    det = scene.detector
+    return {
+        "T_world_from_iso": scene.T_world_from_iso.cpu(),
+        "T_iso_from_cam": scene.T_iso_from_cam.cpu(),
+        "detector": asdict(det),
+        "points": scene.points.cpu(),
+        "point_names": list(scene.point_names),
+        "source": scene.source,
+        # What registration checks a CT and images against (a checkpoint is patient- and geometry-specific).
+        "volume_shape": list(scene.hu.shape),
+        "affine": scene.affine.cpu(),
+        "world": scene.world,
+        "view_refs": None if scene.view_refs is None else scene.view_refs.cpu(),
+    }
+
+
+def _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_: Dist) -> dict[str, Any]:
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "step": step,
+        "config": C.to_dict(cfg),
+        "model": _unwrap(model).state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "world_size": dist_.world,
+        "history": history,
+        "reference": _reference_info(scene),
+    }
+    if torch.cuda.is_available():
+        state["cuda_rng"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def train(
+    cfg: C.Config,
+    *,
+    resume: str | None = None,
+    stop_after: int | None = None,
+    time_budget: float | None = None,
+    overrides: dict | None = None,
+    file_data: dict | None = None,
+) -> dict[str, Any]:
+    """Run training. Returns a summary: final step, last validation metrics, throughput, paths.
+
+    Args:
+        cfg: the resolved config (ignored in favour of the checkpoint's when resuming).
+        resume: a checkpoint path, or ``"auto"`` for ``<out>/last.pt``.
+        stop_after: stop (with a checkpoint) after this many steps in this session.
+        time_budget: wall-clock seconds this call may take, counted from its start (setup, validation and
+            checkpoints included). Training stops at the last step that leaves time for a final validation and
+            the checkpoints (``last.pt`` and ``model.pt``); the summary's ``stopped_by`` is then
+            ``"time_budget"``. ``None``: no limit.
+        overrides, file_data: the command line's and config file's settings, checked against the
+            checkpoint's config when resuming.
+    """
+    t_start = time.perf_counter()
+    if time_budget is not None and not (math.isfinite(time_budget) and time_budget > 0):
+        raise C.ConfigError(f"--time-budget must be a positive number of seconds, got {time_budget!r}")
+    ckpt = None
+    if resume is not None:
+        path = Path(cfg.train.out) / "last.pt" if resume == "auto" else Path(resume)
+        ckpt = load_training_state(path)
+        cfg = _resume_config(ckpt["config"], overrides or {}, file_data or {})
+    dist_, device = _setup_distributed(cfg.train.device)
+    try:
+        budget = None if time_budget is None else _Budget(t_start, time_budget, dist_.enabled)
+        return _train(cfg, ckpt, stop_after, dist_, device, budget)
+    finally:
+        if dist_.enabled:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+class _Budget:
+    """A wall-clock budget for one training call. ``exhausted()`` says whether one more step would leave too
+    little time for what must follow it: a validation and the checkpoints, each estimated by its last measured
+    duration, plus the steps until the next point where processes can agree to stop (every step for one process;
+    every ``log_every`` steps under DDP, where the decision costs a collective)."""
+
+    def __init__(self, t_start: float, seconds: float, distributed: bool):
+        self.t_start, self.seconds, self.distributed = t_start, float(seconds), distributed
+        self.validation_s = 0.0
+        self.save_s = 0.0
+        self.step_s = 0.0  # moving average of one step's wall time
+        self._t_prev: float | None = None
+
+    def step_done(self, now: float) -> None:
+        if self._t_prev is not None:
+            dt = now - self._t_prev
+            self.step_s = dt if self.step_s == 0 else 0.8 * self.step_s + 0.2 * dt
+        self._t_prev = now
+
+    def paused(self, now: float) -> None:
+        """Validation or a checkpoint ran: the next step's time starts afresh."""
+        self._t_prev = now
+
+    def exhausted(self, now: float, steps_to_decision: int) -> bool:
+        reserve = self.validation_s + self.save_s + (steps_to_decision + 1) * self.step_s
+        return now - self.t_start + reserve >= self.seconds
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t_start
+
+
+def _train(
+    cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device, budget: _Budget | None = None
+) -> dict[str, Any]:
+    from ..scene import build_scene_from_config
+
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input size: let cuDNN pick the fastest convolutions
+    out = Path(cfg.train.out)
+    t_setup = time.perf_counter()
+    scene = build_scene_from_config(cfg, device)
+    distribution = cfg.sampling.distribution()
+    torch.manual_seed(cfg.train.seed)  # identical initial weights on every process
+    scale = distribution.std() if cfg.model.standardize_outputs else None
+    bias = distribution.mean() if cfg.model.standardize_outputs else None
+    model = PoseRegressor(
+        norm=cfg.model.norm,
+        norm_groups=cfg.model.norm_groups,
+        hidden=cfg.model.hidden,
+        out_scale=scale,
+        out_bias=bias,
+    ).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    total = cfg.train.steps
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, total, cfg.optim.warmup_steps, cfg.optim.final_lr_ratio)
+    )
+    start_step, history = 0, []
+    if ckpt is not None:
+        _unwrap(model).load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        start_step, history = int(ckpt["step"]), list(ckpt.get("history", []))
+        if ckpt.get("world_size", 1) != dist_.world:
+            _say(
+                dist_,
+                f"[mvreg.train] note: checkpoint written by {ckpt.get('world_size')} process(es), resuming "
+                f"with {dist_.world}: training continues, but not sample-for-sample as the original run",
+            )
+    if dist_.enabled:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        # Buffers are broadcast only for batch norm (its running statistics); the regressor's other buffers
+        # (output scale and bias) are constants, and broadcasting them would add a collective to every forward.
+        model = DDP(
+            model,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            broadcast_buffers=cfg.model.norm == "batch",
+        )
+
+    if dist_.main:
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "config.toml", C.dump_toml(cfg))
+    log = RunLog(out, dist_.main, start_step if ckpt is not None else None)
+    weights = LossWeights(cfg.loss.beta_local, cfg.loss.beta_cross, cfg.loss.gamma, cfg.loss.single_view)
+    val = _validation_set(cfg, scene, dist_)
+    B, N, H = cfg.train.batch_size, cfg.sampling.views, cfg.detector.size
+    use_amp = cfg.train.amp and device.type == "cuda"
+    views_per_step = B * N * dist_.world
+    _say(
+        dist_,
+        f"[mvreg.train] {scene.source} {tuple(scene.hu.shape)} | {H}x{H} DRRs, {N} views x {B} samples x "
+        f"{dist_.world} process(es) per step | {'single-view baseline' if cfg.loss.single_view else 'cross-view loss'}"
+        f"{' | fixed PA+LAT views' if cfg.sampling.mode == 'fixed' else ''} | "
+        f"device {device} | steps {start_step}->{total} | setup {time.perf_counter() - t_setup:.1f}s | out {out}",
+    )
+    if start_step == 0 and not history:
+        t_val = time.perf_counter()
+        metrics = validate(model, scene, cfg, val, dist_)
+        if budget is not None:
+            budget.validation_s = time.perf_counter() - t_val
+        history.append({"step": 0, **metrics})
+        log.write("val", {"step": 0, "epoch": 0, **metrics})
+        _say(dist_, _val_line(0, metrics))
+
+    def save(step: int, final: bool = False) -> None:
+        state = _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_)
+        if dist_.main:
+            save_atomic(state, out / "last.pt")
+            if final:
+                save_atomic(
+                    {
+                        "format": MODEL_FORMAT,
+                        "step": step,
+                        "config": state["config"],
+                        "model": state["model"],
+                        "reference": state["reference"],
+                    },
+                    out / "model.pt",
+                )
+
+    gen = torch.Generator()
+    dev_gen = torch.Generator(device=device) if device.type == "cuda" else gen
+    step = start_step
+    session_steps = 0
+    t_loop = _sync_time(device)
+    t_last, steps_since, t_excluded = t_loop, 0, 0.0
+    interrupted = False
+    stopped_by = "steps"
+    decide_every = cfg.train.log_every if dist_.enabled else 1
+    if budget is not None:
+        budget.paused(time.perf_counter())
+    model.train()
+    with _Interrupt() as stop:
+        while step < total:
+            # Setup alone used the budget (one process only: under DDP the ranks' clocks could disagree here).
+            first = step == start_step and not dist_.enabled
+            if first and budget is not None and budget.exhausted(time.perf_counter(), 0):
+                _say(dist_, "[mvreg.train] the time budget ran out before the first step of this session")
+                stopped_by = "time_budget"
+                break
+            out_loss, grad_norm, multiplier = training_step(
+                model,
+                scene,
+                optimizer,
+                scheduler,
+                cfg,
+                distribution,
+                weights,
+                seed=step_seed(cfg.train.seed, dist_.rank, step),
+                gen=gen,
+                dev_gen=dev_gen,
+                use_amp=use_amp,
+            )
+            step += 1
+            session_steps += 1
+            steps_since += 1
+            budget_hit = False
+            if budget is not None:
+                now = time.perf_counter()
+                budget.step_done(now)
+                if step < total and (step - start_step) % decide_every == 0:
+                    budget_hit = budget.exhausted(now, decide_every)
+                    if dist_.enabled:  # every process stops at the same step, or the others would hang
+                        import torch.distributed as dist
+
+                        flag = torch.tensor([1.0 if budget_hit else 0.0], device=device)
+                        dist.all_reduce(flag)
+                        budget_hit = bool(flag.item() > 0)
+            last = step == total or budget_hit
+
+            if step % cfg.train.log_every == 0 or last:
+                loss_v = float(out_loss.total.detach())  # host sync only at log points
+                if not math.isfinite(loss_v):
+                    raise FloatingPointError(
+                        f"training loss became {loss_v} at step {step}; lower --lr or check the CT"
+                    )
+                now = time.perf_counter()
+                rate = steps_since * views_per_step / max(now - t_last, 1e-9)
+                rec = {
+                    "step": step,
+                    "epoch": step / cfg.train.steps_per_epoch,
+                    "loss": loss_v,
+                    "lr": scheduler.get_last_lr()[0],
+                    "grad_norm": float(grad_norm),
+                    "views_per_s": rate,
+                    "bone_multiplier": multiplier,
+                    **{k: float(v) for k, v in out_loss.parts.items()},
+                }
+                log.write("train", rec)
+                eta = (total - step) * (now - t_last) / max(steps_since, 1)
+                cross = f" cross {rec['loss_cross']:.3f}" if "loss_cross" in rec else ""
+                _say(
+                    dist_,
+                    f"[train] step {step:>6}/{total} | loss {loss_v:.4f} (local {rec['loss_local']:.3f}{cross}) "
+                    f"| ncc {rec['ncc_local']:.3f} | lr {rec['lr']:.2e} | |g| {rec['grad_norm']:.2f} "
+                    f"| {rate:.1f} views/s | eta {_fmt_time(eta)}",
+                )
+                t_last, steps_since = time.perf_counter(), 0
+
+            if step % cfg.train.steps_per_epoch == 0 or last:
+                t_pause = _sync_time(device)
+                metrics = validate(model, scene, cfg, val, dist_)
+                history.append({"step": step, **metrics})
+                log.write("val", {"step": step, "epoch": step / cfg.train.steps_per_epoch, **metrics})
+                _say(dist_, _val_line(step, metrics))
+                t_last = time.perf_counter()
+                t_excluded += t_last - t_pause
+                if budget is not None:
+                    budget.validation_s = t_last - t_pause
+                    budget.paused(t_last)
+
+            stop_now = stop.flag or (stop_after is not None and session_steps >= stop_after)
+            if dist_.enabled:
+                # Every process must stop at the same step, or the others would wait forever in all-reduce: the
+                # flags are combined at log points (and every step with --stop-after, which tests use).
+                if step % cfg.train.log_every == 0 or stop_after is not None or step == total:
+                    import torch.distributed as dist
+
+                    flag = torch.tensor([1.0 if stop_now else 0.0], device=device)
+                    dist.all_reduce(flag)
+                    stop_now = bool(flag.item() > 0)
+                else:
+                    stop_now = False
+            if step % cfg.train.ckpt_every == 0 or last or stop_now:
+                t_pause = _sync_time(device)
+                save(step, final=last)
+                t_done = time.perf_counter()
+                t_excluded += t_done - t_pause
+                if budget is not None:
+                    budget.save_s = t_done - t_pause
+                    budget.paused(t_done)
+            if budget_hit:
+                stopped_by = "time_budget"
+                _say(
+                    dist_,
+                    f"[mvreg.train] time budget of {budget.seconds:.0f} s reached at step {step}/{total} "
+                    f"({budget.elapsed():.0f} s elapsed): wrote {out / 'model.pt'} and {out / 'last.pt'} "
+                    "(continue with --resume)",
+                )
+                break
+            if stop_now and step < total:
+                interrupted = True
+                stopped_by = "signal" if stop.flag else "stop_after"
+                _say(
+                    dist_,
+                    f"[mvreg.train] stopped at step {step}; checkpoint {out / 'last.pt'} (continue with --resume)",
+                )
+                break
+    t_train = _sync_time(device) - t_loop - t_excluded
+    log.close()
+    if dist_.enabled:
+        _record_replicas(model, out, dist_)
+    final = history[-1] if history else {}
+    rate = session_steps * views_per_step / t_train if t_train > 0 else float("nan")
+    summary = {
+        "step": step,
+        "total_steps": total,
+        "interrupted": interrupted,
+        "stopped_by": stopped_by,
+        "time_budget_s": None if budget is None else budget.seconds,
+        "elapsed_s": None if budget is None else budget.elapsed(),
+        "views_per_s": rate,
+        "val": final,
+        "history": history,
+        "out": str(out),
+    }
+    if dist_.main and not interrupted:
+        _say(dist_, _summary_table(history, rate, device))
+        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
+    summary["model"] = _unwrap(model)
+    return summary
