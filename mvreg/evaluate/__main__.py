@@ -1,0 +1,7 @@
+"""``python -m mvreg.evaluate``."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

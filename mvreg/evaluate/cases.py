@@ -1,0 +1,190 @@
+"""One CT's evaluation (a case): each method's coarse stage, then fine registration of every pair, measured."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ..io.checkpoints import load_regressor
+from ..register import (
+    PoseModel,
+    RegisterConfig,
+    _volume_box,
+    predict_twists,
+    register,
+    register_preset,
+    registration_volume,
+)
+from .data import perturb_poses
+from .tables import view_metrics
+
+#: Method names in the tables: DiffPose's single-view recipe, and our own model without its cross-view term.
+DIFFPOSE_METHOD = "DiffPose (single-view)"
+
+
+ABLATION_METHOD = "single-view ablation (ours, no cross term)"
+
+
+def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConfig:
+    """The fine-registration settings of a method: DiffPose's baseline always gets DiffPose's test-time recipe
+    (``diffpose`` preset, one view at a time) with this evaluation's DRR model and border; the others ``reg_cfg``."""
+    if method != DIFFPOSE_METHOD:
+        return reg_cfg
+    return register_preset(
+        "diffpose",
+        mode="independent",
+        border=reg_cfg.border,
+        intensity=reg_cfg.intensity,
+        bone_multiplier=reg_cfg.bone_multiplier,
+        return_best=reg_cfg.return_best,
+        trajectory_every=reg_cfg.trajectory_every,
+    )
+
+
+def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
+    """One line naming a fine-registration setting; the joint mode of temporal views is marked "oracle twists"
+    (it is given the true twists between the views, which real pairs do not have)."""
+    mode = cfg.mode
+    if mode == "joint":
+        mode = "joint through the fixed rig" if fixed else "joint, oracle twists"
+    scales = ",".join(str(f) for f in cfg.scales)
+    return (
+        f"{mode}, {cfg.similarity}, schedule {cfg.schedule}, scales {scales}, lr {cfg.lr_rot:g} / {cfg.lr_trans:g}, "
+        f"{cfg.iterations} iterations, returns the {cfg.returned_iterate}"
+    )
+
+
+@dataclass
+class _Case:
+    """One CT: its scene, the evaluation pairs and the methods to compare."""
+
+    label: str
+    scene: Any
+    detector: Any
+    images: torch.Tensor  # (P, 2, 1, H, W)
+    T_true: torch.Tensor  # (P, 2, 4, 4)
+    eps_true: torch.Tensor | None  # (P, 2, 6) for simulated pairs
+    counted: torch.Tensor  # (P, 2) bool
+    names: list
+    methods: dict[str, Any] = field(default_factory=dict)  # name → checkpoint dict, or None (perturbed truth)
+    fixed: bool = False
+
+
+def _fine(
+    case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
+):
+    """Fine registration of every pair of a case, ``batch`` pairs per call; returns (T (P, 2, 4, 4), status
+    (P, 2), similarity (P, 2, 2): initial / final, seconds per call)."""
+    scene = case.scene
+    P = T0.shape[0]
+    center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
+    A = scene.T_world_from_iso.cpu()
+    refs = scene.view_references(2).cpu()
+    volume = registration_volume(scene, reg_cfg)
+    outs, status, sims, times, iters = [], [], [], [], []
+    for s in range(0, P, batch):
+        sl = slice(s, min(P, s + batch))
+        if reg_cfg.mode == "independent":
+            pm = PoseModel.independent(T0[sl], center)
+        else:
+            d = None
+            if not case.fixed:
+                if case.eps_true is None:
+                    raise ValueError(
+                        "--mode joint needs known twists between the views (simulated temporal pairs)"
+                    )
+                d = case.eps_true[sl] - case.eps_true[sl][:, :1]
+            pm = (
+                PoseModel.tied_from_twists(eps_hat[sl], A, refs, d)
+                if eps_hat is not None
+                else PoseModel.tied_from_poses(T0[sl], A, refs, d)
+            )
+        if progress is not None:
+            progress.label = f"pairs {sl.start + 1}-{sl.stop} of {P}"
+        res = register(
+            volume,
+            scene.affine,
+            case.detector,
+            case.images[sl].to(scene.device),
+            pm,
+            reg_cfg,
+            method=method,
+            progress=progress,
+        )
+        outs.append(res.T_world_from_cam)
+        status += [
+            [f"{st}: {r}" if r else st for st, r in zip(sr, rr)] for sr, rr in zip(res.status, res.reasons)
+        ]
+        sims.append(torch.stack([res.similarity_initial, res.similarity], -1))
+        times.append(res.time_s)
+        iters += res.iterations
+    return torch.cat(outs), status, torch.cat(sims), times, iters
+
+
+def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
+    records = []
+    P = case.T_true.shape[0]
+    pts = case.scene.points.cpu()
+    for name, ckpt in case.methods.items():
+        gen = torch.Generator().manual_seed(args.seed + 7)
+        eps_hat = None
+        if ckpt is None:
+            center = _volume_box(tuple(case.scene.hu.shape), case.scene.affine)[0]
+            rot, trans = args.init_noise
+            T0 = perturb_poses(case.T_true, center, rot, trans, gen)
+            stage0 = "initial"
+        else:
+            model = load_regressor(ckpt, device)
+            size = ckpt["config"].detector.size
+            flat = case.images.reshape(P * 2, *case.images.shape[2:]).to(device)
+            eps_hat = torch.cat(
+                [predict_twists(model, flat[s : s + 64], size) for s in range(0, P * 2, 64)]
+            ).cpu()
+            eps_hat = eps_hat.reshape(P, 2, 6)
+            T0 = case.scene.poses(eps_hat.to(case.scene.device)).cpu().double()
+            stage0 = "coarse"
+        cfg_m = method_register_config(name, reg_cfg)
+        t0 = time.perf_counter()
+        if progress is not None:
+            progress.message(f"{case.label} {name}: fine registration of {P} pairs")
+        T_fine, status, sims, times, iters = _fine(case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress)
+        wall = time.perf_counter() - t0
+        before = view_metrics(case.T_true, T0, pts, case.detector)
+        after = view_metrics(case.T_true, T_fine, pts, case.detector)
+        for p in range(P):
+            for i in range(2):
+                j = p * 2 + i
+                base = {
+                    "ct": case.label,
+                    "method": name,
+                    "pair": p,
+                    "view": i,
+                    "image": case.names[p][i],
+                    "counted": bool(case.counted[p, i]),
+                }
+                records.append(
+                    {**base, "stage": stage0, **{k: v[j] for k, v in before.items()}, "status": "ok"}
+                )
+                records.append(
+                    {
+                        **base,
+                        "stage": "fine",
+                        **{k: v[j] for k, v in after.items()},
+                        "status": status[p][i].split(":")[0],
+                        "reason": status[p][i].partition(": ")[2],
+                        "similarity_initial": float(sims[p, i, 0]),
+                        "similarity": float(sims[p, i, 1]),
+                        "iterations": iters[p],
+                    }
+                )
+        counted = int(case.counted.sum())
+        print(
+            f"[mvreg.evaluate] {case.label} {name}: {P} pairs, {counted} X-rays counted | "
+            f"{registration_label(cfg_m, case.fixed)} | fine registration {wall:.1f} s "
+            f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {args.batch_pairs})",
+            flush=True,
+        )
+    return records
