@@ -14,6 +14,10 @@ A config file has one table per section (``[data]``, ``[detector]``, ``[sampling
 
 Unknown sections or keys are errors that name the key and list the valid ones. Precedence when training:
 preset < config file < command-line options.
+
+Over 500 lines: it is the training's one schema — the seven section dataclasses with their checks, the presets
+and the file loaders — read top to bottom as the list of every setting; split, a setting's default, check and
+preset would sit in different files.
 """
 
 from __future__ import annotations

@@ -78,3 +78,67 @@ def test_the_walk_finds_circles(tmp_path):
     src = tmp_path / "m.py"
     src.write_text("def f():\n    from .register import load_checkpoint\n")
     assert _imports("mvreg.simulate", src) == {"mvreg.register"}
+
+
+#: The commands (packages with a ``__main__``) and the other commands whose engines each may use.
+COMMANDS = {"train": set(), "register": set(), "simulate": set(), "evaluate": {"register"}}
+
+
+def _is_cli(name: str) -> bool:
+    """Command-line modules: argparse glue and entry points."""
+    last = name.rpartition(".")[2]
+    return name in ("mvreg._cli", "mvreg.report") or last in ("cli", "options", "__main__")
+
+
+def _command(name: str) -> str | None:
+    parts = name.split(".")
+    return parts[1] if len(parts) > 1 and parts[1] in COMMANDS else None
+
+
+def test_no_module_below_the_command_line_imports_it():
+    bad = [
+        f"{name} -> {dep}"
+        for name, deps in GRAPH.items()
+        # A command package's __init__ hands out its own command line lazily (module __getattr__).
+        if not _is_cli(name) and name != f"mvreg.{_command(name)}"
+        for dep in deps
+        if _is_cli(dep)
+    ]
+    assert not bad, "modules importing a command line: " + "; ".join(bad)
+
+
+def test_the_floors_hold():
+    """The lower floors (the method's pieces, data, images, io) never import a command; a command uses only
+    its own modules and the engines of the commands below it (:data:`COMMANDS`)."""
+    bad = []
+    for name, deps in GRAPH.items():
+        if name == "mvreg.__main__":  # ``python -m mvreg`` is ``python -m mvreg.train``
+            continue
+        own = _command(name)
+        allowed = set() if own is None else {own} | COMMANDS[own]
+        bad += [f"{name} -> {dep}" for dep in deps if _command(dep) is not None and _command(dep) not in allowed]
+    assert not bad, "imports across the floors: " + "; ".join(bad)
+
+
+def test_the_engines_import_without_their_command_lines():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, mvreg.train, mvreg.register, mvreg.evaluate, mvreg.simulate\n"
+        "print(sorted(m for m in sys.modules if m.startswith('mvreg') and "
+        "(m.rpartition('.')[2] in ('cli', 'options') or m == 'mvreg._cli')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_no_module_over_500_lines_without_a_reason():
+    """A module over 500 lines says why in its docstring (a line starting ``Over 500 lines:``)."""
+    long = [
+        name
+        for name, path in MODULES.items()
+        if len(path.read_text(encoding="utf-8").splitlines()) > 500
+        and "Over 500 lines:" not in (ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or "")
+    ]
+    assert not long, f"modules over 500 lines with no reason given: {long}"
