@@ -1,0 +1,144 @@
+"""mvreg's layout is its architecture: every module imports, no import circles (lazy, in-function imports
+included), and the floors of docs/design.md hold."""
+
+import ast
+import importlib
+from pathlib import Path
+
+import pytest
+
+import mvreg
+
+ROOT = Path(mvreg.__file__).parent
+
+
+def _module_name(path: Path) -> str:
+    parts = ["mvreg", *path.relative_to(ROOT).with_suffix("").parts]
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_module_name(p): p for p in sorted(ROOT.rglob("*.py"))}
+
+
+def _imports(name: str, path: Path) -> set[str]:
+    """The mvreg modules ``name`` imports anywhere in its body (an imported package counts as its
+    ``__init__``; ``from pkg import sub`` counts as the submodule when ``sub`` is one)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.split(".")[0] == "mvreg")
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target.split(".")[0] != "mvreg":
+                continue
+            subs = [f"{target}.{a.name}" for a in node.names if f"{target}.{a.name}" in MODULES]
+            found.update(subs)
+            if len(subs) < len(node.names):
+                found.add(target)
+    found.discard(name)
+    unknown = found - set(MODULES)
+    assert not unknown, f"{name} imports modules that do not exist: {sorted(unknown)}"
+    return found
+
+
+GRAPH = {name: _imports(name, path) for name, path in MODULES.items()}
+
+
+@pytest.mark.parametrize("name", sorted(n for n in MODULES if not n.endswith("__main__")))
+def test_every_module_imports(name):
+    importlib.import_module(name)
+
+
+def test_no_import_circles():
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    circles = []
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in sorted(GRAPH[node]):
+            if state.get(nxt) == 1:
+                circles.append(path[path.index(nxt) :] + [nxt])
+            elif nxt not in state:
+                visit(nxt, path + [nxt])
+        state[node] = 2
+
+    for name in sorted(GRAPH):
+        if name not in state:
+            visit(name, [name])
+    assert not circles, "import circles: " + "; ".join(" -> ".join(c) for c in circles)
+
+
+def test_the_walk_finds_circles(tmp_path):
+    """The graph walk above sees lazy imports: the register ↔ simulate circle it once had would show."""
+    src = tmp_path / "m.py"
+    src.write_text("def f():\n    from .register import load_checkpoint\n")
+    assert _imports("mvreg.simulate", src) == {"mvreg.register"}
+
+
+#: The commands (packages with a ``__main__``) and the other commands whose engines each may use.
+COMMANDS = {"train": set(), "register": set(), "simulate": set(), "evaluate": {"register"}}
+
+
+def _is_cli(name: str) -> bool:
+    """Command-line modules: argparse glue and entry points."""
+    last = name.rpartition(".")[2]
+    return name in ("mvreg._cli", "mvreg.report") or last in ("cli", "options", "__main__")
+
+
+def _command(name: str) -> str | None:
+    parts = name.split(".")
+    return parts[1] if len(parts) > 1 and parts[1] in COMMANDS else None
+
+
+def test_no_module_below_the_command_line_imports_it():
+    bad = [
+        f"{name} -> {dep}"
+        for name, deps in GRAPH.items()
+        # A command package's __init__ hands out its own command line lazily (module __getattr__).
+        if not _is_cli(name) and name != f"mvreg.{_command(name)}"
+        for dep in deps
+        if _is_cli(dep)
+    ]
+    assert not bad, "modules importing a command line: " + "; ".join(bad)
+
+
+def test_the_floors_hold():
+    """The lower floors (the method's pieces, data, images, io) never import a command; a command uses only
+    its own modules and the engines of the commands below it (:data:`COMMANDS`)."""
+    bad = []
+    for name, deps in GRAPH.items():
+        if name == "mvreg.__main__":  # ``python -m mvreg`` is ``python -m mvreg.train``
+            continue
+        own = _command(name)
+        allowed = set() if own is None else {own} | COMMANDS[own]
+        bad += [f"{name} -> {dep}" for dep in deps if _command(dep) is not None and _command(dep) not in allowed]
+    assert not bad, "imports across the floors: " + "; ".join(bad)
+
+
+def test_the_engines_import_without_their_command_lines():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, mvreg.train, mvreg.register, mvreg.evaluate, mvreg.simulate\n"
+        "print(sorted(m for m in sys.modules if m.startswith('mvreg') and "
+        "(m.rpartition('.')[2] in ('cli', 'options') or m == 'mvreg._cli')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_no_module_over_500_lines_without_a_reason():
+    """A module over 500 lines says why in its docstring (a line starting ``Over 500 lines:``)."""
+    long = [
+        name
+        for name, path in MODULES.items()
+        if len(path.read_text(encoding="utf-8").splitlines()) > 500
+        and "Over 500 lines:" not in (ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or "")
+    ]
+    assert not long, f"modules over 500 lines with no reason given: {long}"
