@@ -91,6 +91,9 @@ class DataConfig:
         method: renderer, ``"siddon"`` (exact) or ``"trilinear"``.
         specimen: with ``volume`` a DeepFluoro HDF5 file (``.h5``), the specimen: paper number ``1``–``6`` or
             group name (``"17-1882"``); its CT (HU, LPS), landmarks and ``world = "LPS"`` come from the file.
+        mask: a label volume (integer labels, any format ``volume`` may have) on the CT's voxel grid: the DRRs
+            then render only the structures ``labels`` names (:func:`mvreg.data.load_structure_mask`).
+        labels: the labels of ``mask`` to render; ``None`` with a mask: every nonzero label.
     """
 
     volume: str | None = None
@@ -105,6 +108,8 @@ class DataConfig:
     val_bone_multiplier: float = 2.5
     noise_max: float = 0.05
     method: str = "siddon"
+    mask: str | None = None
+    labels: tuple[int, ...] | None = None
 
     def validate(self) -> None:
         if self.volume is not None and self.volume.lower().endswith((".h5", ".hdf5")) and not self.specimen:
@@ -128,6 +133,13 @@ class DataConfig:
             raise ConfigError(f"data.val_bone_multiplier must be positive, got {self.val_bone_multiplier}")
         if not (0 <= self.noise_max < 10):
             raise ConfigError(f"data.noise_max must be in [0, 10), got {self.noise_max}")
+        if self.labels is not None:
+            if self.mask is None:
+                raise ConfigError("data.labels needs data.mask (the label volume they refer to)")
+            labels = tuple(self.labels)
+            if not labels or any(isinstance(k, bool) or not isinstance(k, int) or k < 0 for k in labels):
+                raise ConfigError(f"data.labels must be non-negative integers, got {self.labels!r}")
+            self.labels = labels
 
 
 @dataclass
@@ -455,6 +467,12 @@ def _coerce(value: Any, default: Any, annotation: str, where: str) -> Any:
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
         raise ConfigError(f"{where} must be true or false, got {value!r}")
+    if annotation.startswith("tuple[int, ...]"):  # a list of any length, e.g. data.labels
+        if isinstance(value, (int, str)) and not isinstance(value, bool):
+            value = [v for v in str(value).replace("(", "").replace(")", "").split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list of integers, got {value!r}")
+        return tuple(_coerce(v, 0, "int", where) for v in value)
     if isinstance(default, tuple):
         if isinstance(value, str):
             value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]

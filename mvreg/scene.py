@@ -64,11 +64,14 @@ class ContrastVolume:
     Args:
         hu: ``(X, Y, Z)`` HU volume (on the training device).
         kind: ``"diffdrr"`` or ``"mu"`` (see :func:`intensity_volume`).
+        structure: optional ``(X, Y, Z)`` bool mask: voxels outside it integrate to nothing (structure-wise
+            DRRs, ``--mask SEG --labels ...``); the intensity scale is the whole CT's either way.
     """
 
-    def __init__(self, hu: torch.Tensor, kind: str):
+    def __init__(self, hu: torch.Tensor, kind: str, structure: torch.Tensor | None = None):
         import warp_drr
 
+        self.structure = None if structure is None else structure.to(hu.device, torch.bool)
         if kind not in ("diffdrr", "mu"):
             raise ValueError(f"intensity must be 'diffdrr' or 'mu', got {kind!r}")
         self.kind = kind
@@ -94,6 +97,12 @@ class ContrastVolume:
         m = float(bone_multiplier)
         if not m > 0:
             raise ValueError(f"bone_multiplier must be positive, got {bone_multiplier}")
+        return self._masked(self._volume(m))
+
+    def _masked(self, volume: torch.Tensor) -> torch.Tensor:
+        return volume if self.structure is None else volume * self.structure
+
+    def _volume(self, m: float) -> torch.Tensor:
         if self.kind == "mu":
             return torch.where(self.bone, self.base * m, self.base)
         lows, highs = [], []
@@ -212,6 +221,8 @@ def build_scene(
     specimen: str | None = None,
     reference: str = "pa",
     view_angles=None,
+    mask: str | None = None,
+    labels=None,
 ) -> Scene:
     """Load or build the CT, validate it and its landmarks, and set up the renderer on ``device``.
 
@@ -219,6 +230,8 @@ def build_scene(
     (its CT in HU, LPS world, and its 14 landmarks). ``reference``: ``"pa"`` or ``"ap"``
     (:func:`mvreg.sampling.reference_view`). ``view_angles``: ``None`` for temporal views, or the per-view rig
     angles (rad) of fixed views about the patient's long axis through the CT centre (:mod:`mvreg.fixed_views`).
+    ``mask`` / ``labels``: a label volume on the CT's grid and the labels to render (``None``: every nonzero one);
+    the DRRs then show only those structures (:func:`mvreg.data.load_structure_mask`).
 
     Raises before any training: a missing / unreadable / NaN CT (``load_ct``), a landmarks file with unknown
     names or points outside the volume, or an invalid detector.
@@ -277,7 +290,13 @@ def build_scene(
     hu = hu.to(device)
     # check=False: training poses come from Exp() and are rigid by construction; validating each call would
     # cost a host synchronisation per render on CUDA.
-    contrast = ContrastVolume(hu, intensity)
+    structure = None
+    if mask is not None:
+        from .data.structures import load_structure_mask
+
+        structure = load_structure_mask(mask, labels, tuple(hu.shape), affine).to(device)
+        source += f" | structures {list(labels) if labels is not None else 'all labels'} of {mask}"
+    contrast = ContrastVolume(hu, intensity, structure)
     drr = warp_drr.DRR(contrast(1.0), affine, det, method=method, check=False)
     return Scene(
         hu=hu,
@@ -315,4 +334,6 @@ def build_scene_from_config(cfg, device: torch.device) -> Scene:
         specimen=cfg.data.specimen,
         reference=cfg.sampling.reference,
         view_angles=cfg.sampling.view_angles(),
+        mask=cfg.data.mask,
+        labels=cfg.data.labels,
     )

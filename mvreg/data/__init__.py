@@ -4,5 +4,14 @@ and landmark files (CSV, JSON, 3D Slicer markups)."""
 from .landmarks import DEEPFLUORO_LANDMARKS, load_landmarks, validate_landmarks
 from .nifti import load_ct
 from .phantom import Phantom, make_phantom
+from .structures import load_structure_mask
 
-__all__ = ["DEEPFLUORO_LANDMARKS", "Phantom", "load_ct", "load_landmarks", "make_phantom", "validate_landmarks"]
+__all__ = [
+    "DEEPFLUORO_LANDMARKS",
+    "Phantom",
+    "load_ct",
+    "load_landmarks",
+    "load_structure_mask",
+    "make_phantom",
+    "validate_landmarks",
+]

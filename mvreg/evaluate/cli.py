@@ -24,7 +24,7 @@ from ..register import (
     check_ct,
     check_geometry,
 )
-from ..register.options import _add_register_options, register_config_from_args
+from ..register.options import _add_register_options, apply_structure_options, register_config_from_args
 from .cases import (
     ABLATION_METHOD,
     DIFFPOSE_METHOD,
@@ -102,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--phantom-shape", type=int, default=64, help="without checkpoints: phantom voxels per side"
     )
     d.add_argument("--size", type=int, default=64, help="without checkpoints: detector pixels per side")
+    d.add_argument("--mask", metavar="SEG", help="a label volume (integer labels) on the CT's voxel grid: the DRRs render only the structures --labels names (default: the checkpoints')")
+    d.add_argument("--labels", metavar="K,K,...", help="with --mask: the labels to render (default: every nonzero one)")
     d.add_argument(
         "--fixed-views", action="store_true", help="without checkpoints: pairs are a fixed PA + LAT rig"
     )
@@ -229,6 +231,8 @@ def _cases(args, device) -> list[_Case]:
             entries.append((cfg.validate(), methods))
     cases = []
     for idx, (cfg, methods) in enumerate(entries, start=1):
+        apply_structure_options(cfg, args)
+        cfg.validate()
         scene = build_scene_from_config(cfg, device)
         for ck in methods.values():
             if ck is None:

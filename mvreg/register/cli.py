@@ -21,7 +21,7 @@ from ..io.files import detector_dict, detector_from_dict, read_json, read_poses,
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from .loop import _volume_box, register, registration_volume
-from .options import _add_register_options, register_config_from_args
+from .options import _add_register_options, apply_structure_options, register_config_from_args
 from .poses import PoseModel
 
 __all__ = ["build_parser", "main", "read_poses", "run", "simulation_physics"]
@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     ct.add_argument(
         "--landmarks", metavar="PATH", help="landmarks (CSV / JSON, world mm) for errors and figures"
     )
+    ct.add_argument("--mask", metavar="SEG", help="a label volume (integer labels) on the CT's voxel grid: the DRRs render only the structures --labels names (default: the checkpoint's)")
+    ct.add_argument("--labels", metavar="K,K,...", help="with --mask: the labels to render (default: every nonzero one)")
     ct.add_argument("--phantom-shape", type=int, default=64, help="phantom voxels per side (no checkpoint)")
     ct.add_argument("--phantom-seed", type=int, default=0, help="phantom seed (no checkpoint)")
     im = p.add_argument_group("X-rays")
@@ -166,7 +168,9 @@ def _scene_config(args, ckpt):
             cfg.sampling.fixed_theta = math.radians(args.theta)
     if args.method is not None:
         cfg.data.method = args.method
+    apply_structure_options(cfg, args)
     return cfg.validate()
+
 
 
 def _load_views(args, scene, ckpt):

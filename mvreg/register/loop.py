@@ -354,7 +354,10 @@ def register(
 
 def registration_volume(scene, cfg: RegisterConfig) -> torch.Tensor:
     """The ``(X, Y, Z)`` volume the registration DRRs integrate: the scene's CT (HU) converted by
-    ``cfg.intensity`` with ``cfg.bone_multiplier``, on the scene's device."""
+    ``cfg.intensity`` with ``cfg.bone_multiplier``, on the scene's device; zero outside the scene's structure
+    mask when it has one (``--mask`` / ``--labels``)."""
     from ..scene import intensity_volume
 
-    return intensity_volume(scene.hu, cfg.intensity, cfg.bone_multiplier)
+    volume = intensity_volume(scene.hu, cfg.intensity, cfg.bone_multiplier)
+    structure = getattr(scene.contrast, "structure", None)
+    return volume if structure is None else volume * structure

@@ -112,3 +112,15 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         bone_multiplier=RegisterConfig.bone_multiplier if args.bone_multiplier is None else args.bone_multiplier,
         trajectory_every=args.trajectory_every,
     )
+
+
+def apply_structure_options(cfg, args) -> None:
+    """``--mask SEG [--labels K,...]`` onto ``cfg.data``: the structures the DRRs render. Without ``--mask`` the
+    config's own (a checkpoint's training structures) stay; ``--labels`` alone changes the labels of that mask."""
+    from .. import config as C
+
+    mask, labels = getattr(args, "mask", None), getattr(args, "labels", None)
+    if mask is not None:
+        cfg.data.mask, cfg.data.labels = mask, None
+    if labels is not None:
+        C.apply_overrides(cfg, {"data": {"labels": labels}}, source="--labels")

@@ -30,6 +30,8 @@ _CLI_FIELDS = {
     "device": ("train", "device"),
     "volume": ("data", "volume"),
     "landmarks": ("data", "landmarks"),
+    "mask": ("data", "mask"),
+    "labels": ("data", "labels"),
     "world": ("data", "world"),
     "image_size": ("detector", "size"),
     "lr": ("optim", "lr"),
@@ -101,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--landmarks",
         metavar="PATH",
         help="landmarks for validation mTRE: CSV 'name,x,y,z' or JSON, world mm",
+    )
+    p.add_argument("--mask", metavar="SEG", help="a label volume (integer labels) on the CT's voxel grid: the DRRs render only the structures --labels names")
+    p.add_argument(
+        "--labels", metavar="K,K,...", help="with --mask: the labels to render, e.g. 1,2 (default: every nonzero one)"
     )
     p.add_argument("--world", choices=("RAS", "LPS"), help="world axes of the CT (for the PA reference view)")
     p.add_argument("--image-size", type=int, metavar="PX", help="DRR / network input size in pixels (square)")
