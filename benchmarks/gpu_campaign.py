@@ -41,6 +41,10 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+if str(ROOT) not in sys.path:  # a fresh clone runs without `pip install -e .`
+    sys.path.append(str(ROOT))
+
+from mvreg.io.atomic import write_json_atomic, write_text_atomic  # noqa: E402  (the project's atomic writers)
 
 SCHEMA = "gpu_campaign/1"
 STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")
@@ -135,18 +139,10 @@ def _stop(proc: subprocess.Popen) -> None:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, default=str, allow_nan=True))
-    os.replace(tmp, path)
-
-
 def append_atomic(path: Path, text: str) -> None:
     """Append by rewriting a temporary copy and renaming it: a reader never sees half a section."""
-    old = path.read_text() if path.exists() else ""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(old + text)
-    os.replace(tmp, path)
+    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    write_text_atomic(path, old + text)
 
 
 def _load_json(path: Path):
