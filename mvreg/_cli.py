@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["Progress", "argv_with_config", "parse_device"]
+__all__ = ["Progress", "argv_with_config", "parse_and_run", "parse_device"]
 
 
 def parse_device(name: str) -> torch.device:
@@ -25,6 +25,25 @@ def parse_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {name} requested but CUDA is not available to torch")
     return torch.device(name)
+
+
+def parse_and_run(parser: argparse.ArgumentParser, argv: list[str] | None, command: str, run):
+    """Parse ``argv`` (with its ``--config`` file, section ``command``) and call ``run(args)``.
+
+    Returns ``(args, result)``, or ``(args, None)`` after printing ``mvreg.<command>: error: ...`` for bad input
+    (a missing file, an invalid value, a missing optional package) — the caller then exits with status 2.
+    """
+    try:
+        argv = argv_with_config(parser, argv, command)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mvreg.{command}: error: {exc}", file=sys.stderr)
+        return None, None
+    args = parser.parse_args(argv)
+    try:
+        return args, run(args)
+    except (FileNotFoundError, ValueError, ImportError) as exc:
+        print(f"mvreg.{command}: error: {exc}", file=sys.stderr)
+        return args, None
 
 
 def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, section: str) -> list[str]:

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from .._cli import Progress, argv_with_config
+from .._cli import Progress, parse_and_run
 from ..degrade import Degradation
 from ..io.atomic import write_json_atomic, write_text_atomic
 from ..io.checkpoints import load_checkpoint
@@ -417,17 +417,8 @@ def _machine(device: torch.device) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """Exit status 0 on success (failed registrations are counted in the tables), 2 on bad input."""
-    parser = build_parser()
-    try:
-        argv = argv_with_config(parser, argv, "evaluate")
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"mvreg.evaluate: error: {exc}", file=sys.stderr)
-        return 2
-    args = parser.parse_args(argv)
-    try:
-        doc = run(args)
-    except (FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mvreg.evaluate: error: {exc}", file=sys.stderr)
+    args, doc = parse_and_run(build_parser(), argv, "evaluate", run)
+    if doc is None:
         return 2
     if hasattr(sys.stdout, "reconfigure"):  # a C locale's stdout is ASCII; the tables hold ± and —
         sys.stdout.reconfigure(errors="replace")

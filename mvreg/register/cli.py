@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from .._cli import Progress, argv_with_config
+from .._cli import Progress, parse_and_run
 from ..io.atomic import write_json_atomic
 from ..io.checkpoints import load_checkpoint, load_regressor
 from ..io.files import detector_dict, detector_from_dict, read_json, read_poses, read_twists
@@ -447,17 +447,8 @@ def _summary(doc: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Exit status 0: registered; 1: a view's registration failed (reported in the result file); 2: bad input."""
-    parser = build_parser()
-    try:
-        argv = argv_with_config(parser, argv, "register")
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"mvreg.register: error: {exc}", file=sys.stderr)
-        return 2
-    args = parser.parse_args(argv)
-    try:
-        doc = run(args)
-    except (FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"mvreg.register: error: {exc}", file=sys.stderr)
+    args, doc = parse_and_run(build_parser(), argv, "register", run)
+    if doc is None:
         return 2
     print(_summary(doc))
     print(f"[mvreg.register] wrote {args.out}")
