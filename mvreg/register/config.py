@@ -117,12 +117,21 @@ class RegisterConfig:
 #: Named fine-registration recipes (:func:`register_preset`); every field not named is the paper's default.
 #: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
 #: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
-#: ``robust``: multiscale NCC, coarse-to-fine (4, 2, 1) and StepLR; on simulated X-rays with another physics than
-#: the DRRs' it lowered the paper's median error, without reaching its goal yet (docs/results.md).
+#: ``robust``: the best of 18 configurations measured on simulated X-rays with another physics than the DRRs'
+#: (docs/results.md): multiscale NCC, coarse-to-fine (4, 2, 1), StepLR, a quarter of the paper's learning rates
+#: (the larger ones threw outlier views off) and the best-similarity iterate; median 0.68 mm there against the
+#: paper's 6.61 mm, short of the 0.3 mm goal.
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {"similarity": "mncc", "schedule": "step", "lr_rot": 7.5e-3, "lr_trans": 7.5, "weighting": "equal"},
-    "robust": {"similarity": "mncc", "scales": (4, 2, 1), "schedule": "step"},
+    "robust": {
+        "similarity": "mncc",
+        "scales": (4, 2, 1),
+        "schedule": "step",
+        "lr_rot": 1.75e-3,
+        "lr_trans": 1.75,
+        "return_best": True,
+    },
 }
 
 
