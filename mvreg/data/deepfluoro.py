@@ -1,6 +1,6 @@
 """The DeepFluoro data set (Grupp et al. 2020, ``ipcai_2020_full_res_data.h5``) in this project's conventions.
 
-Layout read (``../shared/reference/deepfluoro.md``): ``proj-params/{intrinsic, extrinsic, num-rows, num-cols,
+Layout read (documented in docs/registration.md, "DeepFluoro"): ``proj-params/{intrinsic, extrinsic, num-rows, num-cols,
 pixel-row-spacing, pixel-col-spacing}``; per specimen ``vol/{pixels, spacing, origin, dir-mat}``,
 ``vol-landmarks/<name>``, ``vol-seg/image/pixels`` (optional) and ``projections/<NNN>/{image/pixels,
 gt-landmarks/<name>, gt-poses/cam-to-pelvis-vol, rot-180-for-up}``. Names are read, never positions, so the
