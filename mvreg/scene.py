@@ -294,7 +294,7 @@ def build_scene(
     if mask is not None:
         from .data.structures import load_structure_mask
 
-        structure = load_structure_mask(mask, labels, tuple(hu.shape), affine).to(device)
+        structure = load_structure_mask(mask, labels, tuple(hu.shape), affine)  # ContrastVolume moves it
         source += f" | structures {list(labels) if labels is not None else 'all labels'} of {mask}"
     contrast = ContrastVolume(hu, intensity, structure)
     drr = warp_drr.DRR(contrast(1.0), affine, det, method=method, check=False)

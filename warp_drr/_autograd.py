@@ -329,14 +329,7 @@ class RenderFunction(torch.autograd.Function):
         inputs += [_wp(grad_out), *grad_args, _fast_axis(volume)]
         kernel = _kernels(plan.method, dtype, volume)["render_backward"]
         _launch(kernel, num, inputs, volume.device, threads_ok=not want_vol)
-        d_pose = None
-        if want_pose:
-            d_src = grads["src"].view(batch, -1, 3)
-            d_tgt = grads["tgt"].view(batch, -1, 3)
-            points = camera_points(intrinsics, plan.height, plan.width, plan.sdd)  # (1|B, HW, 3)
-            d_pose = torch.zeros_like(poses)
-            d_pose[:, :3, :3] = d_tgt.transpose(1, 2) @ points.expand(batch, -1, -1)
-            d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1)
+        d_pose = _pose_grad(grads, poses, intrinsics, plan) if want_pose else None
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         return d_volume, None, d_pose, None, None
 

@@ -359,5 +359,5 @@ def registration_volume(scene, cfg: RegisterConfig) -> torch.Tensor:
     from ..scene import intensity_volume
 
     volume = intensity_volume(scene.hu, cfg.intensity, cfg.bone_multiplier)
-    structure = getattr(scene.contrast, "structure", None)
+    structure = scene.contrast.structure
     return volume if structure is None else volume * structure
