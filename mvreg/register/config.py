@@ -16,8 +16,9 @@ class RegisterConfig:
     Attributes:
         iterations: optimisation steps in total (split over ``scales``: equal shares, the remainder to the last).
         lr_rot, lr_trans: Adam learning rates of the rotation (rad) and translation (mm) parameters.
-        similarity: ``"ncc"`` (global NCC, the paper's) or ``"mncc"`` (DiffPose's multiscale NCC: global and the
-            mean NCC of every ``patch_size²`` window, weighted ``1 − patch_weight`` and ``patch_weight``).
+        similarity: ``"ncc"`` (global NCC, the paper's), ``"mncc"`` (DiffPose's multiscale NCC: global and the
+            mean NCC of every ``patch_size²`` window, weighted ``1 − patch_weight`` and ``patch_weight``) or
+            ``"gc"`` (gradient correlation: the mean of the NCCs of the two Sobel derivatives).
         patch_size, patch_weight: the patch term of ``"mncc"``.
         weighting: ``"paper"`` — per iteration the view with the lowest similarity of its group weighted
             ``worst_weight``, the others sharing the rest; ``"equal"`` — every view ``1/N``.
@@ -35,6 +36,10 @@ class RegisterConfig:
         bone_multiplier: bone contrast of the DRRs (DiffPose's test-time 2.5).
         return_best: return each pose at its best similarity of the last scale; ``False`` (the paper's method)
             returns the last iterate.
+        restarts: more runs after the first, each from the first run's poses perturbed by ``N(0,
+            restart_rot_deg²)`` (degrees) and ``N(0, restart_trans_mm²)`` (mm) per twist component; every view
+            keeps the run of highest full-resolution similarity (0: one run, the paper's).
+        restart_rot_deg, restart_trans_mm, restart_seed: the restarts' perturbation and its random seed.
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
         trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
@@ -61,6 +66,10 @@ class RegisterConfig:
     intensity: str = "diffdrr"
     bone_multiplier: float = 2.5
     return_best: bool = False
+    restarts: int = 0
+    restart_rot_deg: float = 3.0
+    restart_trans_mm: float = 15.0
+    restart_seed: int = 0
     fail_drop: float = 0.0
     check_every: int = 50
     trajectory_every: int = 1
@@ -74,7 +83,7 @@ class RegisterConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
         choices = {
-            "similarity": ("ncc", "mncc"),
+            "similarity": ("ncc", "mncc", "gc"),
             "weighting": ("paper", "equal"),
             "schedule": ("none", "step", "plateau"),
             "mode": ("independent", "joint"),
@@ -83,6 +92,14 @@ class RegisterConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not (isinstance(self.restarts, int) and self.restarts >= 0):
+            raise ValueError(f"restarts must be a non-negative integer, got {self.restarts!r}")
+        for name in ("restart_rot_deg", "restart_trans_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.restarts and self.restart_rot_deg == 0 and self.restart_trans_mm == 0:
+            raise ValueError("restarts with no perturbation would repeat the first run: give a restart noise")
         if not 0 <= self.worst_weight <= 1:
             raise ValueError(f"worst_weight must be in [0, 1], got {self.worst_weight}")
         if not 0 <= self.patch_weight <= 1:
@@ -123,7 +140,13 @@ class RegisterConfig:
 #: paper's 6.61 mm, short of the 0.3 mm goal.
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "diffpose": {"similarity": "mncc", "schedule": "step", "lr_rot": 7.5e-3, "lr_trans": 7.5, "weighting": "equal"},
+    "diffpose": {
+        "similarity": "mncc",
+        "schedule": "step",
+        "lr_rot": 7.5e-3,
+        "lr_trans": 7.5,
+        "weighting": "equal",
+    },
     "robust": {
         "similarity": "mncc",
         "scales": (4, 2, 1),
@@ -138,7 +161,7 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
 _PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
-    "scales", "return_best",
+    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm",
 )  # fmt: skip
 
 

@@ -3,6 +3,8 @@ a registration as failed."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,7 +31,11 @@ class RegistrationResult:
         iterations: per group, the iterations run (early stopping may end a group sooner).
         time_s: optimisation wall time (device synchronised), ``setup_s`` the preparation before it.
         trajectory: ``{"iteration": (T,), "scale": (T,), "similarity": (T, G, N), "pose_iteration": (P,),
-            "T_world_from_cam": (P, G, N, 4, 4), "lr_factor": (T, G)}`` tensors on the CPU.
+            "T_world_from_cam": (P, G, N, 4, 4), "lr_factor": (T, G)}`` tensors on the CPU; with restarts, the
+            first run's.
+        restarts: ``None`` without restarts; else ``{"similarity": (R + 1, G, N), "T_world_from_cam":
+            (R + 1, G, N, 4, 4), "chosen": (G, N)}``: every run's full-resolution similarity and pose (run 0 the
+            first, from the given starts) and the run each returned pose comes from.
     """
 
     T_world_from_cam: torch.Tensor
@@ -43,6 +49,7 @@ class RegistrationResult:
     time_s: float
     setup_s: float
     trajectory: dict[str, torch.Tensor] = field(repr=False)
+    restarts: dict[str, torch.Tensor] | None = field(default=None, repr=False)
 
     def group_json(self, g: int, names=None) -> dict[str, Any]:
         """One group's result as JSON-ready data (poses as nested lists, mm)."""
@@ -63,6 +70,12 @@ class RegistrationResult:
                     "similarity_last_iteration": float(self.similarity_last[g, i]),
                 }
             )
+        if self.restarts is not None:
+            for i, view in enumerate(views):
+                view["restarts"] = {
+                    "chosen_run": int(self.restarts["chosen"][g, i]),
+                    "similarity_per_run": self.restarts["similarity"][:, g, i].tolist(),
+                }
         return {
             "status": "ok" if all(s == "ok" for s in self.status[g]) else "failed",
             "iterations": self.iterations[g],
@@ -137,6 +150,26 @@ def _pose_problems(
     return problems
 
 
+def _judge(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> tuple[list, list]:
+    """Per view ``"ok"`` / ``"failed"`` and the reasons: poses ``(G, N, 4, 4)``, full-resolution similarities
+    ``(G, N)`` at the end and at the start, DRRs ``(G, N, H, W)`` at the end."""
+    status, reasons = [], []
+    G, N = sim_end.shape
+    for g in range(G):
+        row_s, row_r = [], []
+        for i in range(N):
+            problems = _pose_problems(T_end[g, i], img_end[g, i], detector, detector.K, tuple(shape), affine)
+            if not problems and float(sim_end[g, i]) < float(sim0[g, i]) - cfg.fail_drop:
+                problems.append(
+                    f"the similarity fell from {float(sim0[g, i]):.4f} to {float(sim_end[g, i]):.4f}"
+                )
+            row_s.append("failed" if problems else "ok")
+            row_r.append("; ".join(problems))
+        status.append(row_s)
+        reasons.append(row_r)
+    return status, reasons
+
+
 def register(
     volume: torch.Tensor,
     affine: torch.Tensor,
@@ -171,10 +204,89 @@ def register(
     Raises:
         ValueError: targets of the wrong shape, with NaN / Inf or constant images, or a size that disagrees with
             the detector.
+
+    With ``cfg.restarts = R > 0`` the first run is followed by ``R`` more from its result perturbed by
+    ``N(0, restart_rot_deg²)`` / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one
+    batch), and each view (each group, for tied models) keeps the run with the highest full-resolution
+    similarity: the similarity alone decides, never the truth.
     """
+    cfg = RegisterConfig() if cfg is None else cfg
+    first = _register_once(volume, affine, detector, targets, model, cfg, method=method, progress=progress)
+    if cfg.restarts == 0:
+        return first
+    return _restart(first, volume, affine, detector, targets, model, cfg, method, progress)
+
+
+def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:
+    """The ``R · G`` groups of the restarts (run-major: group ``r · G + g``), started around ``first``'s poses."""
+    R = cfg.restarts
+    G, N = model.shape
+    gen = torch.Generator().manual_seed(cfg.restart_seed)
+    std = torch.tensor(
+        [math.radians(cfg.restart_rot_deg)] * 3 + [cfg.restart_trans_mm] * 3, dtype=torch.float64
+    )
+    T1 = first.T_world_from_cam.double()
+    if model.center is not None:
+        noise = torch.randn(R * G * N, 6, generator=gen, dtype=torch.float64) * std
+        around = PoseModel.independent(T1.repeat(R, 1, 1, 1).reshape(1, R * G * N, 4, 4), model.center.cpu())
+        starts = around.poses(noise[None]).reshape(R * G, N, 4, 4)
+        return PoseModel.independent(starts, model.center.cpu())
+    A, B, d = (t.double().cpu() for t in (model.A, model.B, model.offsets))
+    x1 = PoseModel.tied_from_poses(T1, A, B, d).x0  # the first run's shared twist, (G, 1, 6)
+    noise = torch.randn(R * G, 1, 6, generator=gen, dtype=torch.float64) * std
+    rep = (R, 1, 1, 1)
+    return PoseModel(
+        A=A.repeat(rep), B=B.repeat(rep), offsets=d.repeat(R, 1, 1), x0=x1.repeat(R, 1, 1) + noise
+    )
+
+
+def _restart(first, volume, affine, detector, targets, model, cfg, method, progress) -> RegistrationResult:
+    """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
     import warp_drr
 
-    cfg = RegisterConfig() if cfg is None else cfg
+    R = cfg.restarts
+    G, N = model.shape
+    once = dataclasses.replace(cfg, restarts=0)
+    rest = _register_once(
+        volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once,
+        method=method, progress=progress,
+    )  # fmt: skip
+    sims = torch.cat([first.similarity[None], rest.similarity.view(R, G, N)])
+    poses = torch.cat([first.T_world_from_cam[None].double(), rest.T_world_from_cam.view(R, G, N, 4, 4)])
+    last = torch.cat([first.similarity_last[None], rest.similarity_last.view(R, G, N)])
+    score = sims if model.center is not None else sims.mean(2, keepdim=True).expand(-1, -1, N)
+    chosen = score.argmax(0)  # (G, N): the first run wins ties
+    pick = chosen[None, ..., None, None].expand(1, G, N, 4, 4)
+    T_end = poses.gather(0, pick)[0]
+    sim_end = sims.gather(0, chosen[None])[0]
+    H, W = targets.shape[-2:]
+    with torch.no_grad():
+        drr = warp_drr.DRR(volume, affine, detector, method=method, check=False)
+        img_end = drr(T_end.reshape(G * N, 4, 4).to(volume.device).float()).view(G, N, H, W)
+    status, reasons = _judge(
+        T_end, sim_end, img_end, first.similarity_initial, detector, volume.shape, affine, cfg
+    )
+    its = torch.tensor(rest.iterations).view(R, G).sum(0)
+    return RegistrationResult(
+        T_world_from_cam=T_end,
+        T_initial=first.T_initial,
+        similarity_initial=first.similarity_initial,
+        similarity=sim_end,
+        similarity_last=last.gather(0, chosen[None])[0],
+        status=status,
+        reasons=reasons,
+        iterations=[int(a) + int(b) for a, b in zip(first.iterations, its)],
+        time_s=first.time_s + rest.time_s,
+        setup_s=first.setup_s + rest.setup_s,
+        trajectory=first.trajectory,
+        restarts={"similarity": sims, "T_world_from_cam": poses, "chosen": chosen},
+    )
+
+
+def _register_once(volume, affine, detector, targets, model, cfg, *, method, progress) -> RegistrationResult:
+    """One optimisation from ``model``'s starts (:func:`register` without restarts)."""
+    import warp_drr
+
     t_setup = time.perf_counter()
     device = volume.device
     if targets.ndim != 5 or targets.shape[2] != 1:
@@ -314,21 +426,9 @@ def register(
     with torch.no_grad():
         sim_last = sims[-1] if sims else sim0
         sim_end, img_end = similarity(full_drr, sim_full, T_end.to(device).float())
-    status, reasons = [], []
-    K = detector.K
-    img_end = img_end.view(G, N, H, W)
-    for g in range(G):
-        row_s, row_r = [], []
-        for i in range(N):
-            problems = _pose_problems(T_end[g, i], img_end[g, i], detector, K, tuple(volume.shape), affine)
-            if not problems and float(sim_end[g, i]) < float(sim0[g, i]) - cfg.fail_drop:
-                problems.append(
-                    f"the similarity fell from {float(sim0[g, i]):.4f} to {float(sim_end[g, i]):.4f}"
-                )
-            row_s.append("failed" if problems else "ok")
-            row_r.append("; ".join(problems))
-        status.append(row_s)
-        reasons.append(row_r)
+    status, reasons = _judge(
+        T_end, sim_end, img_end.view(G, N, H, W), sim0, detector, volume.shape, affine, cfg
+    )
     traj = {
         "iteration": torch.tensor(its, dtype=torch.long),
         "scale": torch.tensor(scale_log, dtype=torch.long),

@@ -21,13 +21,19 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
         "7.5e-3 / 7.5); robust: measured best on X-rays whose physics differ from the DRRs'. Options below "
         "override single settings",
     )
-    g.add_argument("--iterations", type=int, help=f"optimisation steps (over all scales; paper: {d.iterations})")
-    g.add_argument("--lr-rot", type=float, help=f"Adam learning rate of the rotation, rad (paper: {d.lr_rot})")
+    g.add_argument(
+        "--iterations", type=int, help=f"optimisation steps (over all scales; paper: {d.iterations})"
+    )
+    g.add_argument(
+        "--lr-rot", type=float, help=f"Adam learning rate of the rotation, rad (paper: {d.lr_rot})"
+    )
     g.add_argument(
         "--lr-trans", type=float, help=f"Adam learning rate of the translation, mm (paper: {d.lr_trans})"
     )
     g.add_argument(
-        "--similarity", choices=("ncc", "mncc"), help="NCC (paper) or DiffPose's multiscale NCC"
+        "--similarity",
+        choices=("ncc", "mncc", "gc"),
+        help="NCC (paper), DiffPose's multiscale NCC, or gradient correlation (NCC of the Sobel derivatives)",
     )
     g.add_argument("--patch-size", type=int, help=f"window of the mncc patch term, px ({d.patch_size})")
     g.add_argument(
@@ -85,6 +91,19 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
         "the last scale",
     )
     g.add_argument(
+        "--restarts",
+        type=int,
+        help="more runs after the first, from its result perturbed by --restart-noise; each view keeps the run "
+        "of highest similarity (paper: 0)",
+    )
+    g.add_argument(
+        "--restart-noise",
+        metavar="DEG,MM",
+        help=f"standard deviations of the restarts' perturbation per twist component (default "
+        f"{d.restart_rot_deg:g},{d.restart_trans_mm:g})",
+    )
+    g.add_argument("--restart-seed", type=int, default=d.restart_seed, help="random seed of the restarts")
+    g.add_argument(
         "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"
     )
 
@@ -97,6 +116,12 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
             given["scales"] = tuple(int(s) for s in str(args.scales).split(",") if s.strip())
         except ValueError:
             raise ValueError(f"--scales must be comma-separated integers, got {args.scales!r}") from None
+    if getattr(args, "restart_noise", None) is not None:
+        try:
+            rot, trans = (float(x) for x in str(args.restart_noise).split(","))
+        except ValueError:
+            raise ValueError(f"--restart-noise must be DEG,MM, got {args.restart_noise!r}") from None
+        given["restart_rot_deg"], given["restart_trans_mm"] = rot, trans
     if args.return_iterate is not None:
         given["return_best"] = args.return_iterate == "best"
     for name in _PRESET_FIELDS:
@@ -109,8 +134,11 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         mode=args.mode,
         # unset (no option, no simulation physics record): the paper's DRRs
         intensity=RegisterConfig.intensity if args.drr_intensity is None else args.drr_intensity,
-        bone_multiplier=RegisterConfig.bone_multiplier if args.bone_multiplier is None else args.bone_multiplier,
+        bone_multiplier=RegisterConfig.bone_multiplier
+        if args.bone_multiplier is None
+        else args.bone_multiplier,
         trajectory_every=args.trajectory_every,
+        restart_seed=getattr(args, "restart_seed", RegisterConfig.restart_seed),
     )
 
 

@@ -1,5 +1,5 @@
-"""The image similarity registration ascends: z-scored NCC, DiffPose's multiscale NCC, and the per-view
-weights."""
+"""The image similarity registration ascends: z-scored NCC, DiffPose's multiscale NCC, gradient correlation,
+and the per-view weights."""
 
 from __future__ import annotations
 
@@ -35,6 +35,9 @@ def similarity_target(
     ``"mncc"``: ``(1 − w)·NCC + w·mean over every patch_size² window (stride 1) of the window's NCC``, both
     images z-scored globally first; window statistics by box filters (DiffDRR's patch NCC, computed without
     unfolding). Windows with no contrast contribute 0.
+    ``"gc"``: gradient correlation (Penney et al. 1998), ``½ (NCC(∂ₓm, ∂ₓt) + NCC(∂ᵧm, ∂ᵧt))`` of the 3 × 3
+    Sobel derivatives over the pixels whose 3 × 3 neighbourhood lies inside the image (and the mask): it
+    compares edges, not intensities, so a contrast that differs between bone and soft tissue moves it less.
 
     Args:
         target: ``(M, 1, H, W)`` fixed images.
@@ -58,8 +61,10 @@ def similarity_target(
             return (_zscore(moving, mask=m) * zt).flatten(1).sum(1) / count
 
         return sim
+    if kind == "gc":
+        return _gradient_correlation(target.float(), m)
     if kind != "mncc":
-        raise ValueError(f"similarity must be 'ncc' or 'mncc', got {kind!r}")
+        raise ValueError(f"similarity must be 'ncc', 'mncc' or 'gc', got {kind!r}")
     p = int(patch_size)
     if p > min(target.shape[-2:]):
         raise ValueError(
@@ -89,6 +94,40 @@ def similarity_target(
         if inside is not None:
             local = local * inside
         return (1 - w) * glob + w * local.flatten(1).sum(1) / n_windows
+
+    return sim
+
+
+_SOBEL = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
+
+
+def _sobel(x: torch.Tensor) -> torch.Tensor:
+    """``(M, 1, H, W)`` → ``(M, 2, H − 2, W − 2)``: the Sobel derivatives along the columns and the rows."""
+    k = _SOBEL.to(x)
+    return F.conv2d(x, torch.stack([k, k.T])[:, None])
+
+
+def _gradient_correlation(target: torch.Tensor, m: torch.Tensor | None):
+    if min(target.shape[-2:]) < 3:
+        raise ValueError(
+            f"gradient correlation needs images of at least 3x3 pixels, got {tuple(target.shape[-2:])}"
+        )
+    # pixels whose whole 3 × 3 stencil is inside the mask
+    inner = None if m is None else (F.avg_pool2d(m, 3, stride=1) > 1 - 1e-6).float()
+    if inner is not None and not bool(inner.any()):
+        raise ValueError("no 3x3 neighbourhood fits inside the similarity mask")
+    count = (
+        float(inner.sum()) if inner is not None else float((target.shape[-2] - 2) * (target.shape[-1] - 2))
+    )
+
+    def z(x):  # both derivatives z-scored separately: (M, 2, h, w) → (2M, 1, h, w)
+        g = _sobel(x)
+        return _zscore(g.reshape(-1, 1, *g.shape[-2:]), mask=inner)
+
+    zt = z(target)
+
+    def sim(moving: torch.Tensor) -> torch.Tensor:
+        return (z(moving) * zt).flatten(1).sum(1).view(-1, 2).mean(1) / count
 
     return sim
 

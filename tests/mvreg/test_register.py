@@ -525,7 +525,13 @@ def test_presets_and_the_returned_iterate():
     cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json"]))
     assert cfg == R.RegisterConfig(border=0.0, intensity="diffdrr", bone_multiplier=2.5)
     dp = R.register_config_from_args(p.parse_args(["--preset", "diffpose", "--iterations", "7"]))
-    assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.iterations) == ("mncc", "step", 7.5e-3, 7.5, 7)
+    assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.iterations) == (
+        "mncc",
+        "step",
+        7.5e-3,
+        7.5,
+        7,
+    )
     rb = R.register_config_from_args(p.parse_args(["--preset", "robust", "--return-iterate", "best"]))
     assert rb.scales == R.register_preset("robust").scales and rb.return_best
     assert rb.returned_iterate == "best-similarity iterate"
@@ -539,6 +545,159 @@ def test_last_iterate_differs_from_the_best_when_the_last_steps_overshoot(proble
     # a learning rate that makes the iterates jump about: the last one is not the best one
     kw = dict(iterations=12, lr_rot=0.05, lr_trans=60.0)
     last = R.register(vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw))
-    best = R.register(vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw, return_best=True))
+    best = R.register(
+        vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw, return_best=True)
+    )
     assert (best.similarity >= last.similarity - 1e-6).all()
     assert not torch.allclose(last.T_world_from_cam, best.T_world_from_cam)
+
+
+def _gc_reference(a, b, inner=None):
+    """Gradient correlation from the definition: Sobel derivatives by explicit shifts, then the NCC of each over
+    the pixels kept (population std), averaged."""
+
+    def sobel(x):
+        H, W = x.shape[-2:]
+        s = lambda di, dj: x[..., 1 + di : H - 1 + di, 1 + dj : W - 1 + dj]
+        gx = (s(-1, 1) + 2 * s(0, 1) + s(1, 1) - s(-1, -1) - 2 * s(0, -1) - s(1, -1)) / 8
+        gy = (s(1, -1) + 2 * s(1, 0) + s(1, 1) - s(-1, -1) - 2 * s(-1, 0) - s(-1, 1)) / 8
+        return gx, gy
+
+    out = []
+    for ga, gb in zip(sobel(a), sobel(b)):
+        fa, fb = ga.flatten(1), gb.flatten(1)
+        if inner is not None:
+            keep = inner.flatten()
+            fa, fb = fa[:, keep], fb[:, keep]
+        za = (fa - fa.mean(1, keepdim=True)) / fa.std(1, unbiased=False, keepdim=True)
+        zb = (fb - fb.mean(1, keepdim=True)) / fb.std(1, unbiased=False, keepdim=True)
+        out.append((za * zb).mean(1))
+    return 0.5 * (out[0] + out[1])
+
+
+def test_gradient_correlation_against_its_definition():
+    torch.manual_seed(0)
+    a, b = torch.rand(3, 1, 20, 18), torch.rand(3, 1, 20, 18)
+    gc = R.similarity_target(a, "gc")
+    torch.testing.assert_close(gc(b), _gc_reference(a, b), atol=1e-5, rtol=0)
+    torch.testing.assert_close(gc(a * 3 + 1), torch.ones(3), atol=1e-5, rtol=0)
+    # an intensity ramp added to the moving image changes its derivatives by a constant: GC does not move
+    ramp = torch.linspace(0, 5, 18).expand(20, 18)
+    torch.testing.assert_close(gc(a + ramp), torch.ones(3), atol=1e-5, rtol=0)
+    assert R.similarity_target(a, "ncc")(a + ramp).max() < 0.9
+    # with a mask, only pixels whose 3 x 3 stencil lies inside it count; what lies outside cannot matter
+    from mvreg.preprocess import border_mask
+
+    mask = border_mask(20, 18, 0.1)
+    inner = mask[1:-1, 1:-1] & mask[2:, 2:] & mask[:-2, :-2]
+    junk = b.clone()
+    junk[..., :2, :] = 1e3
+    gcm = R.similarity_target(a, "gc", mask=mask)
+    torch.testing.assert_close(gcm(junk), _gc_reference(a, b, inner), atol=1e-5, rtol=0)
+    # it is differentiable and finite for a constant moving image (no edges: similarity 0)
+    x = b.clone().requires_grad_(True)
+    gc(x).sum().backward()
+    assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+    torch.testing.assert_close(gc(torch.ones(3, 1, 20, 18)), torch.zeros(3), atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="3x3"):
+        R.similarity_target(torch.rand(1, 1, 2, 8), "gc")
+
+
+def test_gradient_correlation_registers(problem):
+    scene, vol, _eps, T, targets, T0, center = problem
+    pm = R.PoseModel.independent(T0, center)
+    res = R.register(
+        vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(iterations=120, similarity="gc")
+    )
+    before, after = M.mtre_3d(T, T0, scene.points), M.mtre_3d(T, res.T_world_from_cam, scene.points)
+    assert (after < 0.5 * before).all(), (before, after)
+
+
+def test_restart_perturbations_have_the_asked_spread(problem):
+    _scene_, _vol, _eps, T, _targets, _T0, center = problem
+    from mvreg.register.loop import _restart_model
+
+    first = T[:1, :1]  # one view, 4000 restarts of it
+    res = type("First", (), {"T_world_from_cam": first})()
+    cfg = R.RegisterConfig(restarts=4000, restart_rot_deg=2.0, restart_trans_mm=10.0, restart_seed=5)
+    starts = _restart_model(res, R.PoseModel.independent(first, center), cfg).initial_poses()
+    # the twists that lead from the first pose to each start, in its camera frame about the centre
+    local = R.PoseModel.independent(first, center)
+    xi = se3.se3_log(se3.inverse(local.A) @ starts @ se3.inverse(local.B))
+    std = xi.reshape(-1, 6).std(0)
+    want = torch.tensor([math.radians(2.0)] * 3 + [10.0] * 3, dtype=torch.float64)
+    torch.testing.assert_close(std, want, rtol=0.06, atol=0)
+    assert xi.reshape(-1, 6).mean(0).abs().div(want).max() < 0.06
+
+
+def test_restarts_keep_each_views_best_run(problem):
+    scene, vol, _eps, _T, targets, T0, center = problem
+    pm = R.PoseModel.independent(T0, center)
+    kw = {"iterations": 30, "lr_rot": 3e-3, "lr_trans": 3.0}
+    one = R.register(vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(**kw))
+    cfg = R.RegisterConfig(**kw, restarts=3, restart_rot_deg=2.0, restart_trans_mm=8.0)
+    res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
+    rs = res.restarts
+    assert rs["similarity"].shape == (4, 2, 2) and rs["T_world_from_cam"].shape == (4, 2, 2, 4, 4)
+    # run 0 is the run without restarts, bit for bit
+    torch.testing.assert_close(rs["T_world_from_cam"][0], one.T_world_from_cam, atol=0, rtol=0)
+    # every view keeps its own best run (they need not agree within a pair), by similarity alone
+    torch.testing.assert_close(rs["chosen"], rs["similarity"].argmax(0))
+    torch.testing.assert_close(res.similarity, rs["similarity"].amax(0))
+    assert (res.similarity >= one.similarity).all() and res.iterations == [120, 120]
+    for g in range(2):
+        for i in range(2):
+            torch.testing.assert_close(
+                res.T_world_from_cam[g, i], rs["T_world_from_cam"][rs["chosen"][g, i], g, i]
+            )
+    # the returned similarity is that of the returned pose, scored afresh at full resolution
+    sim = R.similarity_target(targets.reshape(4, 1, 32, 32), "ncc")
+    with torch.no_grad():
+        scene.drr.set_volume(vol, check=False)
+        again = sim(scene.drr(res.T_world_from_cam.reshape(4, 4, 4).float())).view(2, 2)
+    torch.testing.assert_close(res.similarity.float(), again, atol=1e-5, rtol=0)
+    torch.testing.assert_close(res.T_initial, one.T_initial)
+    assert res.status == one.status and res.similarity_initial.equal(one.similarity_initial)
+    doc = res.group_json(0)
+    assert doc["views"][0]["restarts"]["chosen_run"] == int(rs["chosen"][0, 0])
+    json.dumps(doc)
+
+
+def test_restarts_of_a_tied_model_choose_per_group():
+    scene = _scene()
+    gen = torch.Generator().manual_seed(3)
+    eps = sample_twists(1, 2, PoseDistribution(), generator=gen, dtype=torch.float64)
+    T = scene.poses(eps)
+    vol = scene.contrast(2.5)
+    scene.drr.set_volume(vol, check=False)
+    with torch.no_grad():
+        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(1, 2, 1, 32, 32)
+    d = eps - eps[:, :1]
+    eps_hat = eps + torch.tensor([0.03, -0.02, 0.02, 8.0, -6.0, 5.0], dtype=torch.float64)
+    pm = R.PoseModel.tied_from_twists(eps_hat, scene.T_world_from_iso, scene.view_references(2), d)
+    cfg = R.RegisterConfig(iterations=20, mode="joint", restarts=2, restart_rot_deg=1.0, restart_trans_mm=5.0)
+    res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
+    chosen = res.restarts["chosen"]
+    assert chosen[0, 0] == chosen[0, 1] == res.restarts["similarity"].mean(2).argmax(0)[0]
+    # the views stay tied through the known twists in every run, the chosen one included
+    back = R.PoseModel.tied_from_poses(
+        res.T_world_from_cam, scene.T_world_from_iso, scene.view_references(2), d
+    )
+    torch.testing.assert_close(back.poses(back.x0), res.T_world_from_cam, atol=1e-6, rtol=0)
+
+
+def test_restart_options():
+    p = R.build_parser()
+    cfg = R.register_config_from_args(
+        p.parse_args(
+            ["--init-poses", "x.json", "--restarts", "2", "--restart-noise", "1.5,7", "--restart-seed", "4"]
+        )
+    )
+    assert (cfg.restarts, cfg.restart_rot_deg, cfg.restart_trans_mm, cfg.restart_seed) == (2, 1.5, 7.0, 4)
+    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).restarts == 0
+    with pytest.raises(ValueError, match="DEG,MM"):
+        R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--restart-noise", "3"]))
+    with pytest.raises(ValueError, match="restarts must be"):
+        R.RegisterConfig(restarts=-1)
+    with pytest.raises(ValueError, match="no perturbation"):
+        R.RegisterConfig(restarts=1, restart_rot_deg=0, restart_trans_mm=0)
