@@ -35,17 +35,24 @@ def _scene(size=32, vox=32, view_angles=None):
     )
 
 
-@pytest.fixture(scope="module")
-def problem():
-    """Two pairs of clean targets at known poses (32² DRRs of a 32³ phantom) and perturbed starts."""
-    scene = _scene()
-    gen = torch.Generator().manual_seed(1)
-    eps = sample_twists(2, 2, PoseDistribution(), generator=gen, dtype=torch.float64)
+def _clean_problem(groups, seed, twist_variance_factor=2.0, view_angles=None):
+    """A scene, its DRR volume, sampled twists ``(G, 2, 6)``, their poses and clean 32² targets at them."""
+    scene = _scene(view_angles=view_angles)
+    gen = torch.Generator().manual_seed(seed)
+    dist = PoseDistribution(twist_variance_factor=twist_variance_factor)
+    eps = sample_twists(groups, 2, dist, generator=gen, dtype=torch.float64)
     T = scene.poses(eps)
     vol = scene.contrast(2.5)
     scene.drr.set_volume(vol, check=False)
     with torch.no_grad():
-        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(2, 2, 1, 32, 32)
+        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(groups, 2, 1, 32, 32)
+    return scene, vol, eps, T, targets
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """Two pairs of clean targets at known poses (32² DRRs of a 32³ phantom) and perturbed starts."""
+    scene, vol, eps, T, targets = _clean_problem(2, 1)
     noise = torch.tensor([0.02, -0.03, 0.02, 6.0, -5.0, 8.0], dtype=torch.float64)
     center = R._volume_box(scene.hu.shape, scene.affine)[0]
     T0 = R.PoseModel.independent(T, center).poses(noise.expand(2, 2, 6))
@@ -202,20 +209,9 @@ def test_coarse_to_fine_and_plateau_stop(problem):
 
 @pytest.mark.parametrize("fixed", [False, True])
 def test_joint_modes(fixed):
-    scene = _scene(view_angles=(0.0, math.pi / 2) if fixed else None)
-    gen = torch.Generator().manual_seed(3)
-    eps = sample_twists(
-        1,
-        2,
-        PoseDistribution(twist_variance_factor=0.0 if fixed else 2.0),
-        generator=gen,
-        dtype=torch.float64,
+    scene, vol, eps, T, targets = _clean_problem(
+        1, 3, 0.0 if fixed else 2.0, view_angles=(0.0, math.pi / 2) if fixed else None
     )
-    T = scene.poses(eps)
-    vol = scene.contrast(2.5)
-    scene.drr.set_volume(vol, check=False)
-    with torch.no_grad():
-        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(1, 2, 1, 32, 32)
     eps_hat = eps + torch.tensor(
         [[0.03, -0.02, 0.02, 8.0, -6.0, 5.0], [-0.01, 0.03, -0.02, -5.0, 7.0, -4.0]], dtype=torch.float64
     )
@@ -664,14 +660,7 @@ def test_restarts_keep_each_views_best_run(problem):
 
 
 def test_restarts_of_a_tied_model_choose_per_group():
-    scene = _scene()
-    gen = torch.Generator().manual_seed(3)
-    eps = sample_twists(1, 2, PoseDistribution(), generator=gen, dtype=torch.float64)
-    T = scene.poses(eps)
-    vol = scene.contrast(2.5)
-    scene.drr.set_volume(vol, check=False)
-    with torch.no_grad():
-        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(1, 2, 1, 32, 32)
+    scene, vol, eps, _T, targets = _clean_problem(1, 3)
     d = eps - eps[:, :1]
     eps_hat = eps + torch.tensor([0.03, -0.02, 0.02, 8.0, -6.0, 5.0], dtype=torch.float64)
     pm = R.PoseModel.tied_from_twists(eps_hat, scene.T_world_from_iso, scene.view_references(2), d)
