@@ -53,7 +53,13 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
     scales = ",".join(str(f) for f in cfg.scales)
     return (
         f"{mode}, {cfg.similarity}, schedule {cfg.schedule}, scales {scales}, lr {cfg.lr_rot:g} / {cfg.lr_trans:g}, "
-        f"{cfg.iterations} iterations, returns the {cfg.returned_iterate}"
+        f"{cfg.iterations} iterations"
+        + (
+            f", {cfg.restarts} restarts ({cfg.restart_rot_deg:g}°, {cfg.restart_trans_mm:g} mm)"
+            if cfg.restarts
+            else ""
+        )
+        + f", returns the {cfg.returned_iterate}"
     )
 
 
