@@ -16,6 +16,7 @@ from ..register import (
     predict_twists,
     register,
     register_preset,
+    registration_bone,
     registration_volume,
 )
 from .data import perturb_poses
@@ -59,6 +60,7 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             if cfg.restarts
             else ""
         )
+        + (", bone contrast fitted" if cfg.fit_bone else "")
         + f", returns the {cfg.returned_iterate}"
     )
 
@@ -90,6 +92,7 @@ def _fine(
     A = scene.T_world_from_iso.cpu()
     refs = scene.view_references(2).cpu()
     volume = registration_volume(scene, reg_cfg)
+    bone = registration_bone(scene) if reg_cfg.fit_bone else None
     outs, status, sims, times, iters = [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
@@ -119,6 +122,7 @@ def _fine(
             reg_cfg,
             method=method,
             progress=progress,
+            bone=bone,
         )
         outs.append(res.T_world_from_cam)
         status += [
@@ -156,7 +160,9 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
         t0 = time.perf_counter()
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
-        T_fine, status, sims, times, iters = _fine(case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress)
+        T_fine, status, sims, times, iters = _fine(
+            case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress
+        )
         wall = time.perf_counter() - t0
         before = view_metrics(case.T_true, T0, pts, case.detector)
         after = view_metrics(case.T_true, T_fine, pts, case.detector)

@@ -31,7 +31,8 @@ reported with ``status = "failed"`` and the reason; the pose is still written, f
 
 The package, by concern: :mod:`.config` (:class:`RegisterConfig`, presets), :mod:`.similarity` (NCC, multiscale
 NCC, view weights), :mod:`.optim` (Adam, the tangent-space steps), :mod:`.poses` (:class:`PoseModel`), :mod:`.loop`
-(:func:`register`, :class:`RegistrationResult`), :mod:`.coarse` (the regressor stage and its checks) and the
+(one optimisation, :class:`RegistrationResult`), :mod:`.restarts` (:func:`register`: that optimisation and its
+restarts), :mod:`.coarse` (the regressor stage and its checks) and the
 command line (:mod:`.options`, :mod:`.cli`), which loads only when asked for.
 """
 
@@ -40,10 +41,17 @@ from .coarse import check_ct, check_geometry, predict_twists
 from .config import REGISTER_PRESETS, RESULT_FORMAT, RegisterConfig, register_preset
 
 # Internals the tests and benchmarks reach for, kept at the path they had when registration was one module.
-from .loop import RegistrationResult, _pose_problems, _volume_box, register, registration_volume  # noqa: F401
+from .loop import (  # noqa: F401
+    RegistrationResult,
+    _pose_problems,
+    _volume_box,
+    registration_bone,
+    registration_volume,
+)
 from .optim import _LocalSteps, _TiedSteps, adam_update, exp_step  # noqa: F401
 from .poses import PoseModel
-from .similarity import similarity_target, view_weights
+from .restarts import register
+from .similarity import bone_fit, similarity_target, view_weights
 
 __all__ = [
     "PoseModel",
@@ -52,6 +60,7 @@ __all__ = [
     "RESULT_FORMAT",
     "RegistrationResult",
     "adam_update",
+    "bone_fit",
     "build_parser",
     "check_ct",
     "check_geometry",
@@ -62,6 +71,7 @@ __all__ = [
     "predict_twists",
     "register",
     "register_preset",
+    "registration_bone",
     "registration_volume",
     "similarity_target",
     "view_weights",

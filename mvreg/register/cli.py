@@ -20,7 +20,8 @@ from ..io.checkpoints import load_checkpoint, load_regressor
 from ..io.files import detector_dict, detector_from_dict, read_json, read_poses, read_twists
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
-from .loop import _volume_box, register, registration_volume
+from .loop import _volume_box, registration_bone, registration_volume
+from .restarts import register
 from .options import _add_register_options, apply_structure_options, register_config_from_args
 from .poses import PoseModel
 
@@ -381,6 +382,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         reg_cfg,
         method=cfg.data.method,
         progress=Progress("mvreg.register", getattr(args, "progress", "auto")),
+        bone=registration_bone(scene) if reg_cfg.fit_bone else None,
     )
     doc = {
         "format": RESULT_FORMAT,

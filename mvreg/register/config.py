@@ -40,6 +40,11 @@ class RegisterConfig:
             restart_rot_deg²)`` (degrees) and ``N(0, restart_trans_mm²)`` (mm) per twist component; every view
             keeps the run of highest full-resolution similarity (0: one run, the paper's).
         restart_rot_deg, restart_trans_mm, restart_seed: the restarts' perturbation and its random seed.
+        fit_bone: render bone (HU > 350) and the rest as two channels and, at every iteration and for every
+            view, give the bone channel the factor that best explains the X-ray (least squares of the X-ray on
+            the two channels and a constant, over the similarity's pixels), clamped to ``fit_bone_range``: the
+            similarity then no longer depends on the bone contrast the DRRs assumed.
+        fit_bone_range: ``(lo, hi)`` bounds of that factor, relative to ``bone_multiplier``.
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
         trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
@@ -70,6 +75,8 @@ class RegisterConfig:
     restart_rot_deg: float = 3.0
     restart_trans_mm: float = 15.0
     restart_seed: int = 0
+    fit_bone: bool = False
+    fit_bone_range: tuple[float, float] = (0.25, 4.0)
     fail_drop: float = 0.0
     check_every: int = 50
     trajectory_every: int = 1
@@ -100,6 +107,12 @@ class RegisterConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.restarts and self.restart_rot_deg == 0 and self.restart_trans_mm == 0:
             raise ValueError("restarts with no perturbation would repeat the first run: give a restart noise")
+        lo, hi = (float(v) for v in self.fit_bone_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1 <= hi):
+            raise ValueError(
+                f"fit_bone_range must be (lo, hi) with 0 < lo <= 1 <= hi, got {self.fit_bone_range}"
+            )
+        self.fit_bone_range = (lo, hi)
         if not 0 <= self.worst_weight <= 1:
             raise ValueError(f"worst_weight must be in [0, 1], got {self.worst_weight}")
         if not 0 <= self.patch_weight <= 1:
@@ -161,7 +174,7 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
 _PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
-    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm",
+    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone",
 )  # fmt: skip
 
 

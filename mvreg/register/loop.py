@@ -1,10 +1,8 @@
-"""The optimisation loop (:func:`register`), its result (:class:`RegistrationResult`) and the checks that flag
-a registration as failed."""
+"""The optimisation loop (:func:`register_once`), its result (:class:`RegistrationResult`) and the checks that
+flag a registration as failed."""
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -15,7 +13,7 @@ from ..preprocess import border_mask, check_image, resize, resize_detector
 from .config import RegisterConfig
 from .optim import _LocalSteps, _TiedSteps, adam_update
 from .poses import PoseModel
-from .similarity import similarity_target, view_weights
+from .similarity import bone_fit, similarity_target, view_weights
 
 
 @dataclass
@@ -36,6 +34,8 @@ class RegistrationResult:
         restarts: ``None`` without restarts; else ``{"similarity": (R + 1, G, N), "T_world_from_cam":
             (R + 1, G, N, 4, 4), "chosen": (G, N)}``: every run's full-resolution similarity and pose (run 0 the
             first, from the given starts) and the run each returned pose comes from.
+        bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
+            (relative to the config's ``bone_multiplier``).
     """
 
     T_world_from_cam: torch.Tensor
@@ -50,6 +50,7 @@ class RegistrationResult:
     setup_s: float
     trajectory: dict[str, torch.Tensor] = field(repr=False)
     restarts: dict[str, torch.Tensor] | None = field(default=None, repr=False)
+    bone_factor: torch.Tensor | None = None
 
     def group_json(self, g: int, names=None) -> dict[str, Any]:
         """One group's result as JSON-ready data (poses as nested lists, mm)."""
@@ -70,6 +71,9 @@ class RegistrationResult:
                     "similarity_last_iteration": float(self.similarity_last[g, i]),
                 }
             )
+        if self.bone_factor is not None:
+            for i, view in enumerate(views):
+                view["bone_factor"] = float(self.bone_factor[g, i])
         if self.restarts is not None:
             for i, view in enumerate(views):
                 view["restarts"] = {
@@ -170,121 +174,11 @@ def _judge(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> tuple
     return status, reasons
 
 
-def register(
-    volume: torch.Tensor,
-    affine: torch.Tensor,
-    detector,
-    targets: torch.Tensor,
-    model: PoseModel,
-    cfg: RegisterConfig | None = None,
-    *,
-    method: str = "siddon",
-    progress=None,
+def register_once(
+    volume, affine, detector, targets, model, cfg, *, method: str, progress, bone
 ) -> RegistrationResult:
-    """Fine registration of ``G`` groups of ``N`` views.
-
-    Args:
-        volume: ``(X, Y, Z)`` what the DRR integrates (e.g. ``ContrastVolume(hu, "diffdrr")(2.5)``), on the device
-            the optimisation runs on.
-        affine: ``(4, 4)`` voxel → world (mm).
-        detector: the ``warp_drr.Detector`` of every target image (all views share it).
-        targets: ``(G, N, 1, H, W)`` fixed X-rays in the line-integral domain (any scale: NCC is affine-invariant).
-        model: the :class:`PoseModel` (initial poses and parametrisation). An independent model
-            (:meth:`PoseModel.independent`) is optimised by the analytic tangent-space step (``_LocalSteps``);
-            tied models by autograd.
-        cfg: :class:`RegisterConfig` (default: the paper's).
-        method: renderer, ``"siddon"`` or ``"trilinear"``.
-        progress: ``None``, or a callable ``progress(done, total, similarity)`` called after every iteration
-            with the iterations done, their planned total and the ``(G, N)`` similarities of that iteration
-            (e.g. :class:`mvreg._cli.Progress`, which prints a line now and then on a terminal).
-
-    Returns:
-        :class:`RegistrationResult`.
-
-    Raises:
-        ValueError: targets of the wrong shape, with NaN / Inf or constant images, or a size that disagrees with
-            the detector.
-
-    With ``cfg.restarts = R > 0`` the first run is followed by ``R`` more from its result perturbed by
-    ``N(0, restart_rot_deg²)`` / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one
-    batch), and each view (each group, for tied models) keeps the run with the highest full-resolution
-    similarity: the similarity alone decides, never the truth.
-    """
-    cfg = RegisterConfig() if cfg is None else cfg
-    first = _register_once(volume, affine, detector, targets, model, cfg, method=method, progress=progress)
-    if cfg.restarts == 0:
-        return first
-    return _restart(first, volume, affine, detector, targets, model, cfg, method, progress)
-
-
-def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:
-    """The ``R · G`` groups of the restarts (run-major: group ``r · G + g``), started around ``first``'s poses."""
-    R = cfg.restarts
-    G, N = model.shape
-    gen = torch.Generator().manual_seed(cfg.restart_seed)
-    std = torch.tensor(
-        [math.radians(cfg.restart_rot_deg)] * 3 + [cfg.restart_trans_mm] * 3, dtype=torch.float64
-    )
-    T1 = first.T_world_from_cam.double()
-    if model.center is not None:
-        noise = torch.randn(R * G * N, 6, generator=gen, dtype=torch.float64) * std
-        around = PoseModel.independent(T1.repeat(R, 1, 1, 1).reshape(1, R * G * N, 4, 4), model.center.cpu())
-        starts = around.poses(noise[None]).reshape(R * G, N, 4, 4)
-        return PoseModel.independent(starts, model.center.cpu())
-    A, B, d = (t.double().cpu() for t in (model.A, model.B, model.offsets))
-    x1 = PoseModel.tied_from_poses(T1, A, B, d).x0  # the first run's shared twist, (G, 1, 6)
-    noise = torch.randn(R * G, 1, 6, generator=gen, dtype=torch.float64) * std
-    rep = (R, 1, 1, 1)
-    return PoseModel(
-        A=A.repeat(rep), B=B.repeat(rep), offsets=d.repeat(R, 1, 1), x0=x1.repeat(R, 1, 1) + noise
-    )
-
-
-def _restart(first, volume, affine, detector, targets, model, cfg, method, progress) -> RegistrationResult:
-    """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
-    import warp_drr
-
-    R = cfg.restarts
-    G, N = model.shape
-    once = dataclasses.replace(cfg, restarts=0)
-    rest = _register_once(
-        volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once,
-        method=method, progress=progress,
-    )  # fmt: skip
-    sims = torch.cat([first.similarity[None], rest.similarity.view(R, G, N)])
-    poses = torch.cat([first.T_world_from_cam[None].double(), rest.T_world_from_cam.view(R, G, N, 4, 4)])
-    last = torch.cat([first.similarity_last[None], rest.similarity_last.view(R, G, N)])
-    score = sims if model.center is not None else sims.mean(2, keepdim=True).expand(-1, -1, N)
-    chosen = score.argmax(0)  # (G, N): the first run wins ties
-    pick = chosen[None, ..., None, None].expand(1, G, N, 4, 4)
-    T_end = poses.gather(0, pick)[0]
-    sim_end = sims.gather(0, chosen[None])[0]
-    H, W = targets.shape[-2:]
-    with torch.no_grad():
-        drr = warp_drr.DRR(volume, affine, detector, method=method, check=False)
-        img_end = drr(T_end.reshape(G * N, 4, 4).to(volume.device).float()).view(G, N, H, W)
-    status, reasons = _judge(
-        T_end, sim_end, img_end, first.similarity_initial, detector, volume.shape, affine, cfg
-    )
-    its = torch.tensor(rest.iterations).view(R, G).sum(0)
-    return RegistrationResult(
-        T_world_from_cam=T_end,
-        T_initial=first.T_initial,
-        similarity_initial=first.similarity_initial,
-        similarity=sim_end,
-        similarity_last=last.gather(0, chosen[None])[0],
-        status=status,
-        reasons=reasons,
-        iterations=[int(a) + int(b) for a, b in zip(first.iterations, its)],
-        time_s=first.time_s + rest.time_s,
-        setup_s=first.setup_s + rest.setup_s,
-        trajectory=first.trajectory,
-        restarts={"similarity": sims, "T_world_from_cam": poses, "chosen": chosen},
-    )
-
-
-def _register_once(volume, affine, detector, targets, model, cfg, *, method, progress) -> RegistrationResult:
-    """One optimisation from ``model``'s starts (:func:`register` without restarts)."""
+    """One optimisation from ``model``'s starts: :func:`mvreg.register.register` without restarts (whose
+    docstring gives the arguments)."""
     import warp_drr
 
     t_setup = time.perf_counter()
@@ -305,16 +199,36 @@ def _register_once(volume, affine, detector, targets, model, cfg, *, method, pro
     else:
         steps = _TiedSteps(model, device)
     lr = torch.tensor([cfg.lr_rot] * 3 + [cfg.lr_trans] * 3, device=device, dtype=torch.float64)
-    full_drr = warp_drr.DRR(volume, affine, detector, method=method, check=False)
+    fitted = {}  # the bone factors of the last similarity evaluated (--fit-bone)
+    label_kw = {}
+    if cfg.fit_bone:
+        label_kw = {"labels": _bone_labels(bone, volume), "channels": (0, 1)}
+
+    def make_drr(det):
+        return warp_drr.DRR(volume, affine, det, method=method, check=False, **label_kw)
 
     def mask(h, w):
         return border_mask(h, w, cfg.border, device) if cfg.border > 0 else None
 
-    sim_full = similarity_target(targets, cfg.similarity, cfg.patch_size, cfg.patch_weight, mask(H, W))
+    def make_similarity(tgt, patch, msk):
+        base = similarity_target(tgt, cfg.similarity, patch, cfg.patch_weight, msk)
+        if not cfg.fit_bone:
+            return base
+        fit = bone_fit(tgt, msk, cfg.fit_bone_range)
+
+        def sim(channels):
+            img, fitted["factor"] = fit(channels)
+            return base(img)
+
+        return sim
+
+    full_drr = make_drr(detector)
+    sim_full = make_similarity(targets, cfg.patch_size, mask(H, W))
 
     def similarity(drr, sim_fn, T):
         img = drr(T.reshape(G * N, 4, 4))
-        return sim_fn(img).view(G, N), img
+        # (the channels add up to the plain render, which the 'left the volume' checks look at)
+        return sim_fn(img).view(G, N), img.sum(1, keepdim=True)
 
     with torch.no_grad():
         sim0, _ = similarity(full_drr, sim_full, steps.poses()[0].detach())
@@ -324,13 +238,10 @@ def _register_once(volume, affine, detector, targets, model, cfg, *, method, pro
             levels.append((full_drr, sim_full, n_it, factor))
             continue
         h, w = max(2, round(H / factor)), max(2, round(W / factor))
-        det_s = resize_detector(detector, h, w)
-        drr_s = warp_drr.DRR(volume, affine, det_s, method=method, check=False)
+        drr_s = make_drr(resize_detector(detector, h, w))
         # the patch window scales with the image (13 px at full size → 7 at half size), at least 3 px
         patch = max(3, min(round(cfg.patch_size / factor), h, w))
-        sim_s = similarity_target(
-            resize(targets, (h, w)), cfg.similarity, patch, cfg.patch_weight, mask(h, w)
-        )
+        sim_s = make_similarity(resize(targets, (h, w)), patch, mask(h, w))
         levels.append((drr_s, sim_s, n_it, factor))
 
     rows = steps.shape[1]
@@ -426,6 +337,7 @@ def _register_once(volume, affine, detector, targets, model, cfg, *, method, pro
     with torch.no_grad():
         sim_last = sims[-1] if sims else sim0
         sim_end, img_end = similarity(full_drr, sim_full, T_end.to(device).float())
+    bone_factor = fitted["factor"].view(G, N).double().cpu() if cfg.fit_bone else None
     status, reasons = _judge(
         T_end, sim_end, img_end.view(G, N, H, W), sim0, detector, volume.shape, affine, cfg
     )
@@ -449,7 +361,30 @@ def _register_once(volume, affine, detector, targets, model, cfg, *, method, pro
         time_s=time_s,
         setup_s=setup_s,
         trajectory=traj,
+        bone_factor=bone_factor,
     )
+
+
+def _bone_labels(bone, volume) -> torch.Tensor:
+    """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``--fit-bone``, checked against the volume."""
+    if bone is None:
+        raise ValueError("fit_bone needs the bone voxels: pass bone= (e.g. registration_bone(scene))")
+    bone = torch.as_tensor(bone)
+    if tuple(bone.shape) != tuple(volume.shape):
+        raise ValueError(f"the bone mask is {tuple(bone.shape)} but the volume {tuple(volume.shape)}")
+    if not bool(bone.any()):
+        raise ValueError(
+            "fit_bone: the CT has no bone voxel (none above 350 HU); register without --fit-bone"
+        )
+    return bone.to(device=volume.device, dtype=torch.uint8)
+
+
+def registration_bone(scene) -> torch.Tensor:
+    """``(X, Y, Z)`` bool: the voxels ``--fit-bone`` treats as bone (above 350 HU, the threshold of both
+    intensity models)."""
+    from ..scene import BONE_HU
+
+    return scene.hu > BONE_HU
 
 
 def registration_volume(scene, cfg: RegisterConfig) -> torch.Tensor:

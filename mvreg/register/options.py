@@ -102,6 +102,13 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
         help=f"standard deviations of the restarts' perturbation per twist component (default "
         f"{d.restart_rot_deg:g},{d.restart_trans_mm:g})",
     )
+    g.add_argument(
+        "--fit-bone",
+        action="store_true",
+        default=None,
+        help="fit the DRRs' bone contrast to each X-ray at every iteration (bone and the rest rendered as two "
+        "channels, the bone factor by least squares, within 0.25-4x --bone-multiplier)",
+    )
     g.add_argument("--restart-seed", type=int, default=d.restart_seed, help="random seed of the restarts")
     g.add_argument(
         "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"

@@ -98,6 +98,49 @@ def similarity_target(
     return sim
 
 
+def bone_fit(target: torch.Tensor, mask: torch.Tensor | None = None, bounds=(0.25, 4.0)):
+    """Prepare fixed images ``(M, 1, H, W)`` once; returns ``combine(channels (M, 2, H, W)) → (image (M, 1, H, W),
+    factor (M,))`` with ``image = rest + factor · bone``.
+
+    The factor comes from the least-squares fit ``target ≈ α·rest + β·bone + c`` over the pixels of ``mask``
+    (``(H, W)`` bool; all pixels without one): ``factor = β / α``, which maximises the NCC of the target with
+    ``rest + factor · bone`` (for ``α > 0``); clamped to ``bounds``, and 1 where the fit is degenerate (no bone in
+    the view, ``α ≤ 0``). It is computed without gradient: at an interior optimum the similarity's derivative
+    with respect to it is zero (envelope theorem), so the pose gradient through the two channels is exact.
+    """
+    lo, hi = (float(b) for b in bounds)
+    w = None
+    if mask is not None:
+        w = mask.to(device=target.device, dtype=torch.float32)[None, None]
+    n = float(w.sum()) if w is not None else float(target.shape[-1] * target.shape[-2])
+
+    def centred(x):
+        xw = x if w is None else x * w
+        mu = xw.flatten(1).sum(1).view(-1, 1, 1, 1) / n
+        return (x - mu) if w is None else (x - mu) * w
+
+    tc = centred(target.float())
+
+    def dot(a, b):
+        return (a * b).flatten(1).sum(1)
+
+    def combine(channels: torch.Tensor):
+        rest, bone = channels[:, :1], channels[:, 1:2]
+        with torch.no_grad():
+            rc, bc = centred(rest.float()), centred(bone.float())
+            grr, gbb, grb = dot(rc, rc), dot(bc, bc), dot(rc, bc)
+            cr, cb = dot(tc, rc), dot(tc, bc)
+            det = grr * gbb - grb * grb
+            alpha = gbb * cr - grb * cb  # × 1 / det
+            beta = grr * cb - grb * cr
+            ok = (det > 1e-12 * grr * gbb) & (alpha * det.sign() > 0) & (gbb > 0)
+            factor = torch.where(ok, beta / alpha.where(ok, torch.ones_like(alpha)), torch.ones_like(alpha))
+            factor = factor.nan_to_num(1.0).clamp(lo, hi)
+        return rest + factor.to(bone.dtype).view(-1, 1, 1, 1) * bone, factor
+
+    return combine
+
+
 _SOBEL = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
 
 

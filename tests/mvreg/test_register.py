@@ -611,7 +611,7 @@ def test_gradient_correlation_registers(problem):
 
 def test_restart_perturbations_have_the_asked_spread(problem):
     _scene_, _vol, _eps, T, _targets, _T0, center = problem
-    from mvreg.register.loop import _restart_model
+    from mvreg.register.restarts import _restart_model
 
     first = T[:1, :1]  # one view, 4000 restarts of it
     res = type("First", (), {"T_world_from_cam": first})()
@@ -690,3 +690,71 @@ def test_restart_options():
         R.RegisterConfig(restarts=-1)
     with pytest.raises(ValueError, match="no perturbation"):
         R.RegisterConfig(restarts=1, restart_rot_deg=0, restart_trans_mm=0)
+
+
+def test_bone_fit_recovers_the_factor_by_least_squares():
+    torch.manual_seed(0)
+    rest, bone = torch.rand(3, 1, 16, 16), torch.rand(3, 1, 16, 16) ** 3
+    k = torch.tensor([1.5, 0.7, 3.0])
+    target = 2 * (rest + k.view(3, 1, 1, 1) * bone) + 5  # any gain and offset: NCC ignores them
+    img, factor = R.bone_fit(target)(torch.cat([rest, bone], 1))
+    torch.testing.assert_close(factor, k, atol=1e-4, rtol=0)
+    torch.testing.assert_close(R.similarity_target(target, "ncc")(img), torch.ones(3), atol=1e-5, rtol=0)
+    _, clamped = R.bone_fit(target, bounds=(0.8, 2.0))(torch.cat([rest, bone], 1))
+    torch.testing.assert_close(clamped, torch.tensor([1.5, 0.8, 2.0]), atol=1e-4, rtol=0)
+    # only the mask's pixels enter the fit: a band outside it cannot change the factor
+    from mvreg.preprocess import border_mask
+
+    mask = border_mask(16, 16, 0.15)
+    junk = target.clone()
+    junk[..., :2, :] = 1e3
+    _, masked = R.bone_fit(junk, mask)(torch.cat([rest, bone], 1))
+    torch.testing.assert_close(masked, k, atol=1e-4, rtol=0)
+    # no bone in view, or an anti-correlated rest: the factor falls back to 1
+    _, none = R.bone_fit(target)(torch.cat([rest, torch.zeros_like(bone)], 1))
+    _, anti = R.bone_fit(-rest)(torch.cat([rest, bone], 1))
+    assert none.eq(1).all() and anti.eq(1).all()
+    # the gradient reaches both channels (the factor itself is held fixed)
+    ch = torch.cat([rest, bone], 1).requires_grad_(True)
+    R.similarity_target(target, "ncc")(R.bone_fit(target)(ch)[0]).sum().backward()
+    assert ch.grad[:, 0].abs().sum() > 0 and ch.grad[:, 1].abs().sum() > 0
+
+
+def test_fit_bone_removes_the_bias_of_a_wrong_bone_contrast():
+    scene = _scene()
+    gen = torch.Generator().manual_seed(1)
+    eps = sample_twists(2, 2, PoseDistribution(), generator=gen, dtype=torch.float64)
+    T = scene.poses(eps)
+    from mvreg.scene import intensity_volume
+
+    with torch.no_grad():  # X-rays of bone contrast 1.5, DRRs of 1
+        scene.drr.set_volume(intensity_volume(scene.hu, "mu", 1.5), check=False)
+        targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(2, 2, 1, 32, 32)
+    vol = intensity_volume(scene.hu, "mu", 1.0)
+    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    noise = torch.tensor([0.01, -0.01, 0.01, 3.0, -3.0, 4.0], dtype=torch.float64)
+    pm = R.PoseModel.independent(T, center)
+    T0 = pm.poses(noise.expand(2, 2, 6))
+    pm = R.PoseModel.independent(T0, center)
+    kw = {"iterations": 150, "schedule": "step", "intensity": "mu", "bone_multiplier": 1.0}
+    plain = R.register(vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(**kw))
+    bone = R.registration_bone(scene)
+    fit = R.register(
+        vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(**kw, fit_bone=True), bone=bone
+    )
+    torch.testing.assert_close(
+        fit.bone_factor, torch.full((2, 2), 1.5, dtype=torch.float64), atol=0.05, rtol=0
+    )
+    e_plain = M.mtre_3d(T, plain.T_world_from_cam, scene.points)
+    e_fit = M.mtre_3d(T, fit.T_world_from_cam, scene.points)
+    assert e_fit.median() < 0.5 * e_plain.median(), (e_plain, e_fit)
+    assert fit.group_json(0)["views"][0]["bone_factor"] == pytest.approx(float(fit.bone_factor[0, 0]))
+    with pytest.raises(ValueError, match="bone voxels"):
+        R.register(vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(fit_bone=True))
+    with pytest.raises(ValueError, match="no bone voxel"):
+        R.register(
+            vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(fit_bone=True),
+            bone=torch.zeros_like(bone),
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="fit_bone_range"):
+        R.RegisterConfig(fit_bone_range=(1.2, 2.0))

@@ -1,0 +1,131 @@
+"""The public :func:`register`: one run of the optimisation loop, then the restarts that ``cfg.restarts`` asks
+for, each view keeping its best run."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from .config import RegisterConfig
+from .loop import RegistrationResult, _judge, register_once
+from .poses import PoseModel
+
+
+def register(
+    volume: torch.Tensor,
+    affine: torch.Tensor,
+    detector,
+    targets: torch.Tensor,
+    model: PoseModel,
+    cfg: RegisterConfig | None = None,
+    *,
+    method: str = "siddon",
+    progress=None,
+    bone: torch.Tensor | None = None,
+) -> RegistrationResult:
+    """Fine registration of ``G`` groups of ``N`` views.
+
+    Args:
+        volume: ``(X, Y, Z)`` what the DRR integrates (e.g. ``ContrastVolume(hu, "diffdrr")(2.5)``), on the device
+            the optimisation runs on.
+        affine: ``(4, 4)`` voxel → world (mm).
+        detector: the ``warp_drr.Detector`` of every target image (all views share it).
+        targets: ``(G, N, 1, H, W)`` fixed X-rays in the line-integral domain (any scale: NCC is affine-invariant).
+        model: the :class:`PoseModel` (initial poses and parametrisation). An independent model
+            (:meth:`PoseModel.independent`) is optimised by the analytic tangent-space step (``_LocalSteps``);
+            tied models by autograd.
+        cfg: :class:`RegisterConfig` (default: the paper's).
+        method: renderer, ``"siddon"`` or ``"trilinear"``.
+        progress: ``None``, or a callable ``progress(done, total, similarity)`` called after every iteration
+            with the iterations done, their planned total and the ``(G, N)`` similarities of that iteration
+            (e.g. :class:`mvreg._cli.Progress`, which prints a line now and then on a terminal).
+        bone: ``(X, Y, Z)`` bool, the bone voxels (:func:`registration_bone`); needed by ``cfg.fit_bone`` only.
+
+    Returns:
+        :class:`RegistrationResult`.
+
+    Raises:
+        ValueError: targets of the wrong shape, with NaN / Inf or constant images, or a size that disagrees with
+            the detector.
+
+    With ``cfg.restarts = R > 0`` the first run is followed by ``R`` more from its result perturbed by
+    ``N(0, restart_rot_deg²)`` / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one
+    batch), and each view (each group, for tied models) keeps the run with the highest full-resolution
+    similarity: the similarity alone decides, never the truth.
+    """
+    cfg = RegisterConfig() if cfg is None else cfg
+    kw = {"method": method, "progress": progress, "bone": bone}
+    first = register_once(volume, affine, detector, targets, model, cfg, **kw)
+    if cfg.restarts == 0:
+        return first
+    return _restart(first, volume, affine, detector, targets, model, cfg, kw)
+
+
+def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:
+    """The ``R · G`` groups of the restarts (run-major: group ``r · G + g``), started around ``first``'s poses."""
+    R = cfg.restarts
+    G, N = model.shape
+    gen = torch.Generator().manual_seed(cfg.restart_seed)
+    std = torch.tensor(
+        [math.radians(cfg.restart_rot_deg)] * 3 + [cfg.restart_trans_mm] * 3, dtype=torch.float64
+    )
+    T1 = first.T_world_from_cam.double()
+    if model.center is not None:
+        noise = torch.randn(R * G * N, 6, generator=gen, dtype=torch.float64) * std
+        around = PoseModel.independent(T1.repeat(R, 1, 1, 1).reshape(1, R * G * N, 4, 4), model.center.cpu())
+        starts = around.poses(noise[None]).reshape(R * G, N, 4, 4)
+        return PoseModel.independent(starts, model.center.cpu())
+    A, B, d = (t.double().cpu() for t in (model.A, model.B, model.offsets))
+    x1 = PoseModel.tied_from_poses(T1, A, B, d).x0  # the first run's shared twist, (G, 1, 6)
+    noise = torch.randn(R * G, 1, 6, generator=gen, dtype=torch.float64) * std
+    rep = (R, 1, 1, 1)
+    return PoseModel(
+        A=A.repeat(rep), B=B.repeat(rep), offsets=d.repeat(R, 1, 1), x0=x1.repeat(R, 1, 1) + noise
+    )
+
+
+def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
+    """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
+    import warp_drr
+
+    R = cfg.restarts
+    G, N = model.shape
+    once = dataclasses.replace(cfg, restarts=0)
+    rest = register_once(
+        volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once, **kw
+    )  # fmt: skip
+    sims = torch.cat([first.similarity[None], rest.similarity.view(R, G, N)])
+    poses = torch.cat([first.T_world_from_cam[None].double(), rest.T_world_from_cam.view(R, G, N, 4, 4)])
+    last = torch.cat([first.similarity_last[None], rest.similarity_last.view(R, G, N)])
+    score = sims if model.center is not None else sims.mean(2, keepdim=True).expand(-1, -1, N)
+    chosen = score.argmax(0)  # (G, N): the first run wins ties
+    pick = chosen[None, ..., None, None].expand(1, G, N, 4, 4)
+    T_end = poses.gather(0, pick)[0]
+    sim_end = sims.gather(0, chosen[None])[0]
+    H, W = targets.shape[-2:]
+    with torch.no_grad():
+        drr = warp_drr.DRR(volume, affine, detector, method=kw["method"], check=False)
+        img_end = drr(T_end.reshape(G * N, 4, 4).to(volume.device).float()).view(G, N, H, W)
+    status, reasons = _judge(
+        T_end, sim_end, img_end, first.similarity_initial, detector, volume.shape, affine, cfg
+    )
+    its = torch.tensor(rest.iterations).view(R, G).sum(0)
+    return RegistrationResult(
+        T_world_from_cam=T_end,
+        T_initial=first.T_initial,
+        similarity_initial=first.similarity_initial,
+        similarity=sim_end,
+        similarity_last=last.gather(0, chosen[None])[0],
+        status=status,
+        reasons=reasons,
+        iterations=[int(a) + int(b) for a, b in zip(first.iterations, its)],
+        time_s=first.time_s + rest.time_s,
+        setup_s=first.setup_s + rest.setup_s,
+        trajectory=first.trajectory,
+        restarts={"similarity": sims, "T_world_from_cam": poses, "chosen": chosen},
+        bone_factor=None
+        if first.bone_factor is None
+        else torch.cat([first.bone_factor[None], rest.bone_factor.view(R, G, N)]).gather(0, chosen[None])[0],
+    )
