@@ -332,6 +332,13 @@ def test_cli_register_from_given_poses(tmp_path, capsys):
         [w["errors_initial"]["mrpe_mm"] for w in doc["views"]]
     )
     assert "3D mTRE" in capsys.readouterr().out
+    # the bone-contrast fit and the restarts, named per view in the result
+    out2 = tmp_path / "r2.json"
+    args2 = [a if a != "80" else "10" for a in args[:-1]] + [str(out2), "--fit-bone", "--restarts", "1"]
+    R.main(args2)
+    v = json.loads(out2.read_text())["views"][1]
+    assert 0.25 <= v["bone_factor"] <= 4 and v["restarts"]["chosen_run"] in (0, 1)
+    assert len(v["restarts"]["similarity_per_run"]) == 2
 
 
 def test_cli_register_from_a_checkpoint(sim_dir, tiny_models, tmp_path):
