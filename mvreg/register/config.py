@@ -147,10 +147,10 @@ class RegisterConfig:
 #: Named fine-registration recipes (:func:`register_preset`); every field not named is the paper's default.
 #: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
 #: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
-#: ``robust``: the best of 18 configurations measured on simulated X-rays with another physics than the DRRs'
+#: ``robust``: the best of the configurations measured on simulated X-rays with another physics than the DRRs'
 #: (docs/results.md): multiscale NCC, coarse-to-fine (4, 2, 1), StepLR, a quarter of the paper's learning rates
-#: (the larger ones threw outlier views off) and the best-similarity iterate; median 0.68 mm there against the
-#: paper's 6.61 mm, short of the 0.3 mm goal.
+#: (the larger ones threw outlier views off), the best-similarity iterate and the bone contrast fitted per view;
+#: median 0.60 mm there against the paper's 6.61 mm, short of the 0.3 mm goal.
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {
@@ -167,6 +167,7 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "lr_rot": 1.75e-3,
         "lr_trans": 1.75,
         "return_best": True,
+        "fit_bone": True,
     },
 }
 

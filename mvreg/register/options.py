@@ -104,10 +104,10 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
     )
     g.add_argument(
         "--fit-bone",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
         help="fit the DRRs' bone contrast to each X-ray at every iteration (bone and the rest rendered as two "
-        "channels, the bone factor by least squares, within 0.25-4x --bone-multiplier)",
+        "channels, the bone factor by least squares, within 0.25-4x --bone-multiplier; paper: off, robust: on)",
     )
     g.add_argument("--restart-seed", type=int, default=d.restart_seed, help="random seed of the restarts")
     g.add_argument(

@@ -538,6 +538,7 @@ def test_presets_and_the_returned_iterate():
     rb = R.register_config_from_args(p.parse_args(["--preset", "robust", "--return-iterate", "best"]))
     assert rb.scales == R.register_preset("robust").scales and rb.return_best
     assert rb.returned_iterate == "best-similarity iterate"
+    assert rb.fit_bone and not R.register_config_from_args(p.parse_args(["--preset", "robust", "--no-fit-bone"])).fit_bone
     with pytest.raises(ValueError, match="unknown registration preset"):
         R.register_preset("fast")
 
