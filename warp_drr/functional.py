@@ -41,10 +41,10 @@ def affine_inverse(affine: torch.Tensor) -> torch.Tensor:
     rows = torch.stack([torch.linalg.cross(cols[1], cols[2]), torch.linalg.cross(cols[2], cols[0]),
                         torch.linalg.cross(cols[0], cols[1])])
     rows = rows / (cols[0] * rows[0]).sum()
-    out = torch.zeros_like(a)
+    # the bottom row from an on-device eye: assigning a Python scalar to a CUDA element is a host-to-device copy
+    out = torch.eye(4, dtype=torch.float64, device=a.device)
     out[:3, :3] = rows
     out[:3, 3] = -(rows @ a[:3, 3])
-    out[3, 3] = 1.0
     return out
 
 

@@ -27,8 +27,13 @@ def test_cuda_channels_and_gradients_match_cpu(method, dtype):
         (image * w.to(device)).sum().backward()
         results[device] = [x.detach().cpu() for x in (image, T.grad, drr.volume.grad)]
     tol = dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-10)
-    for cpu, cuda in zip(results["cpu"], results["cuda"]):
-        torch.testing.assert_close(cuda, cpu, **tol)
+    for name, cpu, cuda in zip(("image", "pose gradient", "volume gradient"), results["cpu"], results["cuda"]):
+        held = tol
+        if name == "pose gradient" and dtype == torch.float32:
+            # a sum over every pixel's float32 contributions, in another order on each device: held to 1e-4 of
+            # the largest entry, as the single-channel CUDA test does (an entry near zero has no relative scale)
+            held = dict(rtol=0, atol=1e-4 * float(cpu.abs().max()))
+        torch.testing.assert_close(cuda, cpu, **held, msg=lambda m, n=name: f"{n}: {m}")
 
 
 @pytest.mark.parametrize("method", warp_drr.METHODS)
