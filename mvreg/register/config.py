@@ -149,8 +149,9 @@ class RegisterConfig:
 #: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
 #: ``robust``: the best of the configurations measured on simulated X-rays with another physics than the DRRs'
 #: (docs/results.md): multiscale NCC, coarse-to-fine (4, 2, 1), StepLR, a quarter of the paper's learning rates
-#: (the larger ones threw outlier views off), the best-similarity iterate and the bone contrast fitted per view;
-#: median 0.60 mm there against the paper's 6.61 mm, short of the 0.3 mm goal.
+#: (the larger ones threw outlier views off), the best-similarity iterate, the bone contrast fitted per view and
+#: three restarts (5°, 25 mm); on 50 views at 128² (H100) median 0.77 mm, 56 % under 1 mm, against the paper's
+#: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal.
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {
@@ -168,6 +169,9 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "lr_trans": 1.75,
         "return_best": True,
         "fit_bone": True,
+        "restarts": 3,
+        "restart_rot_deg": 5.0,
+        "restart_trans_mm": 25.0,
     },
 }
 

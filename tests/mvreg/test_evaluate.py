@@ -124,7 +124,7 @@ def test_method_register_configs_and_oracle_labels():
     assert "oracle" not in E.registration_label(joint, fixed=True)
     assert "oracle" not in E.registration_label(paper, fixed=False)
     assert "restarts" not in E.registration_label(paper, fixed=False)
-    again = E.register_preset("robust", restarts=3, restart_trans_mm=25.0)
+    again = E.register_preset("paper", restarts=3, restart_trans_mm=25.0)
     assert "3 restarts (3°, 25 mm)" in E.registration_label(again, fixed=False)
 
 

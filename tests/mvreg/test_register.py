@@ -539,6 +539,9 @@ def test_presets_and_the_returned_iterate():
     assert rb.scales == R.register_preset("robust").scales and rb.return_best
     assert rb.returned_iterate == "best-similarity iterate"
     assert rb.fit_bone and not R.register_config_from_args(p.parse_args(["--preset", "robust", "--no-fit-bone"])).fit_bone
+    assert (rb.restarts, rb.restart_rot_deg, rb.restart_trans_mm) == (3, 5.0, 25.0)
+    off = R.register_config_from_args(p.parse_args(["--preset", "robust", "--restarts", "0", "--restart-noise", "1,2"]))
+    assert (off.restarts, off.restart_rot_deg, off.restart_trans_mm) == (0, 1.0, 2.0)
     with pytest.raises(ValueError, match="unknown registration preset"):
         R.register_preset("fast")
 
