@@ -2,7 +2,10 @@
 mm), and a landmark projects to the same pixel through every format. The non-NIfTI formats need SimpleITK
 (the ``formats`` extra): those tests skip without it."""
 
+import locale
+
 import nibabel as nib
+
 import numpy as np
 import pytest
 import torch
@@ -80,7 +83,11 @@ def _write_dicom_series(sitk, img, folder):
         for tag, value in tags.items():
             sl.SetMetaData(tag, value)
         writer.SetFileName(str(folder / f"slice{k:03d}.dcm"))
+        ctype = locale.setlocale(locale.LC_CTYPE)
         writer.Execute(sl)
+        # GDCM's writer sets the process's locale to "C" (ASCII as Python's default text encoding from then on,
+        # for every later test in this process): put it back
+        locale.setlocale(locale.LC_CTYPE, ctype)
     return folder
 
 
@@ -104,8 +111,11 @@ def test_every_format_loads_to_the_same_volume_and_frame(fmt, tmp_path):
     ref_hu, ref_aff = load_ct(ref_path)
     np.testing.assert_array_equal(ref_hu.numpy(), hu)
     np.testing.assert_allclose(ref_aff.numpy(), AFFINE, atol=1e-6)
+    ctype = locale.setlocale(locale.LC_CTYPE)
     path = _write(fmt, tmp_path, hu)
+    assert locale.setlocale(locale.LC_CTYPE) == ctype
     got_hu, got_aff = load_ct(path)
+    assert locale.setlocale(locale.LC_CTYPE) == ctype  # reading leaves the process's locale as it was
     assert got_hu.shape == SHAPE and got_hu.dtype == torch.float32 and got_aff.dtype == torch.float64
     np.testing.assert_array_equal(got_hu.numpy(), ref_hu.numpy())
     np.testing.assert_allclose(got_aff.numpy(), ref_aff.numpy(), rtol=0, atol=1e-5)
