@@ -21,9 +21,9 @@ from ..io.files import detector_dict, detector_from_dict, read_json, read_poses,
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from .loop import _volume_box, registration_bone, registration_volume
-from .restarts import register
 from .options import _add_register_options, apply_structure_options, register_config_from_args
 from .poses import PoseModel
+from .restarts import register
 
 __all__ = ["build_parser", "main", "read_poses", "run", "simulation_physics"]
 

@@ -12,7 +12,6 @@ import torch
 from ..preprocess import border_mask, check_image, resize, resize_detector
 from .config import RegisterConfig
 from .optim import _LocalSteps, _TiedSteps, adam_update
-from .poses import PoseModel
 from .similarity import bone_fit, similarity_target, view_weights
 
 

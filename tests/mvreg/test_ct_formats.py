@@ -5,7 +5,6 @@ mm), and a landmark projects to the same pixel through every format. The non-NIf
 import locale
 
 import nibabel as nib
-
 import numpy as np
 import pytest
 import torch
