@@ -86,6 +86,25 @@ def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterCon
     )
 
 
+def _pose_ok(reasons) -> list[list[bool]]:
+    """Per view of ``G`` groups: whether its pose is usable — no reason, or only that its similarity fell below
+    its own start (a restart's start is a perturbation; the fall is judged against the first run's start)."""
+    return [[not r or r.startswith("the similarity fell") for r in row] for row in reasons]
+
+
+def choose_runs(similarity: torch.Tensor, valid: torch.Tensor, tied: bool = False) -> torch.Tensor:
+    """The run each view keeps: ``similarity`` and ``valid`` ``(R + 1, G, N)`` → ``(G, N)`` indices.
+
+    The highest similarity among the valid, finite runs wins (per group, by the mean over its views, when the
+    views are ``tied``: they move together); ties and groups with no valid run keep run 0, the first."""
+    score = torch.where(valid & torch.isfinite(similarity), similarity.double(), -math.inf)
+    if tied:
+        score = torch.where(
+            (valid & torch.isfinite(similarity)).all(2, keepdim=True), score.mean(2, keepdim=True), -math.inf
+        ).expand_as(score)
+    return score.argmax(0)  # torch.argmax returns the first of equal maxima: run 0 when all are −inf
+
+
 def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
     """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
     import warp_drr
@@ -99,8 +118,10 @@ def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> Regist
     sims = torch.cat([first.similarity[None], rest.similarity.view(R, G, N)])
     poses = torch.cat([first.T_world_from_cam[None].double(), rest.T_world_from_cam.view(R, G, N, 4, 4)])
     last = torch.cat([first.similarity_last[None], rest.similarity_last.view(R, G, N)])
-    score = sims if model.center is not None else sims.mean(2, keepdim=True).expand(-1, -1, N)
-    chosen = score.argmax(0)  # (G, N): the first run wins ties
+    valid = torch.tensor(
+        [_pose_ok(first.reasons)] + [_pose_ok(rest.reasons[r * G : (r + 1) * G]) for r in range(R)]
+    )
+    chosen = choose_runs(sims, valid, tied=model.center is None)
     pick = chosen[None, ..., None, None].expand(1, G, N, 4, 4)
     T_end = poses.gather(0, pick)[0]
     sim_end = sims.gather(0, chosen[None])[0]

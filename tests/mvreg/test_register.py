@@ -538,9 +538,14 @@ def test_presets_and_the_returned_iterate():
     rb = R.register_config_from_args(p.parse_args(["--preset", "robust", "--return-iterate", "best"]))
     assert rb.scales == R.register_preset("robust").scales and rb.return_best
     assert rb.returned_iterate == "best-similarity iterate"
-    assert rb.fit_bone and not R.register_config_from_args(p.parse_args(["--preset", "robust", "--no-fit-bone"])).fit_bone
+    assert (
+        rb.fit_bone
+        and not R.register_config_from_args(p.parse_args(["--preset", "robust", "--no-fit-bone"])).fit_bone
+    )
     assert (rb.restarts, rb.restart_rot_deg, rb.restart_trans_mm) == (3, 5.0, 25.0)
-    off = R.register_config_from_args(p.parse_args(["--preset", "robust", "--restarts", "0", "--restart-noise", "1,2"]))
+    off = R.register_config_from_args(
+        p.parse_args(["--preset", "robust", "--restarts", "0", "--restart-noise", "1,2"])
+    )
     assert (off.restarts, off.restart_rot_deg, off.restart_trans_mm) == (0, 1.0, 2.0)
     with pytest.raises(ValueError, match="unknown registration preset"):
         R.register_preset("fast")
@@ -668,6 +673,23 @@ def test_restarts_keep_each_views_best_run(problem):
     doc = res.group_json(0)
     assert doc["views"][0]["restarts"]["chosen_run"] == int(rs["chosen"][0, 0])
     json.dumps(doc)
+
+
+def test_restart_choice_skips_unusable_runs():
+    from mvreg.register.restarts import _pose_ok, choose_runs
+
+    nan = float("nan")
+    sim = torch.tensor([[[0.5, 0.2]], [[0.7, nan]], [[0.9, 0.9]]])  # 3 runs, 1 group, 2 views
+    valid = torch.tensor([[[True, True]], [[True, True]], [[False, True]]])
+    # per view: the best valid finite run; a NaN or a pose that left the volume is never kept
+    assert choose_runs(sim, valid).tolist() == [[1, 2]]
+    # tied views move together: a run counts only if every view of it is usable
+    assert choose_runs(sim, valid, tied=True).tolist() == [[0, 0]]
+    # ties and nothing usable keep the first run
+    assert choose_runs(torch.full((3, 1, 2), 0.4), torch.ones(3, 1, 2, dtype=torch.bool)).tolist() == [[0, 0]]
+    assert choose_runs(sim, torch.zeros(3, 1, 2, dtype=torch.bool)).tolist() == [[0, 0]]
+    reasons = [["", "the similarity fell from 0.5 to 0.4"], ["the source lies inside the CT", ""]]
+    assert _pose_ok(reasons) == [[True, True], [False, True]]
 
 
 def test_restarts_of_a_tied_model_choose_per_group():
