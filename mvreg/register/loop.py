@@ -226,8 +226,7 @@ def register_once(
 
     def similarity(drr, sim_fn, T):
         img = drr(T.reshape(G * N, 4, 4))
-        # (the channels add up to the plain render, which the 'left the volume' checks look at)
-        return sim_fn(img).view(G, N), img.sum(1, keepdim=True)
+        return sim_fn(img).view(G, N), img
 
     with torch.no_grad():
         sim0, _ = similarity(full_drr, sim_full, steps.poses()[0].detach())
@@ -338,7 +337,8 @@ def register_once(
         sim_end, img_end = similarity(full_drr, sim_full, T_end.to(device).float())
     bone_factor = fitted["factor"].view(G, N).double().cpu() if cfg.fit_bone else None
     status, reasons = _judge(
-        T_end, sim_end, img_end.view(G, N, H, W), sim0, detector, volume.shape, affine, cfg
+        # (with --fit-bone the channels add up to the plain render, which the 'left the volume' checks look at)
+        T_end, sim_end, img_end.sum(1).view(G, N, H, W), sim0, detector, volume.shape, affine, cfg
     )
     traj = {
         "iteration": torch.tensor(its, dtype=torch.long),
