@@ -96,18 +96,18 @@ def _pool() -> ThreadPoolExecutor:
 def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok: bool = True) -> None:
     """Launch ``kernel`` over rays ``0 .. num-1`` (its last argument is the ray offset)."""
     _ensure_warp()
-    wp_device = wp.device_from_torch(device)
     if device.type == "cuda":
-        # Same stream as the surrounding torch work: no race and no host synchronisation.
-        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=num, inputs=inputs + [0], device=wp_device, stream=stream, block_dim=CUDA_BLOCK_DIM)
+        # Same stream as the surrounding torch work: no race and no host synchronisation (and inside a
+        # torch.cuda.graph capture, the launch is recorded into the graph with the torch ops around it).
+        _replay(kernel, num, inputs + [0], _wp_device(device), _torch_stream(device))
         return
     threads = _cpu_threads() if threads_ok else 1
     if threads == 1 or num < _CPU_CHUNK_MIN_RAYS or kernel not in _loaded_cpu_kernels:
         # The first launch of a kernel compiles/loads its module: keep that on one thread.
-        wp.launch(kernel, dim=num, inputs=inputs + [0], device=wp_device)
+        _replay(kernel, num, inputs + [0], _wp_device(device), None)
         _loaded_cpu_kernels.add(kernel)
         return
+    wp_device = _wp_device(device)
     bounds = [num * i // threads for i in range(threads + 1)]
     futures = [
         _pool().submit(wp.launch, kernel, dim=hi - lo, inputs=inputs + [lo], device=wp_device)
@@ -116,6 +116,71 @@ def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok:
     ]
     for f in futures:
         f.result()
+
+
+_wp_devices: dict = {}
+_wp_streams: dict = {}
+
+
+def _wp_device(device: torch.device):
+    d = _wp_devices.get(device)
+    if d is None:
+        d = _wp_devices[device] = wp.device_from_torch(device)
+    return d
+
+
+def _torch_stream(device: torch.device):
+    """Warp's view of torch's current stream on ``device``, cached by the stream's handle (building a
+    ``wp.Stream`` costs more host time than the launch of a small render)."""
+    current = torch.cuda.current_stream(device)
+    key = (current.device_index, current.cuda_stream)
+    stream = _wp_streams.get(key)
+    if stream is None:
+        if len(_wp_streams) >= _MAX_DESCRIPTORS:
+            _wp_streams.clear()
+        stream = _wp_streams[key] = wp.stream_from_torch(current)
+    return stream
+
+
+# Recorded launches (wp.launch(record_cmd=True)) per thread, kernel and device: a repeat launch re-packs only the
+# arguments that changed, which cuts the host cost of a small render to a fraction of wp.launch's. Per thread, so
+# concurrent callers never share one parameter block.
+_recorded = threading.local()
+
+
+def _same_arg(a, b) -> bool:
+    if a is b:
+        return True
+    if type(a) is not type(b) or not isinstance(a, (int, float)):
+        return False  # descriptors and vectors by identity: they are cached per layout / value
+    return a == b
+
+
+def _replay(kernel, num: int, args: list, wp_device, stream) -> None:
+    cache = getattr(_recorded, "launches", None)
+    if cache is None:
+        cache = _recorded.launches = {}
+    key = (kernel, wp_device.alias)
+    hit = cache.get(key)
+    if hit is None:
+        block_dim = CUDA_BLOCK_DIM if wp_device.is_cuda else None
+        cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, stream=stream, block_dim=block_dim,
+                        record_cmd=True)
+        cache[key] = (cmd, list(args), num, CUDA_BLOCK_DIM)
+        cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
+        return
+    cmd, last, last_num, last_block = hit
+    if wp_device.is_cuda and last_block != CUDA_BLOCK_DIM:  # a changed tuning setting: record anew
+        del cache[key]
+        _replay(kernel, num, args, wp_device, stream)
+        return
+    if num != last_num:
+        cmd.set_dim(num)
+    for i, (new, old) in enumerate(zip(args, last)):
+        if not _same_arg(new, old):
+            cmd.set_param_at_index(i, new)
+    cache[key] = (cmd, list(args), num, last_block)
+    cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
 
 
 # Launch tuning, read at each launch (benchmarks/kernel_tuning.py compares the settings).
@@ -129,6 +194,39 @@ def _fast_axis(volume: torch.Tensor) -> int:
         return -1
     strides = [st if n > 1 else float("inf") for st, n in zip(volume.stride(), volume.shape)]
     return int(min(range(3), key=lambda a: strides[a]))
+
+
+# Pixels per CUDA thread block: 0 maps threads to image rows (lanes along the axis best aligned with the volume's
+# fastest memory axis); 8 or 16 maps each block to square tiles of pixels (benchmarks/kernel_tuning.py compares).
+CUDA_PIXEL_TILE = 0
+
+# Pose / ray backward. "auto": when the poses' (or the rays') gradient is wanted and the volume's is not, the
+# forward traversal also stores each ray's Jacobian (12 values per pixel for a render, 6 per segment for project)
+# and the backward is one batched product, with no second traversal and no atomics; used while the Jacobian takes
+# at most JACOBIAN_MAX_BYTES. "traverse": the backward always traces every ray again (the only path for volume
+# gradients and labelled renders).
+POSE_BACKWARD = "auto"
+JACOBIAN_MAX_BYTES = 2 << 30
+
+
+def _use_jacobian(grad_enabled: bool, want_vol: bool, want_geometry: bool, num_rays: int, width: int,
+                  dtype: torch.dtype) -> bool:
+    if POSE_BACKWARD == "traverse" or not grad_enabled or want_vol or not want_geometry:
+        return False
+    if POSE_BACKWARD != "auto":
+        raise ValueError(f"warp_drr._autograd.POSE_BACKWARD must be 'auto' or 'traverse', got {POSE_BACKWARD!r}")
+    return num_rays * width * dtype.itemsize <= JACOBIAN_MAX_BYTES
+
+
+def _pixel_tile(device: torch.device) -> int:
+    return CUDA_PIXEL_TILE if device.type == "cuda" else 0
+
+
+def _image_threads(batch: int, plan, tile: int) -> int:
+    """Threads of a render launch: one per pixel, or per pixel of the images padded to whole tiles."""
+    if tile <= 0:
+        return batch * plan.height * plan.width
+    return batch * (-(-plan.height // tile) * tile) * (-(-plan.width // tile) * tile)
 
 
 # project() on CPU orders its rays by where they pass through the volume (see locality_order); "cpu", "always"
@@ -155,22 +253,36 @@ def locality_order(volume: torch.Tensor, inv_affine: torch.Tensor, src_rows, tgt
     keys = torch.empty(plan.num_rays, device=src_rows.device, dtype=torch.int64)
     by_stride = sorted(range(3), key=lambda ax: -volume.stride()[ax])  # major .. minor memory axis
     rows = [_wp(src_rows), plan.src_rep, plan.src_count, _wp(tgt_rows), plan.tgt_rep, plan.tgt_count]
-    inputs = [wp.vec3i(*volume.shape), wp.vec3i(*by_stride), _wp(inv_affine), *rows, _wp(keys)]
+    inputs = [_vec3i(volume.shape), _vec3i(by_stride), _wp(inv_affine), *rows, _wp(keys)]
     _launch(_kernels(plan.method, src_rows.dtype, volume)["project_keys"], plan.num_rays, inputs, volume.device)
     return torch.argsort(keys, stable=True).to(torch.int32)
+
+
+_vectors: dict = {}
+
+
+def _vec3i(values) -> "wp.vec3i":
+    """``wp.vec3i(values)``, one object per value (recorded launches compare arguments by identity)."""
+    key = tuple(int(v) for v in values)
+    v = _vectors.get(key)
+    if v is None:
+        if len(_vectors) >= _MAX_DESCRIPTORS:
+            _vectors.clear()
+        v = _vectors[key] = wp.vec3i(*key)
+    return v
 
 
 def _volume_args(volume: torch.Tensor) -> list:
     """The volume as (flat storage array, shape, element strides): kernels address voxels by offset."""
     span = 1 + sum((n - 1) * st for n, st in zip(volume.shape, volume.stride()))
     flat = volume.as_strided((span,), (1,))
-    return [_wp(flat), wp.vec3i(*volume.shape), wp.vec3i(*volume.stride())]
+    return [_wp(flat), _vec3i(volume.shape), _vec3i(volume.stride())]
 
 
 def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
     """Reduce per-ray gradients (N, 3) to the rows they were read from (count, 3)."""
     outer = per_ray.shape[0] // (rep * count)
-    return per_ray.view(outer, count, rep, 3).sum(dim=(0, 2))
+    return per_ray.reshape(outer, count, rep, 3).sum(dim=(0, 2))
 
 
 def _kernels(method: str, dtype: torch.dtype, volume: torch.Tensor) -> dict:
@@ -241,31 +353,52 @@ def _image_args(volume, inv_affine, poses, intrinsics, plan) -> list:
 
 
 class ProjectFunction(torch.autograd.Function):
-    """Line integrals along segments: ``(volume, index_from_world, src_rows, tgt_rows, plan) -> (N,)``."""
+    """Line integrals along segments: ``(volume, index_from_world, src_rows, tgt_rows, plan, grad_enabled) -> (N,)``.
+
+    ``grad_enabled``: the caller's ``torch.is_grad_enabled()`` (inside ``forward`` it is always off); with it,
+    ``needs_input_grad`` says whether the forward should store the rays' Jacobian (see ``POSE_BACKWARD``).
+    """
 
     @staticmethod
-    def forward(ctx, volume, inv_affine, src_rows, tgt_rows, plan: RayPlan):
+    def forward(ctx, volume, inv_affine, src_rows, tgt_rows, plan: RayPlan, grad_enabled: bool = False):
         device, dtype = volume.device, src_rows.dtype
+        want_rays = ctx.needs_input_grad[2] or ctx.needs_input_grad[3]
+        jacobian = _use_jacobian(grad_enabled, ctx.needs_input_grad[0], want_rays, plan.num_rays, 6, dtype)
         out = torch.empty(plan.num_rays, device=device, dtype=dtype)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
         order = None
         if _wants_order(device, plan.num_rays):
             order = locality_order(volume, inv_affine, src_rows, tgt_rows, plan)
-        inputs += [None, _wp(out), plan.grid_h, plan.grid_w, _fast_axis(volume), _wp_or_none(order)]
-        _launch(_kernels(plan.method, dtype, volume)["project_forward"], plan.num_rays, inputs, device)
-        ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows, order)
-        ctx.plan = plan
+        inputs += [None, _wp(out)]
+        jac = None
+        if jacobian:
+            jac = torch.empty((plan.num_rays, 6), device=device, dtype=dtype)
+            inputs.append(_wp(jac))
+        inputs += [plan.grid_h, plan.grid_w, _fast_axis(volume), _wp_or_none(order)]
+        name = "project_forward_jacobian" if jacobian else "project_forward"
+        _launch(_kernels(plan.method, dtype, volume)[name], plan.num_rays, inputs, device)
+        if jacobian:
+            ctx.save_for_backward(jac)
+        else:
+            ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows, order)
+        ctx.plan, ctx.jacobian = plan, jacobian
         return out
 
     @staticmethod
     @once_differentiable  # the backward kernels have no adjoint of their own: double backward raises clearly
     def backward(ctx, grad_out):
-        volume, inv_affine, src_rows, tgt_rows, order = ctx.saved_tensors
         plan: RayPlan = ctx.plan
         want_vol = ctx.needs_input_grad[0]
         want_src, want_tgt = ctx.needs_input_grad[2], ctx.needs_input_grad[3]
         if not (want_vol or want_src or want_tgt):
-            return None, None, None, None, None
+            return None, None, None, None, None, None
+        if ctx.jacobian:
+            (jac,) = ctx.saved_tensors
+            per_ray = grad_out.to(jac.dtype)[:, None] * jac  # (N, 6): g dI/ds, g dI/dt
+            d_src = _sum_rows(per_ray[:, :3], plan.src_rep, plan.src_count) if want_src else None
+            d_tgt = _sum_rows(per_ray[:, 3:], plan.tgt_rep, plan.tgt_count) if want_tgt else None
+            return None, None, d_src, d_tgt, None, None
+        volume, inv_affine, src_rows, tgt_rows, order = ctx.saved_tensors
         dtype = src_rows.dtype
         grad_out = grad_out.to(dtype).contiguous()  # an expanded grad (e.g. of .sum()) has stride 0
         if want_vol:
@@ -278,7 +411,7 @@ class ProjectFunction(torch.autograd.Function):
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         d_src = _sum_rows(grads["src"], plan.src_rep, plan.src_count) if want_src else None
         d_tgt = _sum_rows(grads["tgt"], plan.tgt_rep, plan.tgt_count) if want_tgt else None
-        return d_volume, None, d_src, d_tgt, None
+        return d_volume, None, d_src, d_tgt, None, None
 
 
 @dataclass(frozen=True)
@@ -293,45 +426,70 @@ class ImagePlan:
 
 
 class RenderFunction(torch.autograd.Function):
-    """Detector images: ``(volume, index_from_world, poses (B,4,4), intrinsics (1|B,4), plan) -> (B*H*W,)``.
+    """Detector images: ``(volume, index_from_world, poses (B,4,4), intrinsics (1|B,4), plan, grad_enabled)
+    -> (B*H*W,)``.
 
-    Rays are generated in the kernel; the pose gradient comes from per-ray source/target gradients:
-    ``s = o``, ``t = R p + o``  =>  ``dL/do = sum(ds + dt)``, ``dL/dR = sum(dt p^T)`` over each image's pixels.
+    Rays are generated in the kernel. Pose gradient, two ways (see ``POSE_BACKWARD``): from the Jacobian
+    ``dI/dT[:3, :4]`` each pixel stored in the forward (``d_pose = sum_pixels g * jac``), or from per-ray
+    source/target gradients of a second traversal: ``s = o``, ``t = R p + o``  =>  ``dL/do = sum(ds + dt)``,
+    ``dL/dR = sum(dt p^T)`` over each image's pixels. ``grad_enabled`` as in ``ProjectFunction``.
     """
 
     @staticmethod
-    def forward(ctx, volume, inv_affine, poses, intrinsics, plan: ImagePlan):
+    def forward(ctx, volume, inv_affine, poses, intrinsics, plan: ImagePlan, grad_enabled: bool = False):
         device, dtype = volume.device, poses.dtype
-        num = poses.shape[0] * plan.height * plan.width
+        batch = poses.shape[0]
+        num = batch * plan.height * plan.width
+        jacobian = _use_jacobian(grad_enabled, ctx.needs_input_grad[0], ctx.needs_input_grad[2], num, 12, dtype)
         out = torch.empty(num, device=device, dtype=dtype)
-        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [None, _wp(out), _fast_axis(volume)]
-        _launch(_kernels(plan.method, dtype, volume)["render_forward"], num, inputs, device)
-        ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
-        ctx.plan = plan
+        tile = _pixel_tile(device)
+        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan) + [None, _wp(out)]
+        jac = None
+        if jacobian:
+            jac = torch.empty((num, 12), device=device, dtype=dtype)
+            inputs.append(_wp(jac))
+        inputs += [_fast_axis(volume), tile]
+        name = "render_forward_jacobian" if jacobian else "render_forward"
+        _launch(_kernels(plan.method, dtype, volume)[name], _image_threads(batch, plan, tile), inputs, device)
+        if jacobian:
+            ctx.save_for_backward(jac)
+        else:
+            ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
+        ctx.plan, ctx.jacobian, ctx.batch = plan, jacobian, batch
         return out
 
     @staticmethod
     @once_differentiable  # the backward kernels have no adjoint of their own: double backward raises clearly
     def backward(ctx, grad_out):
-        volume, inv_affine, poses, intrinsics = ctx.saved_tensors
         plan: ImagePlan = ctx.plan
         want_vol, want_pose = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
         if not (want_vol or want_pose):
-            return None, None, None, None, None
+            return None, None, None, None, None, None
+        if ctx.jacobian:
+            (jac,) = ctx.saved_tensors
+            return None, None, _pose_grad_from_jacobian(grad_out, jac, ctx.batch), None, None, None
+        volume, inv_affine, poses, intrinsics = ctx.saved_tensors
         dtype, batch = poses.dtype, poses.shape[0]
         num = batch * plan.height * plan.width
         grad_out = grad_out.to(dtype).contiguous()
         if want_vol:
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
+        tile = _pixel_tile(volume.device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_wp(grad_out), *grad_args, _fast_axis(volume)]
+        inputs += [_wp(grad_out), *grad_args, _fast_axis(volume), tile]
         kernel = _kernels(plan.method, dtype, volume)["render_backward"]
-        _launch(kernel, num, inputs, volume.device, threads_ok=not want_vol)
+        _launch(kernel, _image_threads(batch, plan, tile), inputs, volume.device, threads_ok=not want_vol)
         d_pose = _pose_grad(grads, poses, intrinsics, plan) if want_pose else None
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
-        return d_volume, None, d_pose, None, None
+        return d_volume, None, d_pose, None, None, None
+
+
+def _pose_grad_from_jacobian(grad_out: torch.Tensor, jac: torch.Tensor, batch: int) -> torch.Tensor:
+    """``dL/dT`` ``(B, 4, 4)`` from ``dL/dI`` ``(B*H*W,)`` and the stored ``dI/dT[:3, :4]`` ``(B*H*W, 12)``."""
+    g = grad_out.to(jac.dtype).reshape(batch, 1, -1)
+    top = torch.bmm(g, jac.view(batch, -1, 12)).view(batch, 3, 4)
+    return torch.nn.functional.pad(top, (0, 0, 0, 1))  # the bottom row [0, 0, 0, 1] is not differentiated
 
 
 class LabelRenderFunction(torch.autograd.Function):
@@ -349,9 +507,11 @@ class LabelRenderFunction(torch.autograd.Function):
         per_image = plan.height * plan.width
         num = poses.shape[0] * per_image
         out = torch.zeros(num * channels, device=device, dtype=dtype)  # the kernel accumulates into it
+        tile = _pixel_tile(device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [None, _wp(chan_of), channels, _wp(out), _fast_axis(volume)]
-        _launch(_kernels(plan.method, dtype, volume)["render_labels_forward"], num, inputs, device)
+        inputs += [None, _wp(chan_of), channels, _wp(out), _fast_axis(volume), tile]
+        kernel = _kernels(plan.method, dtype, volume)["render_labels_forward"]
+        _launch(kernel, _image_threads(poses.shape[0], plan, tile), inputs, device)
         ctx.save_for_backward(volume, inv_affine, poses, intrinsics, chan_of)
         ctx.plan, ctx.channels = plan, channels
         return out
@@ -370,10 +530,11 @@ class LabelRenderFunction(torch.autograd.Function):
         if want_vol:
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
+        tile = _pixel_tile(volume.device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_wp(chan_of), ctx.channels, _wp(grad_out), *grad_args, _fast_axis(volume)]
+        inputs += [_wp(chan_of), ctx.channels, _wp(grad_out), *grad_args, _fast_axis(volume), tile]
         kernel = _kernels(plan.method, dtype, volume)["render_labels_backward"]
-        _launch(kernel, num, inputs, volume.device, threads_ok=not want_vol)
+        _launch(kernel, _image_threads(batch, plan, tile), inputs, volume.device, threads_ok=not want_vol)
         d_pose = None
         if want_pose:
             d_pose = _pose_grad(grads, poses, intrinsics, plan)

@@ -6,6 +6,8 @@ data, which on CUDA costs one host synchronisation; callers gather them and run 
 
 import math
 import numbers
+import threading
+import weakref
 
 import torch
 
@@ -143,6 +145,48 @@ def raise_if_nonfinite(named: dict[str, torch.Tensor]) -> None:
     bad = nonfinite_names(named)
     if bad:
         raise ValueError(f"{', '.join(bad)} contain(s) NaN or Inf")
+
+
+# Volumes whose values were validated, by the id of the tensor object: (weak reference, version, layout). A tensor
+# counts as validated while it is the same object with the same data pointer, layout and version counter (every
+# in-place write through torch, on it or on any view of it, bumps the version), so a call on an unchanged volume
+# costs a dictionary lookup instead of a pass over the voxels (and, on CUDA, a host synchronisation).
+_validated: dict = {}
+_validated_lock = threading.Lock()
+
+
+def _layout(t: torch.Tensor) -> tuple:
+    return (t.data_ptr(), tuple(t.shape), tuple(t.stride()), t.dtype, t.device, t._version)
+
+
+def _forget(key: int):
+    def callback(_ref):
+        with _validated_lock:
+            _validated.pop(key, None)
+
+    return callback
+
+
+def mark_values_checked(t: torch.Tensor) -> None:
+    """Record ``t`` (as it is now) as holding only finite values: validated, or derived from validated data."""
+    key = id(t)
+    with _validated_lock:
+        _validated[key] = (weakref.ref(t, _forget(key)), _layout(t))
+
+
+def values_checked(t: torch.Tensor) -> bool:
+    entry = _validated.get(id(t))
+    return entry is not None and entry[0]() is t and entry[1] == _layout(t)
+
+
+def check_volume_values(volume: torch.Tensor, name: str = "volume") -> None:
+    """Raise if ``volume`` holds NaN or Inf; free when this tensor, unchanged, passed before. Values changed
+    behind torch's back (through ``.data``, or a NumPy array sharing the memory) are not seen: call
+    ``raise_if_nonfinite`` directly after such edits."""
+    if values_checked(volume):
+        return
+    raise_if_nonfinite({name: volume})
+    mark_values_checked(volume)
 
 
 def rigid_problem(T: torch.Tensor, name: str, tol: float = 1e-4) -> str | None:

@@ -112,8 +112,10 @@ def project(
             over the trilinearly interpolated volume, on each ray's own in-volume range).
         samples_per_voxel: trilinear only: samples per voxel length of index-space path, finite, in
             ``(0, 1024]``.
-        check: validate values too (NaN/Inf in any input, singular affine). Costs one host synchronisation on
-            CUDA and a pass over the volume; pass ``False`` in hot loops on inputs you have validated.
+        check: validate values too (NaN/Inf in any input, singular affine). The volume's values are scanned once
+            per tensor and version (an unchanged volume passed again costs nothing; an in-place edit is scanned
+            anew); the rays and affine every call, which on CUDA costs one host synchronisation. Pass ``False``
+            in hot CUDA loops on inputs you have validated.
 
     Returns:
         Tensor of the broadcast shape ``(...)``: the integral over the part of each segment inside the volume,
@@ -152,7 +154,9 @@ def project(
             raise ValueError(problem)
     inv_affine = world_to_index(affine_t, volume.device, sources.dtype)
     if check:
-        _checks.raise_if_nonfinite({"volume": volume, "sources": sources, "targets": targets})
+        # The volume once per version (it is usually the same tensor call after call); the rays every call.
+        _checks.check_volume_values(volume)
+        _checks.raise_if_nonfinite({"sources": sources, "targets": targets})
 
     src_rows, src_rep, src_count = _broadcast_plan(sources, shape)
     tgt_rows, tgt_rep, tgt_count = _broadcast_plan(targets, shape)
@@ -160,5 +164,5 @@ def project(
     plan = RayPlan(
         num_rays, src_rep, src_count, tgt_rep, tgt_count, method, float(samples_per_voxel), grid_h, grid_w
     )
-    out = ProjectFunction.apply(volume, inv_affine, src_rows, tgt_rows, plan)
+    out = ProjectFunction.apply(volume, inv_affine, src_rows, tgt_rows, plan, torch.is_grad_enabled())
     return out.reshape(shape)

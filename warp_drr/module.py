@@ -29,7 +29,8 @@ class DRR(nn.Module):
         samples_per_voxel: trilinear sampling density along each ray (samples per voxel of index-space path),
             finite, in ``(0, 1024]``.
         check: validate each call's poses (finite, proper rigid) — one host synchronisation per call on CUDA.
-            The volume and affine are validated once, here.
+            The volume and affine are validated here; the volume again only after an in-place edit (once per
+            tensor version, see ``set_volume``).
         labels: optional ``(X, Y, Z)`` integer label volume (uint8/int16/int32/int64 or bool, labels >= 0) in the
             volume's voxel grid and on its device: renders one channel per structure (see ``channels``).
         channels: the labels to render, in output-channel order; default every label present in ``labels``,
@@ -98,9 +99,11 @@ class DRR(nn.Module):
         volume = _checks.check_volume(volume)
         _checks.check_sample_count(self.samples_per_voxel, tuple(volume.shape))
         if check:
-            _checks.raise_if_nonfinite({"volume": volume})
+            _checks.check_volume_values(volume)
         device = self.volume.device if self.volume.numel() else volume.device
         self.volume = volume.to(device)
+        # Validated here, or vouched for by the caller (check=False): forward re-scans only after an edit.
+        _checks.mark_values_checked(self.volume)
 
     def _apply(self, fn, recurse=True):
         # Module casts (.half(), .to(torch.float16), .float()) change the volume's storage dtype only: the
@@ -167,6 +170,8 @@ class DRR(nn.Module):
             problem = _checks.rigid_problem(T, name)
             if problem:
                 raise ValueError(problem)
+            # A volume edited in place since set_volume is scanned once per edit (free when unchanged).
+            _checks.check_volume_values(self.volume)
 
     def _check_K(self, K: torch.Tensor, batch: int) -> None:
         if not isinstance(K, torch.Tensor) or K.shape != (batch, 3, 3):
@@ -232,7 +237,7 @@ class DRR(nn.Module):
             )
             return flat.view(T.shape[0], C, det.height, det.width)
         flat = RenderFunction.apply(
-            self.volume, self._index_from_world(dtype), T.contiguous(), intrinsics, plan
+            self.volume, self._index_from_world(dtype), T.contiguous(), intrinsics, plan, torch.is_grad_enabled()
         )
         return flat.view(T.shape[0], 1, det.height, det.width)
 

@@ -110,6 +110,36 @@ def make_kernels(traversals, scalar, storage) -> dict:
     label_segment_grads = make_segment_grads(traverse_label_grads)
 
     @wp.func
+    def segment_value_jacobian(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        s_w: vec3,
+        t_w: vec3,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+    ):
+        """(I, dI/ds_w, dI/dt_w) from one traversal: the forward value and its endpoint Jacobian, so a pose
+        backward needs no second traversal (the gradient traversal's sums with g = 1, no volume scatter)."""
+        diff = t_w - s_w
+        length = wp.length(diff)
+        value = scalar(0.0)
+        ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        if length > scalar(0.0):
+            s = to_index(inv_affine, s_w)
+            d = to_index(inv_affine, t_w) - s
+            total, gs, gt = traverse_grads(
+                vol, shape, strides, s, d, samples_per_voxel, dummy_grad, length, 0, 0, 0, 0, 0
+            )
+            u = diff / length
+            value = length * total
+            ds_w = -total * u + length * index_grad_to_world(inv_affine, gs)
+            dt_w = total * u + length * index_grad_to_world(inv_affine, gt)
+        return value, ds_w, dt_w
+
+    @wp.func
     def store3(out: wp.array2d(dtype=scalar), row: int, v: vec3):
         out[row, 0] = v[0]
         out[row, 1] = v[1]
@@ -197,6 +227,40 @@ def make_kernels(traversals, scalar, storage) -> dict:
             store3(grad_tgt, ray, dt_w)
 
     @wp.kernel(enable_backward=False, module="unique")
+    def project_forward_jacobian(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        src: wp.array2d(dtype=scalar),
+        src_rep: int,
+        src_count: int,
+        tgt: wp.array2d(dtype=scalar),
+        tgt_rep: int,
+        tgt_count: int,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+        out: wp.array(dtype=scalar),
+        jac: wp.array2d(dtype=scalar),
+        grid_h: int,
+        grid_w: int,
+        fast_axis: int,
+        order: wp.array(dtype=int),
+        ray_offset: int,
+    ):
+        """out[ray] = I and jac[ray] = (dI/ds_w, dI/dt_w) (6 values): the backward is then g * jac per ray."""
+        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
+        s_w = load_point(src, ray, src_rep, src_count)
+        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
+        value, ds_w, dt_w = segment_value_jacobian(
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad
+        )
+        out[ray] = value
+        for i in range(3):
+            jac[ray, i] = ds_w[i]
+            jac[ray, 3 + i] = dt_w[i]
+
+    @wp.kernel(enable_backward=False, module="unique")
     def project_keys(
         shape: wp.vec3i,
         by_stride: wp.vec3i,
@@ -236,22 +300,53 @@ def make_kernels(traversals, scalar, storage) -> dict:
     # ---- render: detector images from poses -------------------------------------------------------------
 
     @wp.func
+    def rotation_of(poses: wp.array3d(dtype=scalar), b: int):
+        return mat33(
+            poses[b, 0, 0], poses[b, 0, 1], poses[b, 0, 2],
+            poses[b, 1, 0], poses[b, 1, 1], poses[b, 1, 2],
+            poses[b, 2, 0], poses[b, 2, 1], poses[b, 2, 2],
+        )
+
+    @wp.func
     def pixel_for_thread(
         tid: int,
         height: int,
         width: int,
         fast_axis: int,
+        tile: int,
         inv_affine: wp.array2d(dtype=scalar),
-        R: mat33,
+        poses: wp.array3d(dtype=scalar),
     ):
-        """(pose, row, col) of a thread; lanes run along the image axis best aligned with the fastest memory
-        axis of the volume (see geometry.ray_for_thread), judged from the camera axes in index space."""
+        """(pose, row, col, valid) of a thread.
+
+        ``tile > 0``: threads cover square ``tile x tile`` pixel tiles, one after another (row-major tiles,
+        row-major within a tile); the images are padded to whole tiles and padding threads are not ``valid``.
+        A CUDA block then holds rays that are neighbours in both image directions and read the same cache lines.
+        ``tile == 0``: rows of the image, with lanes along the image axis best aligned with the fastest memory
+        axis of the volume (see geometry.ray_for_thread), judged from the camera axes in index space.
+        """
+        valid = bool(True)
+        if tile > 0:
+            tiles_x = (width + tile - 1) // tile
+            tiles_y = (height + tile - 1) // tile
+            per_tile = tile * tile
+            per_image = tiles_x * tiles_y * per_tile
+            b = tid // per_image
+            local = tid - b * per_image
+            t = local // per_tile
+            w = local - t * per_tile
+            ty = t // tiles_x
+            row = ty * tile + w // tile
+            col = (t - ty * tiles_x) * tile + w % tile
+            valid = row < height and col < width
+            return b, row, col, valid
         per_image = height * width
         b = tid // per_image
         local = tid - b * per_image
         row = local // width
         col = local - row * width
         if fast_axis >= 0 and height > 1 and width > 1:
+            R = rotation_of(poses, b)
             cam_x = vec3(R[0, 0], R[1, 0], R[2, 0])
             cam_y = vec3(R[0, 1], R[1, 1], R[2, 1])
             ix = index_direction(inv_affine, cam_x)
@@ -261,7 +356,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
             if row_align > col_align:
                 row = local % height
                 col = local // height
-        return b, row, col
+        return b, row, col, valid
 
     @wp.func
     def camera_ray(
@@ -272,7 +367,8 @@ def make_kernels(traversals, scalar, storage) -> dict:
         col: int,
         sdd: scalar,
     ):
-        """World source, world target and camera-frame pixel point of pixel (row, col) of pose b."""
+        """World source ``o``, world target ``t = R pc + o`` and camera-frame pixel point ``pc`` of pixel
+        (row, col) of pose b."""
         k = b
         if intrinsics.shape[0] == 1:
             k = 0
@@ -287,15 +383,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
             poses[b, 1, 0] * pc[0] + poses[b, 1, 1] * pc[1] + poses[b, 1, 2] * pc[2] + o[1],
             poses[b, 2, 0] * pc[0] + poses[b, 2, 1] * pc[1] + poses[b, 2, 2] * pc[2] + o[2],
         )
-        return o, t
-
-    @wp.func
-    def rotation_of(poses: wp.array3d(dtype=scalar), b: int):
-        return mat33(
-            poses[b, 0, 0], poses[b, 0, 1], poses[b, 0, 2],
-            poses[b, 1, 0], poses[b, 1, 1], poses[b, 1, 2],
-            poses[b, 2, 0], poses[b, 2, 1], poses[b, 2, 2],
-        )
+        return o, t, pc
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_forward(
@@ -312,14 +400,54 @@ def make_kernels(traversals, scalar, storage) -> dict:
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
         fast_axis: int,
+        tile: int,
         ray_offset: int,
     ):
-        tid = wp.tid() + ray_offset
-        b = tid // (height * width)
-        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
-        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        if not valid:
+            return
+        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
         ray = (b * height + row) * width + col
         out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def render_forward_jacobian(
+        vol: wp.array(dtype=storage),
+        shape: wp.vec3i,
+        strides: wp.vec3i,
+        inv_affine: wp.array2d(dtype=scalar),
+        poses: wp.array3d(dtype=scalar),
+        intrinsics: wp.array2d(dtype=scalar),
+        height: int,
+        width: int,
+        sdd: scalar,
+        samples_per_voxel: scalar,
+        dummy_grad: wp.array3d(dtype=scalar),
+        out: wp.array(dtype=scalar),
+        jac: wp.array2d(dtype=scalar),
+        fast_axis: int,
+        tile: int,
+        ray_offset: int,
+    ):
+        """out[ray] = I and jac[ray] = dI/dT[:3, :4] row-major (12 values), T = T_world_from_cam of the ray's pose.
+
+        With ``s = o`` and ``t = R pc + o``: ``dI/dR_ij = (dI/dt)_i pc_j`` and ``dI/do = dI/ds + dI/dt``, so the
+        pose gradient of a loss is ``sum over the image's pixels of g * jac`` (one batched matrix product).
+        """
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        if not valid:
+            return
+        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
+        ray = (b * height + row) * width + col
+        value, ds_w, dt_w = segment_value_jacobian(
+            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad
+        )
+        out[ray] = value
+        for i in range(3):
+            jac[ray, 4 * i + 0] = dt_w[i] * pc[0]
+            jac[ray, 4 * i + 1] = dt_w[i] * pc[1]
+            jac[ray, 4 * i + 2] = dt_w[i] * pc[2]
+            jac[ray, 4 * i + 3] = ds_w[i] + dt_w[i]
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_backward(
@@ -340,12 +468,13 @@ def make_kernels(traversals, scalar, storage) -> dict:
         grad_tgt: wp.array2d(dtype=scalar),
         grad_vol: wp.array3d(dtype=scalar),
         fast_axis: int,
+        tile: int,
         ray_offset: int,
     ):
-        tid = wp.tid() + ray_offset
-        b = tid // (height * width)
-        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
-        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        if not valid:
+            return
+        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
         ray = (b * height + row) * width + col
         ds_w, dt_w = segment_grads(
             vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0
@@ -371,13 +500,14 @@ def make_kernels(traversals, scalar, storage) -> dict:
         channels: int,
         out: wp.array(dtype=scalar),
         fast_axis: int,
+        tile: int,
         ray_offset: int,
     ):
         """out (B, C, H, W) flat, zeroed by the caller: each pixel's channels accumulate along its one traversal."""
-        tid = wp.tid() + ray_offset
-        b = tid // (height * width)
-        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
-        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        if not valid:
+            return
+        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
         per_image = height * width
         base = b * channels * per_image + row * width + col
         label_segment_value(
@@ -405,13 +535,14 @@ def make_kernels(traversals, scalar, storage) -> dict:
         grad_tgt: wp.array2d(dtype=scalar),
         grad_vol: wp.array3d(dtype=scalar),
         fast_axis: int,
+        tile: int,
         ray_offset: int,
     ):
         """Gradients of sum over channels of grad_out (B, C, H, W) x image, per ray as render_backward's."""
-        tid = wp.tid() + ray_offset
-        b = tid // (height * width)
-        b, row, col = pixel_for_thread(tid, height, width, fast_axis, inv_affine, rotation_of(poses, b))
-        s_w, t_w = camera_ray(poses, intrinsics, b, row, col, sdd)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        if not valid:
+            return
+        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
         per_image = height * width
         ray = (b * height + row) * width + col
         base = b * channels * per_image + row * width + col
@@ -430,5 +561,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
         "project_backward": project_backward,
         "project_keys": project_keys,
         "render_forward": render_forward,
+        "render_forward_jacobian": render_forward_jacobian,
+        "project_forward_jacobian": project_forward_jacobian,
         "render_backward": render_backward,
     }
