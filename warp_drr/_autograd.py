@@ -20,6 +20,8 @@ from .camera import camera_points
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 _WP_STORAGE = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
+if hasattr(wp, "bfloat16"):
+    _WP_STORAGE[torch.bfloat16] = wp.bfloat16
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,15 @@ import weakref
 import torch
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
-VOLUME_DTYPES = (torch.float16, torch.float32, torch.float64)
+def _warp_has_bfloat16() -> bool:
+    import warp as wp  # noqa: PLC0415  (the renderer imports warp anyway; kept local to this one question)
+
+    return hasattr(wp, "bfloat16")
+
+
+# Volume storage: float16 / bfloat16 halve the bytes a traversal reads (values are widened to the rays' dtype,
+# and sums are kept in it); bfloat16 where the installed warp-lang has it.
+VOLUME_DTYPES = (torch.float16, torch.float32, torch.float64) + ((torch.bfloat16,) if _warp_has_bfloat16() else ())
 
 # The kernels address voxels with 32-bit element offsets (Warp array indices are 32-bit).
 MAX_VOXEL_INDEX = 2**31 - 1
@@ -41,7 +49,8 @@ def check_volume(volume, name: str = "volume") -> torch.Tensor:
     if volume.numel() == 0:
         raise ValueError(f"{name} is empty: shape {tuple(volume.shape)}")
     if volume.dtype not in VOLUME_DTYPES:
-        raise TypeError(f"{name} must be float16, float32 or float64, got {volume.dtype}")
+        names = ", ".join(str(d).replace("torch.", "") for d in VOLUME_DTYPES)
+        raise TypeError(f"{name} must be one of {names}, got {volume.dtype}")
     problem = addressing_problem(tuple(volume.shape), tuple(volume.stride()), name)
     if problem:
         raise ValueError(problem)

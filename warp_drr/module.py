@@ -161,8 +161,8 @@ class DRR(nn.Module):
             raise ValueError(f"{name} is on {T.device} but the DRR's volume is on {self.volume.device}")
         if self.volume.dtype not in _checks.VOLUME_DTYPES:
             raise TypeError(
-                f"the DRR's volume is {self.volume.dtype} (after a module cast?): volumes are stored as float16, "
-                "float32 or float64"
+                f"the DRR's volume is {self.volume.dtype} (after a module cast?): volumes are stored as "
+                f"{', '.join(str(d).replace('torch.', '') for d in _checks.VOLUME_DTYPES)}"
             )
         if self.volume.dtype.itemsize > T.dtype.itemsize:
             raise TypeError(f"{name} is {T.dtype} but the volume is {self.volume.dtype}: pass float64 poses")

@@ -25,7 +25,7 @@ def _pose():
     [
         (dict(volume=torch.rand(6, 7)), ValueError, r"volume must have shape \(X, Y, Z\)"),
         (dict(volume=torch.rand(0, 7, 8)), ValueError, "volume is empty"),
-        (dict(volume=torch.randint(0, 5, (6, 7, 8))), TypeError, "volume must be float16, float32 or float64"),
+        (dict(volume=torch.randint(0, 5, (6, 7, 8))), TypeError, "volume must be one of float16, float32, float64"),
         (dict(volume=VOL.numpy()), TypeError, "volume must be a torch.Tensor"),
         (dict(sources=torch.rand(1, 2)), ValueError, r"sources must have shape \(\.\.\., 3\)"),
         (dict(targets=torch.rand(4, 3).int()), TypeError, "targets must be float32 or float64"),
