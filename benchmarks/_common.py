@@ -149,6 +149,21 @@ def time_repeats(fn: Callable[[], object], device: torch.device, repeats: int) -
     return summarize(times)
 
 
+def time_host(fn: Callable[[], object], device: torch.device, repeats: int) -> dict:
+    """Host time per call: ``sync; t0; fn(); t1; sync`` — the Python, argument and launch cost of a call, apart
+    from the device work it queued (on CUDA ``fn`` returns as soon as its kernels are queued). On the CPU the
+    kernels run inside the call, so host time there is the whole call."""
+    times = []
+    for _ in range(repeats):
+        sync(device)
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+        sync(device)
+        del out
+    return summarize(times)
+
+
 def time_fn(fn: Callable[[], object], device: torch.device, *, repeats: int, warmup: int) -> dict:
     """``run_warmup`` then ``time_repeats``; the first warm-up call's time is kept as ``first_call_ms``."""
     first = run_warmup(fn, device, warmup)

@@ -38,7 +38,7 @@ import torch
 SCHEMA = "drr_speed/1"
 METHODS = ("siddon", "trilinear")
 MODES = ("forward", "forward+backward")
-RENDERERS = ("warp_drr", "warp_drr.project", "diffdrr")
+RENDERERS = ("warp_drr", "warp_drr.project", "warp_drr.project+check", "diffdrr")
 
 # Defaults per device. The CPU row the issue targets is 128², batch 1; DiffDRR takes ~2-3 s per call there on two
 # cores, so the CPU defaults stop at that one configuration (a few minutes with both methods and both renderers).
@@ -170,8 +170,9 @@ def diffdrr_poses(batch: int, sdr: float, seed: int, jitter_deg: float, jitter_m
     """DiffDRR poses ``(B, 4, 4)`` (its camera -> world, before its AP reorientation), float64.
 
     Pose 0 is the exact AP view: source ``sdr`` mm anterior (+y) of the volume centre, looking posterior. The
-    others jitter rotation (uniform rotation vector, each component within ±jitter_deg) and translation
-    (±jitter_mm per axis), deterministically from ``seed``, so a batch is not one image repeated.
+    others turn that view about the volume centre by a random rotation (uniform rotation vector, each component
+    within ±jitter_deg) and shift it (±jitter_mm per axis), deterministically from ``seed``: a batch is B
+    distinct views of the volume, not one image repeated (a repeated pose flatters the caches).
     """
     rng = np.random.default_rng(seed)
     out = np.zeros((batch, 4, 4))
@@ -180,7 +181,7 @@ def diffdrr_poses(batch: int, sdr: float, seed: int, jitter_deg: float, jitter_m
         t = np.array([0.0, sdr, 0.0])
         if b > 0:
             R = _rotvec_to_matrix(np.deg2rad(rng.uniform(-jitter_deg, jitter_deg, 3)))
-            t = t + rng.uniform(-jitter_mm, jitter_mm, 3)
+            t = R @ t + rng.uniform(-jitter_mm, jitter_mm, 3)
         out[b, :3, :3] = R
         out[b, :3, 3] = t
         out[b, 3, 3] = 1.0
@@ -249,9 +250,12 @@ class ProjectRenderer(WarpRenderer):
 
     name = "warp_drr.project"
 
-    def __init__(self, *a, **kw):
+    def __init__(self, *a, project_check: bool = False, **kw):
         super().__init__(*a, **kw)
         self.affine = self.drr.affine.cpu()
+        self.project_check = project_check  # True: project()'s defaults, as a new user calls it
+        if project_check:
+            self.name = "warp_drr.project+check"
 
     def rays(self, pose: torch.Tensor):
         sources, targets = self.drr.rays(pose)
@@ -267,7 +271,7 @@ class ProjectRenderer(WarpRenderer):
             targets,
             method=self.drr.method,
             samples_per_voxel=self.drr.samples_per_voxel,
-            check=False,
+            check=self.project_check,
         )
         return img.view(targets.shape[0], 1, self.detector.height, self.detector.width)
 
@@ -377,6 +381,7 @@ ROW_FIELDS = (
     "floor_once_fraction",
     "pipelined_ms",
     "pipelined_calls",
+    "host_ms",
 )
 
 
@@ -384,7 +389,39 @@ PIPELINE_MAX_MS = 5.0  # pipelined timing only where host overhead could matter 
 
 
 def new_row(base: dict, mode: str, status: str = "ok", message: str | None = None) -> dict:
+    base = dict({"tile": None, "pose_backward": None}, **base)
     return dict(base, mode=mode, status=status, message=message, **{f: None for f in ROW_FIELDS})
+
+
+def _variants(name: str, mode: str, args, device) -> list[dict]:
+    """The renderer settings a row is timed under: CUDA pixel tiles (warp_drr's module on CUDA) and, for
+    forward + backward, the pose backward (Jacobian stored by the forward, or a second traversal)."""
+    if not name.startswith("warp_drr"):
+        return [{}]
+    tiles = args.tiles if (device.type == "cuda" and name == "warp_drr") else [None]
+    backwards = args.pose_backward if mode == "forward+backward" else [None]
+    return [{"tile": t, "pose_backward": pb} for t in tiles for pb in backwards]
+
+
+class _settings:
+    """warp_drr's launch settings for one row, restored afterwards."""
+
+    def __init__(self, variant: dict):
+        self.variant = variant
+
+    def __enter__(self):
+        from warp_drr import _autograd
+
+        self.saved = (_autograd.CUDA_PIXEL_TILE, _autograd.POSE_BACKWARD)
+        if self.variant.get("tile") is not None:
+            _autograd.CUDA_PIXEL_TILE = self.variant["tile"]
+        if self.variant.get("pose_backward") is not None:
+            _autograd.POSE_BACKWARD = self.variant["pose_backward"]
+
+    def __exit__(self, *exc):
+        from warp_drr import _autograd
+
+        _autograd.CUDA_PIXEL_TILE, _autograd.POSE_BACKWARD = self.saved
 
 
 def run_config(renderer, E, mode, args, device, base: dict, read_ms: float | None) -> dict:
@@ -399,6 +436,8 @@ def run_config(renderer, E, mode, args, device, base: dict, read_ms: float | Non
         stats["warmup"] = args.warmup
         stats["first_call_ms"] = first
         row.update(stats)
+        if device.type == "cuda" and renderer.name.startswith("warp_drr"):
+            row["host_ms"] = C.time_host(fn, device, args.repeats)["median_ms"]
         with C.PeakMemory(device) as pm:
             out = fn()
             C.sync(device)
@@ -550,13 +589,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--renderers",
         type=_csv(str),
         default=list(RENDERERS),
-        help="warp_drr (the DRR module), warp_drr.project (project() on explicit rays), diffdrr",
+        help="warp_drr (the DRR module), warp_drr.project (project() on explicit rays, check=False), "
+        "warp_drr.project+check (project() with its defaults), diffdrr",
     )
     p.add_argument(
         "--dtypes",
         type=_csv(str),
         default=["float32"],
-        help="warp_drr volume storage dtypes (float32,float16; accumulation is float32). DiffDRR: float32",
+        help="warp_drr volume storage dtypes (float32,float16,bfloat16; accumulation is float32). DiffDRR: float32",
     )
     p.add_argument("--ct", default=None, help="NIfTI CT in HU (loaded with nibabel)")
     p.add_argument(
@@ -609,8 +649,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)"
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jitter-deg", type=float, default=5.0, help="pose jitter of batch elements 1.., degrees")
-    p.add_argument("--jitter-mm", type=float, default=10.0, help="pose jitter of batch elements 1.., mm")
+    p.add_argument(
+        "--jitter-deg", type=float, default=20.0,
+        help="batch elements 1..: rotation about the volume centre, each rotation-vector component within "
+        "±this, degrees (0: one pose repeated)",
+    )
+    p.add_argument("--jitter-mm", type=float, default=10.0, help="batch elements 1..: shift within ±this, mm")
+    p.add_argument(
+        "--tiles", type=_csv(int), default=[None],
+        help="CUDA pixel tiles to time the DRR module under, comma list (0: rows; 8, 16: square tiles; default: "
+        "warp_drr's setting)",
+    )
+    p.add_argument(
+        "--pose-backward", type=_csv(str), default=[None],
+        help="pose backwards to time forward + backward under, comma list of auto (the Jacobian stored by the "
+        "forward where it applies), traverse (a second traversal); default: warp_drr's setting",
+    )
     p.add_argument(
         "--sanity-size",
         type=int,
@@ -636,11 +690,13 @@ def _finish_args(args):
         ("methods", METHODS),
         ("modes", MODES),
         ("renderers", RENDERERS),
-        ("dtypes", ("float32", "float16")),
+        ("dtypes", ("float32", "float16", "bfloat16")),
+        ("pose_backward", (None, "auto", "traverse")),
+        ("tiles", (None, 0, 8, 16)),
     ):
         bad = [v for v in getattr(args, name) if v not in allowed]
         if bad:
-            raise SystemExit(f"--{name}: unknown {bad}; choose from {list(allowed)}")
+            raise SystemExit(f"--{name.replace('_', '-')}: unknown {bad}; choose from {[a for a in allowed if a is not None]}")
     if args.repeats < 1 or args.warmup < 0:
         raise SystemExit("--repeats must be >= 1 and --warmup >= 0")
     if len(args.volume_shape) != 3 or len(args.volume_spacing) != 3:
@@ -660,6 +716,7 @@ def main(argv=None) -> dict:
     have_dd, dd_ver = diffdrr_status()
     use_warp = "warp_drr" in args.renderers and have_warp
     use_project = "warp_drr.project" in args.renderers and have_warp
+    use_project_check = "warp_drr.project+check" in args.renderers and have_warp
     use_dd = "diffdrr" in args.renderers and have_dd
     wl = load_workload(args)
     shape = tuple(wl.density.shape)
@@ -726,6 +783,8 @@ def main(argv=None) -> dict:
         renderers += [("warp_drr", dt) for dt in args.dtypes]
     if use_project:
         renderers += [("warp_drr.project", dt) for dt in args.dtypes]
+    if use_project_check:
+        renderers += [("warp_drr.project+check", dt) for dt in args.dtypes]
     if use_dd:
         renderers.append(("diffdrr", "float32"))
     mem_avail = C.mem_available_bytes()
@@ -756,6 +815,7 @@ def main(argv=None) -> dict:
                 build_error = None
                 try:
                     if name.startswith("warp_drr"):
+                        extra = {} if name == "warp_drr" else {"project_check": name.endswith("+check")}
                         renderer = (WarpRenderer if name == "warp_drr" else ProjectRenderer)(
                             wl,
                             device,
@@ -766,6 +826,7 @@ def main(argv=None) -> dict:
                             dtype,
                             args.samples_per_voxel,
                             check=False,
+                            **extra,
                         )
                     else:
                         renderer = DiffDRRRenderer(
@@ -794,8 +855,15 @@ def main(argv=None) -> dict:
                                 f"estimated {C.fmt_bytes(est)} > 80% of available memory "
                                 f"({C.fmt_bytes(mem_avail)})",
                             )
+                            rows.append(row)
+                            _print_progress(row)
                         else:
-                            row = run_config(renderer, E, mode, args, device, b, read_ms)
+                            for variant in _variants(name, mode, args, device):
+                                with _settings(variant):
+                                    row = run_config(renderer, E, mode, args, device, dict(b, **variant), read_ms)
+                                rows.append(row)
+                                _print_progress(row)
+                            continue
                         rows.append(row)
                         _print_progress(row)
                 del renderer
@@ -872,7 +940,10 @@ def _pair(rows: list[dict]) -> list[dict]:
     and the ratios; a project() row also carries its time over the module's on the same rays."""
     key = lambda r: (r["method"], r["size"], r["batch"], r["mode"])
     dd = {key(r): r for r in rows if r["renderer"] == "diffdrr"}
-    module = {key(r) + (r["dtype"],): r for r in rows if r["renderer"] == "warp_drr"}
+    module = {}
+    for r in rows:  # the first module row of each key (its default variant) is what project() rows compare to
+        if r["renderer"] == "warp_drr":
+            module.setdefault(key(r) + (r["dtype"],), r)
     warp = [r for r in rows if r["renderer"].startswith("warp_drr")]
     out = []
     seen = set()
@@ -904,6 +975,9 @@ def _compare(w, d) -> dict:
     c["warp_floor_fraction"] = w.get("floor_fraction") if w and w["status"] == "ok" else None
     c["warp_floor_once_fraction"] = w.get("floor_once_fraction") if w and w["status"] == "ok" else None
     c["warp_pipelined_ms"] = w.get("pipelined_ms") if w and w["status"] == "ok" else None
+    c["warp_host_ms"] = w.get("host_ms") if w and w["status"] == "ok" else None
+    c["tile"] = w.get("tile") if w else None
+    c["pose_backward"] = w.get("pose_backward") if w else None
     both = c["warp_median_ms"] and c["diffdrr_median_ms"]
     c["speedup"] = c["diffdrr_median_ms"] / c["warp_median_ms"] if both else None
     pw, pd = c["warp_peak_bytes"], c["diffdrr_peak_bytes"]
@@ -917,7 +991,7 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
     if floor:
         headers += ["floor", "floor(1 read)"]
     if gpu:
-        headers += ["pipelined"]
+        headers += ["pipelined", "host"]
     headers += ["DiffDRR median [min-max]", "peak", "DiffDRR/warp time", "mem"]
 
     def cell(c, tag):
@@ -928,7 +1002,12 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
 
     body = []
     for c in comparisons:
-        entry = {"warp_drr": "DRR", "warp_drr.project": "project()", None: "-"}[c["renderer"]]
+        entry = {"warp_drr": "DRR", "warp_drr.project": "project()", "warp_drr.project+check": "project(check)",
+                 None: "-"}[c["renderer"]]
+        if c.get("tile") is not None:
+            entry += f" tile{c['tile']}" if c["tile"] else " rows"
+        if c.get("pose_backward") is not None:
+            entry += " jac" if c["pose_backward"] == "auto" else " retrace"
         r = [
             c["method"],
             entry,
@@ -944,7 +1023,7 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
             pct = lambda f: f"{100 * f:.1f}%" if f is not None else "-"
             r += [pct(c["warp_floor_fraction"]), pct(c["warp_floor_once_fraction"])]
         if gpu:
-            r += [C.fmt_ms(c["warp_pipelined_ms"])]
+            r += [C.fmt_ms(c["warp_pipelined_ms"]), C.fmt_ms(c["warp_host_ms"])]
         r += [
             cell(c, "diffdrr"),
             C.fmt_bytes(c["diffdrr_peak_bytes"]),
