@@ -76,8 +76,13 @@ def test_drr_speed_tiny_cpu_run_writes_expected_rows(drr_speed, tmp_path):
     vs = [c["vs_module"] for c in data["comparisons"] if c["renderer"] == "warp_drr.project"]
     assert len(vs) == len(expected) and all(v > 0 for v in vs)
 
+    # project() with its defaults (check=True): the same rows, compared with the module too.
+    checked = [r for r in data["rows"] if r["renderer"] == "warp_drr.project+check"]
+    assert {(r["method"], r["size"], r["batch"], r["mode"]) for r in checked} == expected
+    assert all(r["status"] == "ok" and r["pose_backward"] is None for r in checked), checked
+
     dd_rows = [r for r in data["rows"] if r["renderer"] == "diffdrr"]
-    assert len(data["comparisons"]) == 2 * len(expected)
+    assert len(data["comparisons"]) == 3 * len(expected)
     if data["diffdrr"]["available"]:
         assert {(r["method"], r["size"], r["batch"], r["mode"]) for r in dd_rows} == expected
         assert all(r["status"] == "ok" for r in dd_rows), dd_rows
@@ -295,3 +300,15 @@ def test_project_row_renders_the_module_image(drr_speed, method):
         b = project.render(project.pose(E))
     assert a.shape == b.shape == (2, 1, 12, 12) and float(a.abs().max()) > 0
     np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=1e-5 * float(a.abs().max()))
+
+
+def test_drr_speed_times_each_pose_backward(drr_speed, tmp_path):
+    out = tmp_path / "bench.json"
+    argv = ["--device", "cpu", "--synthetic", "--volume-shape", "16,16,16", "--volume-spacing", "8,8,8",
+            "--sizes", "16", "--batches", "2", "--repeats", "1", "--warmup", "1", "--methods", "siddon",
+            "--renderers", "warp_drr", "--pose-backward", "auto,traverse", "--json", str(out), "--fail-on-error"]
+    drr_speed.main(argv)
+    rows = json.loads(out.read_text())["rows"]
+    assert sorted((r["mode"], r["pose_backward"]) for r in rows) == [
+        ("forward", None), ("forward+backward", "auto"), ("forward+backward", "traverse")]
+    assert all(r["status"] == "ok" for r in rows)
