@@ -164,6 +164,7 @@ class Context:
     work: Path
     python: str
     pairs: int
+    tests: list = field(default_factory=lambda: ["tests"])  # what cuda_tests collects
     results: dict = field(default_factory=dict)  # step name -> its record (later steps read earlier ones)
 
     def bench(self, script: str, *args: str) -> list[str]:
@@ -174,7 +175,7 @@ def step_cuda_tests(ctx: Context, deadline: float) -> dict:
     xml = ctx.work / "cuda_tests.xml"
     xml.unlink(missing_ok=True)
     argv = [ctx.python, "-m", "pytest", "-m", "cuda", "-v", "-rA", "-p", "no:cacheprovider", f"--junitxml={xml}"]
-    argv.append(str(ROOT / "tests"))
+    argv += [str(ROOT / t) for t in ctx.tests]
     cmds = [run_command(Command("cuda_tests", argv), deadline, ctx.work)]
     # The XML report is written when pytest ends; a run cut at the deadline leaves only its verbose log.
     tests = parse_junit(xml) if xml.exists() else parse_verbose_log(ctx.work / "cuda_tests.log")
@@ -267,19 +268,25 @@ def _environment() -> dict:
 
 # drr_speed runs as several invocations so that a cut leaves the chunks already done; the targeted rows first.
 DRR_CHUNKS_GPU = [
-    ("target", ["--methods", "siddon", "--sizes", "256", "--batches", "8"]),
-    ("large", ["--methods", "siddon", "--sizes", "512,1536", "--batches", "1,8"]),
-    ("siddon_small", ["--methods", "siddon", "--sizes", "128", "--batches", "1,8,32"]),
-    ("siddon_rest", ["--methods", "siddon", "--sizes", "256,512,1536", "--batches", "1,32"]),
-    ("trilinear", ["--methods", "trilinear", "--sizes", "128,256,512,1536", "--batches", "1,8,32"]),
-    ("float16", ["--methods", "siddon,trilinear", "--sizes", "128,256,512,1536", "--batches", "1,8,32",
-                 "--dtypes", "float16", "--renderers", "warp_drr"]),
+    # the targets first: 256² batch 8 under each pixel mapping and each pose backward, DiffDRR beside
+    ("target", ["--methods", "siddon", "--sizes", "256", "--batches", "8", "--tiles", "0,8,16",
+                "--pose-backward", "auto,traverse", "--renderers", "warp_drr,diffdrr"]),
+    ("small", ["--methods", "siddon", "--sizes", "128,256", "--batches", "1", "--tiles", "0,8,16",
+               "--pose-backward", "auto,traverse", "--renderers", "warp_drr,warp_drr.project,diffdrr"]),
+    ("large", ["--methods", "siddon", "--sizes", "512,1536", "--batches", "1,8", "--tiles", "0,16",
+               "--renderers", "warp_drr,diffdrr"]),
+    ("half", ["--methods", "siddon", "--sizes", "256,1536", "--batches", "8,1", "--dtypes", "float16,bfloat16",
+              "--tiles", "0,16", "--renderers", "warp_drr"]),
+    ("trilinear", ["--methods", "trilinear", "--sizes", "128,256", "--batches", "1,8",
+                   "--pose-backward", "auto,traverse", "--renderers", "warp_drr,diffdrr"]),
+    ("siddon_rest", ["--methods", "siddon", "--sizes", "128,512", "--batches", "8,32", "--tiles", "0,16",
+                     "--renderers", "warp_drr,warp_drr.project,diffdrr"]),
 ]
 DRR_CHUNKS_REHEARSAL = [
-    ("target", ["--methods", "siddon", "--sizes", "32", "--batches", "2"]),
+    ("target", ["--methods", "siddon", "--sizes", "32", "--batches", "2", "--pose-backward", "auto,traverse"]),
     ("trilinear", ["--methods", "trilinear", "--sizes", "32", "--batches", "1"]),
-    ("float16", ["--methods", "siddon", "--sizes", "32", "--batches", "1", "--dtypes", "float16",
-                 "--renderers", "warp_drr"]),
+    ("half", ["--methods", "siddon", "--sizes", "32", "--batches", "1", "--dtypes", "float16,bfloat16",
+              "--renderers", "warp_drr"]),
 ]
 
 
@@ -447,48 +454,91 @@ def targets(results: dict, rehearsal: bool = False) -> list[dict]:
     return out
 
 
-def _targets(results: dict) -> list[dict]:
+def _best(comps, **key):
+    """The fastest ok warp_drr row of ``key`` over its pixel-mapping variants (tile), or None."""
+    rows = [c for c in comps if all(c.get(k) == v for k, v in key.items()) and c.get("warp_median_ms")]
+    return min(rows, key=lambda c: c["warp_median_ms"], default=None)
+
+
+def _variant(c) -> str:
+    if c is None:
+        return ""
+    tile = c.get("tile")
+    mapping = "rows" if not tile else f"{tile}x{tile} tiles"
+    return f"{mapping}; warp {c.get('warp_median_ms'):.3g} ms" + (
+        f", DiffDRR {c['diffdrr_median_ms']:.3g} ms" if c.get("diffdrr_median_ms") else
+        f", DiffDRR {c.get('diffdrr_status')}")
+
+
+def _renderer_targets(comps: list[dict]) -> list[dict]:
+    """The renderer's targets (Siddon, chest-CT shape, float32 storage unless said; forward + backward = the pose
+    backward, default "auto"); each row is the fastest pixel mapping measured, named in the note."""
     out = []
-    comps = _comparisons(results)
-    size, batch = 256, 8
-    for mode, need in (("forward", 150.0), ("forward+backward", 100.0)):
-        c = _find(comps, renderer="warp_drr", method="siddon", size=size, batch=batch, mode=mode, dtype="float32")
+    sid = dict(renderer="warp_drr", method="siddon", dtype="float32")
+    fwd = _best(comps, **sid, size=256, batch=8, mode="forward")
+    bwd = _best(comps, **sid, size=256, batch=8, mode="forward+backward", pose_backward="auto")
+    for c, name, ms_need, x_need in ((fwd, "forward", 0.6, 150.0), (bwd, "forward + pose backward", 1.9, 100.0)):
+        ms = c.get("warp_median_ms") if c else None
+        out.append(_target(f"Siddon 256² B8 {name}", None if ms is None else f"{ms:.3g} ms", f"<= {ms_need} ms",
+                           None if ms is None else ms <= ms_need, _variant(c)))
         sp = c.get("speedup") if c else None
-        out.append(_target(f"Siddon {size}² batch {batch} {mode}: DiffDRR time / warp_drr time",
-                           None if sp is None else round(sp, 1), f">= {need:g}x",
-                           None if sp is None else sp >= need,
-                           "" if c is None else f"warp {c.get('warp_median_ms')} ms, DiffDRR "
-                           f"{c.get('diffdrr_median_ms')} ms ({c.get('diffdrr_status')})"))
-        mr = c.get("memory_ratio") if c else None
-        out.append(_target(f"Siddon {size}² batch {batch} {mode}: DiffDRR peak / warp_drr peak",
-                           None if mr is None else round(mr, 1), ">= 50x", None if mr is None else mr >= 50))
+        out.append(_target(f"Siddon 256² B8 {name}: DiffDRR time / warp_drr time",
+                           None if sp is None else round(sp, 1), f">= {x_need:g}x",
+                           None if sp is None else sp >= x_need, _variant(c)))
+    for c, name, need in ((fwd, "forward", 2.0), (bwd, "forward + pose backward", 3.0)):
         ff = c.get("warp_floor_fraction") if c else None
-        out.append(_target(f"Siddon {size}² batch {batch} {mode}: time / bandwidth floor",
-                           None if not ff else round(1 / ff, 2), "<= 1.5", None if not ff else 1 / ff <= 1.5,
+        out.append(_target(f"Siddon 256² B8 {name}: time / bandwidth floor", None if not ff else round(1 / ff, 2),
+                           f"<= {need:g}", None if not ff else 1 / ff <= need,
                            "floor = batch x volume bytes / measured copy bandwidth"))
-    for s, b in ((512, 8), (1536, 1)):
-        c = _find(comps, renderer="warp_drr", method="siddon", size=s, batch=b, mode="forward+backward",
-                  dtype="float32")
-        st = c.get("warp_status") if c else None
-        out.append(_target(f"Siddon {s}² batch {b} forward+backward runs", st, "ok",
-                           None if st is None else st == "ok",
-                           "" if c is None else f"DiffDRR: {c.get('diffdrr_status')}"))
+    big = _best(comps, **sid, size=1536, batch=1, mode="forward+backward")
+    ms = big.get("warp_median_ms") if big else None
+    out.append(_target("Siddon 1536² B1 forward + pose backward", None if ms is None else f"{ms:.3g} ms", "<= 8 ms",
+                       None if ms is None else ms <= 8.0, _variant(big)))
+    one = _best(comps, **sid, size=256, batch=1, mode="forward+backward", pose_backward="auto")
+    ms = one.get("warp_median_ms") if one else None
+    out.append(_target("Siddon 256² B1 forward + pose backward, end to end", None if ms is None else f"{ms:.3g} ms",
+                       "<= 0.3 ms", None if ms is None else ms <= 0.3, _variant(one)))
+    host = one.get("warp_host_ms") if one else None
+    out.append(_target("Siddon 256² B1 forward + pose backward: host time per call",
+                       None if host is None else f"{host:.3g} ms", "<= 0.15 ms",
+                       None if host is None else host <= 0.15, "time to return, kernels queued, no sync"))
+    for dt in ("float16", "bfloat16"):
+        h = _best(comps, renderer="warp_drr", method="siddon", dtype=dt, size=256, batch=8, mode="forward+backward")
+        ratio = h["warp_median_ms"] / bwd["warp_median_ms"] if (h and bwd) else None
+        out.append(_target(f"{dt} storage, Siddon 256² B8 forward + backward / float32",
+                           None if ratio is None else round(ratio, 2), "<= 0.7",
+                           None if ratio is None else ratio <= 0.7, _variant(h)))
+    worst = None
+    for c in comps:
+        if c.get("renderer") == "warp_drr" and c.get("memory_ratio"):
+            if worst is None or c["memory_ratio"] < worst["memory_ratio"]:
+                worst = c
+    mr = worst.get("memory_ratio") if worst else None
+    out.append(_target("peak memory DiffDRR / warp_drr, the worst row where DiffDRR fits",
+                       None if mr is None else round(mr, 1), ">= 50x", None if mr is None else mr >= 50,
+                       "" if worst is None else f"{worst['method']} {worst['size']}² B{worst['batch']} "
+                       f"{worst['mode']} {worst['dtype']}"))
+    return out
+
+
+def _targets(results: dict) -> list[dict]:
+    out = _renderer_targets(_comparisons(results))
     rows = [r for rec in results.get("train_speed", {}).get("records", []) or [] for r in rec.get("rows") or []]
     cross = [r for r in rows if r.get("loss") == "cross-view" and r.get("image_size") == 256]
     best = max(cross, key=lambda r: r.get("views_per_s") or 0, default=None)
     v = best.get("views_per_s") if best else None
     out.append(_target("training views/s at 256² (renders included), best of fp32 / bf16",
-                       None if v is None else round(v), ">= 1000", None if v is None else v >= 1000))
+                       None if v is None else round(v), ">= 1500", None if v is None else v >= 1500))
     p = best.get("paper_schedule_s") if best else None
-    out.append(_target("the paper's 400,000 DRRs", None if p is None else f"{p / 60:.1f} min", "< 10 min",
-                       None if p is None else p < 600))
+    out.append(_target("the paper's 400,000 DRRs", None if p is None else f"{p / 60:.1f} min", "<= 5 min",
+                       None if p is None else p <= 300))
     for row in results.get("register_speed", {}).get("rows") or []:
         if row.get("iterations") != 500 or row.get("image_size") != 256 or row.get("views") != 2:
             continue  # another configuration (a rehearsal): not the target's
         ms = row.get("median_ms")
         out.append(_target(f"fine registration, 500 iterations of a 2-view pair at 256² ({row.get('similarity')})",
-                           None if ms is None else f"{ms / 1e3:.3f} s", "<= 1 s",
-                           None if ms is None else ms <= 1000))
+                           None if ms is None else f"{ms / 1e3:.3f} s", "<= 0.5 s",
+                           None if ms is None else ms <= 500))
     out += _registration_targets(results.get("train_eval", {}))
     return out
 
@@ -623,6 +673,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", type=_csv, default=None, help="comma list of steps to run")
     p.add_argument("--skip", type=_csv, default=[], help="comma list of steps to leave out")
     p.add_argument("--pairs", type=int, default=50, help="simulated pairs for mvreg.evaluate")
+    p.add_argument("--tests", default="tests",
+                   help="comma list of test paths the cuda_tests step collects (default: tests)")
     p.add_argument("--commit", default=None,
                    help="the commit measured, recorded where the checkout has no git metadata (a copied tree)")
     p.add_argument("--rehearsal", action="store_true",
@@ -641,7 +693,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
     steps = [s for s in STEPS if s in (args.only or STEPS) and s not in args.skip]
-    ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs)
+    ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs,
+                  tests=[t.strip() for t in args.tests.split(",") if t.strip()])
     campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 "budget_s": args.budget_s, "device": args.device, "commit": args.commit or _git_commit(), "rehearsal": args.rehearsal, "steps": steps,

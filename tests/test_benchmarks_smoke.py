@@ -169,43 +169,57 @@ def campaign():
     return _load("gpu_campaign")
 
 
-def _comparison(mode, speedup, memory_ratio, floor_fraction, size=256, batch=8):
+def _comparison(mode, speedup, memory_ratio, floor_fraction, size=256, batch=8, ms=1.0, tile=0,
+                pose_backward=None, dtype="float32", host_ms=None):
     return {
-        "renderer": "warp_drr", "method": "siddon", "size": size, "batch": batch, "mode": mode, "dtype": "float32",
+        "renderer": "warp_drr", "method": "siddon", "size": size, "batch": batch, "mode": mode, "dtype": dtype,
         "speedup": speedup, "memory_ratio": memory_ratio, "warp_floor_fraction": floor_fraction,
-        "warp_status": "ok", "diffdrr_status": "ok", "warp_median_ms": 1.0, "diffdrr_median_ms": speedup,
+        "warp_status": "ok", "diffdrr_status": "ok", "warp_median_ms": ms,
+        "diffdrr_median_ms": None if speedup is None else speedup * ms, "tile": tile,
+        "pose_backward": pose_backward, "warp_host_ms": host_ms,
     }
 
 
 def test_campaign_targets_compare_measured_values_with_thresholds(campaign):
+    fb = "forward+backward"
     results = {
         "drr_speed": {"chunks": [{"comparisons": [
-            _comparison("forward", 160.0, 60.0, 0.8),  # all three met
-            _comparison("forward+backward", 90.0, 40.0, 0.5),  # none met
-            _comparison("forward+backward", None, None, None, size=512),
+            _comparison("forward", 160.0, 60.0, 0.8, ms=0.5, tile=0),  # met
+            _comparison("forward", 80.0, 60.0, 0.4, ms=1.0, tile=16),  # the slower mapping: not the one judged
+            _comparison(fb, 90.0, 40.0, 0.2, ms=2.0, pose_backward="auto"),  # none met
+            _comparison(fb, 30.0, 40.0, 0.1, ms=1.5, pose_backward="traverse"),  # not the default backward
+            _comparison(fb, None, None, None, size=1536, batch=1, ms=7.5),
+            _comparison(fb, None, None, None, size=256, batch=1, ms=0.4, pose_backward="auto", host_ms=0.1),
+            _comparison(fb, None, None, None, ms=1.2, dtype="float16"),
         ]}]},
         "train_speed": {"records": [{"rows": [
-            {"loss": "cross-view", "image_size": 256, "views_per_s": 1200.0, "paper_schedule_s": 333.0},
+            {"loss": "cross-view", "image_size": 256, "views_per_s": 1600.0, "paper_schedule_s": 250.0},
             {"loss": "cross-view", "image_size": 128, "views_per_s": 9000.0, "paper_schedule_s": 44.0},
         ]}]},
         "register_speed": {"rows": [
-            {"similarity": "ncc", "iterations": 500, "image_size": 256, "views": 2, "median_ms": 800.0},
+            {"similarity": "ncc", "iterations": 500, "image_size": 256, "views": 2, "median_ms": 400.0},
             {"similarity": "mncc", "iterations": 500, "image_size": 256, "views": 2, "median_ms": 1300.0},
             {"similarity": "ncc", "iterations": 10, "image_size": 32, "views": 2, "median_ms": 5.0},
         ]},
     }
     got = {t["target"]: t for t in campaign.targets(results)}
-    fwd = "Siddon 256² batch 8 forward"
+    fwd, bwd = "Siddon 256² B8 forward", "Siddon 256² B8 forward + pose backward"
+    assert got[fwd]["verdict"] == "met" and "rows" in got[fwd]["note"]
     assert got[f"{fwd}: DiffDRR time / warp_drr time"]["verdict"] == "met"
-    assert got[f"{fwd}: DiffDRR peak / warp_drr peak"]["verdict"] == "met"
     assert got[f"{fwd}: time / bandwidth floor"]["measured"] == 1.25
-    assert got[f"{fwd}+backward: DiffDRR time / warp_drr time"]["verdict"] == "NOT met"
-    assert got[f"{fwd}+backward: DiffDRR peak / warp_drr peak"]["verdict"] == "NOT met"
-    assert got[f"{fwd}+backward: time / bandwidth floor"]["verdict"] == "NOT met"
-    assert got["Siddon 512² batch 8 forward+backward runs"]["verdict"] == "met"
-    assert got["Siddon 1536² batch 1 forward+backward runs"]["verdict"] == "not measured"
+    assert got[f"{fwd}: time / bandwidth floor"]["verdict"] == "met"
+    assert got[bwd]["measured"] == "2 ms" and got[bwd]["verdict"] == "NOT met"
+    assert got[f"{bwd}: DiffDRR time / warp_drr time"]["verdict"] == "NOT met"
+    assert got[f"{bwd}: time / bandwidth floor"]["verdict"] == "NOT met"
+    assert got["Siddon 1536² B1 forward + pose backward"]["verdict"] == "met"
+    assert got["Siddon 256² B1 forward + pose backward, end to end"]["verdict"] == "NOT met"
+    assert got["Siddon 256² B1 forward + pose backward: host time per call"]["verdict"] == "met"
+    assert got["float16 storage, Siddon 256² B8 forward + backward / float32"]["measured"] == 0.6
+    assert got["bfloat16 storage, Siddon 256² B8 forward + backward / float32"]["verdict"] == "not measured"
+    mem = got["peak memory DiffDRR / warp_drr, the worst row where DiffDRR fits"]
+    assert mem["measured"] == 40.0 and mem["verdict"] == "NOT met"
     views = got["training views/s at 256² (renders included), best of fp32 / bf16"]
-    assert views["measured"] == 1200 and views["verdict"] == "met"  # the 128² row does not count
+    assert views["measured"] == 1600 and views["verdict"] == "met"  # the 128² row does not count
     reg = [t for t in got.values() if t["target"].startswith("fine registration")]
     assert [t["verdict"] for t in reg] == ["met", "NOT met"]  # the 10-iteration row is another configuration
     assert got["fine median 3D mTRE, cross-view"]["verdict"] == "not measured"
@@ -271,7 +285,7 @@ def test_campaign_cpu_rehearsal_runs_every_step(tmp_path):
     cuda = json.loads((out / "cuda_tests.json").read_text())
     assert cuda["tests"] and {t["outcome"] for t in cuda["tests"]} <= {"passed", "skipped"}
     drr = json.loads((out / "drr_speed.json").read_text())
-    assert [c["chunk"] for c in drr["chunks"]] == ["target", "trilinear", "float16"]
+    assert [c["chunk"] for c in drr["chunks"]] == ["target", "trilinear", "half"]
     te = json.loads((out / "train_eval.json").read_text())
     assert set(te["runs"]) == {"cross", "diffpose", "single"}
     assert te["evaluation"]["summary"]["methods"]
