@@ -13,6 +13,24 @@ maps each voxel to its channel (-1: none); images are ``(B, C, H, W)`` flat, so 
 ``render`` kernels generate each pixel's ray from the pose and intrinsics in the kernel, so a render allocates
 nothing but its image: pixel ``(row, col)`` of pose ``b`` runs from the source ``o = T[b, :3, 3]`` to
 ``R ((col - cx) sdd / fx, (row - cy) sdd / fy, sdd) + o``.
+
+Pose backward without a second traversal (``*_forward_jacobian``). The gradient traversal is linear in the
+upstream gradient ``g``: ``dL/ds = g dI/ds`` and ``dL/dt = g dI/dt``, where ``dI/ds``, ``dI/dt`` depend on the ray
+alone. For Siddon's piecewise-constant volume (siddon.py) they are the jumps of the volume at each boundary
+crossing times the derivative of that crossing's parameter (``da/ds_x = (a - 1) / d_x``, ``da/dt_x = -a / d_x``
+for a crossing of a plane of axis ``x``), plus the ``S u`` terms of ``I = |t - s| S``; for trilinear the
+quadrature's own derivative. So the forward can run the gradient traversal once with ``g = 1`` (no volume scatter)
+and store, per ray, its value and that Jacobian; the backward is then ``g * jac`` summed over each pose's pixels:
+no traversal, no atomics. A render stores ``dI/dT[:3, :4]`` (12 values): with ``s = o`` and ``t = R pc + o``,
+``dI/dR_ij = (dI/dt)_i pc_j`` and ``dI/do = dI/ds + dI/dt``. ``project`` stores ``(dI/ds, dI/dt)`` (6 values).
+Costs: the forward does the gradient traversal's extra arithmetic (the accumulators of the jumps) and writes
+48 (render) or 24 (project) bytes per ray in float32; the labelled renders and every volume gradient keep the
+re-traversing backward (a volume gradient is a scatter over voxels, which no per-ray quantity replaces).
+
+CUDA thread mapping (``tile``): ``0`` maps consecutive threads to image rows (lanes along the image axis best
+aligned with the volume's fastest memory axis); ``tile > 0`` maps each run of ``tile * tile`` threads to a square
+tile of pixels (images padded to whole tiles; the padding threads return at once), so the rays of one block are
+neighbours in both image directions and share cache lines in every direction the rays fan out.
 """
 
 import typing
