@@ -54,12 +54,15 @@ _MAX_DESCRIPTORS = 256
 
 
 def _wp(t: torch.Tensor):
-    """A zero-copy kernel argument for ``t``: Warp's low-level array descriptor (cheaper to build than a
-    ``wp.array``; host cost matters for small renders). detach(): from_torch would otherwise allocate
-    ``t.grad`` as a side effect when ``t`` requires grad.
+    """A zero-copy kernel argument for ``t``: Warp's low-level array descriptor (pointer, shape, byte strides),
+    built directly — cheaper than ``wp.from_torch`` (host cost matters for small renders) and, unlike the
+    descriptor ``from_torch`` returns, holding no reference to the tensor: a cache of descriptors must not keep
+    freed tensors' memory alive (a training loop that makes a CT-sized volume per step would otherwise hold
+    hundreds of them).
 
-    A descriptor holds nothing but the pointer, shape, strides and dtype, so descriptors are cached by exactly
-    those: the same key always describes the same memory layout, whichever tensor owns it now.
+    A descriptor holds nothing but the pointer, shape and strides, so descriptors are cached by exactly those
+    (and the dtype and device): the same key always describes the same memory layout, whichever tensor owns it
+    now. The caller keeps the tensor alive for the launch.
     """
     key = (t.data_ptr(), t.shape, t.stride(), t.dtype, t.device)
     desc = _descriptors.get(key)
@@ -67,8 +70,21 @@ def _wp(t: torch.Tensor):
         _ensure_warp()
         if len(_descriptors) >= _MAX_DESCRIPTORS:
             _descriptors.clear()
-        desc = _descriptors[key] = wp.from_torch(t.detach(), return_ctype=True)
+        size = t.element_size()
+        desc = _descriptors[key] = _array_t()(
+            t.data_ptr(), 0, t.dim(), tuple(t.shape), tuple(st * size for st in t.stride())
+        )
     return desc
+
+
+_ARRAY_T: list = []
+
+
+def _array_t():
+    """Warp's array descriptor type (private in Warp's modules: taken from one descriptor ``from_torch`` made)."""
+    if not _ARRAY_T:
+        _ARRAY_T.append(type(wp.from_torch(torch.empty(1), return_ctype=True)))
+    return _ARRAY_T[0]
 
 
 def _wp_or_none(t):

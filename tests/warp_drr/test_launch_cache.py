@@ -49,3 +49,26 @@ def test_project_with_new_ray_counts_and_volumes():
                     torch.testing.assert_close(out, results[i, j], rtol=0, atol=0)
                 results[i, j] = out
     assert not torch.allclose(results[0, 0], results[1, 0])
+
+
+def test_the_renderer_keeps_no_volume_alive():
+    """Caches of kernel arguments hold pointers, not tensors: a loop that makes a new volume per call (a contrast
+    per training step) frees each one (a descriptor holding its tensor kept hundreds of CT-sized volumes)."""
+    import gc
+    import weakref
+
+    affine = diagonal_affine((2.0, 2.0, 2.0), (-19.0, -19.0, -19.0))
+    det = warp_drr.Detector(4, 4, sdd=500.0, row_spacing=2.0, col_spacing=2.0)
+    T = _pose(0.0)[None].float()
+    T.requires_grad_()
+    storages = []
+    for _ in range(6):
+        v = torch.rand(20, 20, 20)
+        drr = warp_drr.DRR(v, affine, det, check=False)
+        drr(T).sum().backward()
+        s, t = drr.rays(T.detach())
+        warp_drr.project(v, affine, s, t)
+        storages.append(weakref.ref(v.untyped_storage()))
+        del v, drr, s, t
+    gc.collect()
+    assert sum(r() is not None for r in storages) == 0
