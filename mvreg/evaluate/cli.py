@@ -19,6 +19,7 @@ from .._cli import Progress, parse_and_run
 from ..degrade import Degradation
 from ..io.atomic import write_json_atomic, write_text_atomic
 from ..io.checkpoints import load_checkpoint
+from ..io.datafiles import resolve_data_files
 from ..io.files import detector_from_dict
 from ..register import (
     check_ct,
@@ -97,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument(
         "--specimens", metavar="LIST", help="with --deepfluoro and --init-noise: specimens, e.g. 1,2,3"
     )
+    d.add_argument(
+        "--volume",
+        nargs="+",
+        metavar="PATH",
+        help="the checkpoints' CTs found elsewhere, one per CT (default: the paths the checkpoints record, or "
+        "the same paths relative to their folders)",
+    )
+    d.add_argument("--landmarks", nargs="+", metavar="PATH", help="the checkpoints' landmarks files, one per CT")
     d.add_argument("--phantom-seeds", default="0", help="without checkpoints: phantom CTs, e.g. 0,1,2")
     d.add_argument(
         "--phantom-shape", type=int, default=64, help="without checkpoints: phantom voxels per side"
@@ -216,14 +225,31 @@ def _cases(args, device) -> list[_Case]:
                 entries.append((cfg.validate(), {"perturbed truth": None}))
     else:
         n = max(len(cross), len(single), len(diffpose))
+        for opt, values in (("--volume", args.volume), ("--landmarks", args.landmarks)):
+            if values is not None and len(values) != n:
+                raise ValueError(f"{opt} takes one path per CT: {n} checkpoint(s) per method, {len(values)} paths")
         for k in range(n):
             methods = {}
-            if diffpose:
-                methods[DIFFPOSE_METHOD] = load_checkpoint(diffpose[k])
-            if single:
-                methods[ABLATION_METHOD] = load_checkpoint(single[k])
-            if cross:
-                methods["cross-view"] = load_checkpoint(cross[k])
+            for method, paths in ((DIFFPOSE_METHOD, diffpose), (ABLATION_METHOD, single), ("cross-view", cross)):
+                if not paths:
+                    continue
+                ck = load_checkpoint(paths[k], resolve=False)
+                volume = args.volume[k] if args.volume else None
+                if volume is None and args.deepfluoro and str(ck["config"].data.volume or "").lower().endswith(
+                    (".h5", ".hdf5")
+                ):
+                    volume = args.deepfluoro
+                resolve_data_files(
+                    ck["config"],
+                    ck["reference"],
+                    ck["path"],
+                    {
+                        "volume": volume,
+                        "landmarks": args.landmarks[k] if args.landmarks else None,
+                        "mask": args.mask,
+                    },
+                )
+                methods[method] = ck
             ref = next(iter(methods.values()))
             cfg = C.from_dict(C.to_dict(ref["config"]))
             if args.deepfluoro and str(cfg.data.volume or "").lower().endswith((".h5", ".hdf5")):

@@ -31,14 +31,19 @@ def load_training_state(path: Path) -> dict[str, Any]:
     return ckpt
 
 
-def load_checkpoint(path) -> dict[str, Any]:
+def load_checkpoint(path, *, volume=None, landmarks=None, mask=None, resolve: bool = True) -> dict[str, Any]:
     """Read a ``mvreg.train`` checkpoint (``model.pt`` or ``last.pt``).
+
+    With ``resolve`` (default), the config's CT, landmarks and mask paths are pointed at the files it was
+    trained on (:func:`mvreg.io.datafiles.resolve_data_files`: the recorded absolute path, or the path relative
+    to the checkpoint's folder, their content checked), or at ``volume`` / ``landmarks`` / ``mask`` when given.
 
     Returns:
         ``{"config": Config, "model": state dict, "reference": dict, "path": str, "step": int}``.
 
     Raises:
-        FileNotFoundError: no such file. ValueError: not an mvreg checkpoint.
+        FileNotFoundError: no such file, or its CT (landmarks, mask) is found nowhere. ValueError: not an mvreg
+            checkpoint, or its CT found has other content than the one trained on.
     """
     from .. import config as C
 
@@ -54,8 +59,13 @@ def load_checkpoint(path) -> dict[str, Any]:
     for key in ("config", "model", "reference"):
         if key not in ckpt:
             raise ValueError(f"{path}: checkpoint lacks '{key}'")
+    cfg = C.from_dict(ckpt["config"])
+    if resolve:
+        from .datafiles import resolve_data_files
+
+        resolve_data_files(cfg, ckpt["reference"], path, {"volume": volume, "landmarks": landmarks, "mask": mask})
     return {
-        "config": C.from_dict(ckpt["config"]),
+        "config": cfg,
         "model": ckpt["model"],
         "reference": ckpt["reference"],
         "path": str(path),

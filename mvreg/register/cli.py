@@ -321,7 +321,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
     if init_dicom and args.init_poses is not None:
         raise ValueError("give either --init-poses or --init-from-dicom, not both")
-    ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
+    ckpt = (
+        load_checkpoint(
+            args.checkpoint,
+            volume=args.volume,
+            landmarks=args.landmarks,
+            mask=getattr(args, "mask", None),
+        )
+        if args.checkpoint
+        else None
+    )
     cfg = _scene_config(args, ckpt)
     t0 = time.perf_counter()
     scene = build_scene_from_config(cfg, device)

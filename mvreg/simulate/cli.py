@@ -30,6 +30,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PT",
         help="take the CT, detector and pose distribution from a mvreg.train checkpoint (default: the phantom)",
     )
+    p.add_argument(
+        "--volume",
+        metavar="PATH",
+        help="with --checkpoint: the CT it was trained on, found elsewhere (default: the path the checkpoint "
+        "records, or the same path relative to the checkpoint's folder)",
+    )
+    p.add_argument(
+        "--landmarks", metavar="PATH", help="with --checkpoint: its landmarks file, found elsewhere"
+    )
     p.add_argument("--size", type=int, default=64, help="detector pixels per side (without --checkpoint)")
     p.add_argument(
         "--phantom-shape", type=int, default=64, help="phantom voxels per side (without --checkpoint)"
@@ -59,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
 
         device = parse_device(args.device)
         if args.checkpoint:
-            cfg = load_checkpoint(args.checkpoint)["config"]
+            cfg = load_checkpoint(args.checkpoint, volume=args.volume, landmarks=args.landmarks)["config"]
+        elif args.volume is not None or args.landmarks is not None:
+            raise ValueError("--volume and --landmarks point a --checkpoint at its files: give --checkpoint too")
         else:
             cfg = C.preset("cpu")
             cfg.detector.size = args.size

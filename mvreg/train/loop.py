@@ -16,6 +16,7 @@ import torch
 from .. import config as C
 from ..io.atomic import save_atomic, write_text_atomic
 from ..io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
+from ..io.datafiles import record_data_files
 from ..losses import LossWeights
 from ..model import PoseRegressor
 from .dist import Dist, _record_replicas, _setup_distributed, _unwrap
@@ -58,7 +59,7 @@ class _Interrupt:
         return False
 
 
-def _reference_info(scene) -> dict[str, Any]:
+def _reference_info(scene, data_files: dict | None = None) -> dict[str, Any]:
     det = scene.detector
     return {
         "T_world_from_iso": scene.T_world_from_iso.cpu(),
@@ -72,10 +73,14 @@ def _reference_info(scene) -> dict[str, Any]:
         "affine": scene.affine.cpu(),
         "world": scene.world,
         "view_refs": None if scene.view_refs is None else scene.view_refs.cpu(),
+        # absolute and checkpoint-relative paths and fingerprints: read from anywhere, moved files caught
+        "data_files": data_files or {},
     }
 
 
-def _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_: Dist) -> dict[str, Any]:
+def _checkpoint(
+    step, cfg, model, optimizer, scheduler, scene, history, dist_: Dist, data_files=None
+) -> dict[str, Any]:
     state = {
         "format": CHECKPOINT_FORMAT,
         "step": step,
@@ -86,7 +91,7 @@ def _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_: D
         "torch_rng": torch.get_rng_state(),
         "world_size": dist_.world,
         "history": history,
-        "reference": _reference_info(scene),
+        "reference": _reference_info(scene, data_files),
     }
     if torch.cuda.is_available():
         state["cuda_rng"] = torch.cuda.get_rng_state_all()
@@ -220,6 +225,7 @@ def _train(
     if dist_.main:
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "config.toml", C.dump_toml(cfg))
+    data_files = record_data_files(cfg.data, out) if dist_.main else {}
     log = RunLog(out, dist_.main, start_step if ckpt is not None else None)
     weights = LossWeights(cfg.loss.beta_local, cfg.loss.beta_cross, cfg.loss.gamma, cfg.loss.single_view)
     val = _validation_set(cfg, scene, dist_)
@@ -243,7 +249,7 @@ def _train(
         _say(dist_, _val_line(0, metrics))
 
     def save(step: int, final: bool = False) -> None:
-        state = _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_)
+        state = _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_, data_files)
         if dist_.main:
             save_atomic(state, out / "last.pt")
             if final:
@@ -404,8 +410,10 @@ def _train(
         "history": history,
         "out": str(out),
     }
-    if dist_.main and not interrupted:
-        _say(dist_, _summary_table(history, rate, device))
+    if dist_.main:
+        if not interrupted:
+            _say(dist_, _summary_table(history, rate, device))
+        # written however the run stopped: stopped_by tells a signal or --stop-after from a finished run
         write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     summary["model"] = _unwrap(model)
     return summary

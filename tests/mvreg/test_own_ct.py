@@ -50,3 +50,51 @@ def test_non_pelvis_ct_through_every_cli(tmp_path, capsys):
     assert E.main(["--cross", str(run / "model.pt"), "--pairs", "1", "--iterations", "2", "--device", "cpu",
                    "--out", str(ev)]) == 0  # fmt: skip
     assert str(ct) in json.loads((ev / "results.json").read_text())["cts"]["CT1"]
+
+
+def test_walkthrough_from_another_directory_after_moving_the_run_and_ct(tmp_path, monkeypatch, capsys):
+    """The README walk-through with relative paths, then every checkpoint reader from elsewhere after the CT and
+    the run moved together; a checkpoint apart from its CT names the path and the option; a replaced CT is
+    refused."""
+    work = tmp_path / "work"
+    work.mkdir()
+    _chest(work / "chest.nii.gz")
+    marks = [{"label": "a", "position": [0.0, 40.0, 10.0]}, {"label": "b", "position": [0.0, -45.0, -5.0]}]
+    (work / "chest.mrk.json").write_text(
+        json.dumps({"markups": [{"type": "Fiducial", "coordinateSystem": "LPS", "controlPoints": marks}]})
+    )
+    tiny = [a for a in TINY if a != "data.phantom_shape=32,32,32"]
+    tiny.remove("--set")
+    monkeypatch.chdir(work)
+    args = [*tiny, "--volume", "chest.nii.gz", "--landmarks", "chest.mrk.json", "--steps", "2"]
+    assert TR.main([*args, "--out", "runs/chest"]) == 0
+    moved = tmp_path / "moved"
+    work.rename(moved)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    model = str(moved / "runs/chest/model.pt")
+    capsys.readouterr()
+    assert S.main(["--checkpoint", model, "--out", "sim"]) == 0
+    rc = R.main(["--checkpoint", model, "--images", "sim/view0.npy", "sim/view1.npy", "--true-poses",
+                 "sim/truth.json", "--iterations", "3", "--device", "cpu", "--out", "result.json"])  # fmt: skip
+    assert rc in (0, 1) and json.loads((elsewhere / "result.json").read_text())["ct"] == str(moved / "chest.nii.gz")
+    assert E.main(["--cross", model, "--pairs", "1", "--iterations", "2", "--device", "cpu", "--out", "ev"]) == 0
+    # the checkpoint alone: the error says which path, from where, and the option
+    lone = elsewhere / "lone"
+    lone.mkdir()
+    (lone / "model.pt").write_bytes((moved / "runs/chest/model.pt").read_bytes())
+    capsys.readouterr()
+    assert E.main(["--cross", str(lone / "model.pt"), "--pairs", "1", "--out", "ev2"]) == 2
+    err = capsys.readouterr().err
+    assert "CT volume not found: chest.nii.gz" in err and "data.volume of checkpoint" in err and "--volume" in err
+    ct, lm = str(moved / "chest.nii.gz"), str(moved / "chest.mrk.json")
+    assert S.main(["--checkpoint", str(lone / "model.pt"), "--volume", ct, "--landmarks", lm, "--out", "s2"]) == 0
+    assert E.main(["--cross", str(lone / "model.pt"), "--volume", ct, "--landmarks", lm, "--pairs", "1",
+                   "--iterations", "1", "--device", "cpu", "--out", "ev3"]) == 0  # fmt: skip
+    # another CT at the recorded place is refused (its fingerprint differs)
+    img = nib.load(ct)
+    nib.save(nib.Nifti1Image(np.asarray(img.dataobj) + 5.0, img.affine), ct)
+    capsys.readouterr()
+    assert S.main(["--checkpoint", model, "--out", "s3"]) == 2
+    assert "is not the file checkpoint" in capsys.readouterr().err

@@ -90,6 +90,8 @@ def test_train_checkpoint_and_exact_resume(tmp_path):
     part = train(_cfg(tmp_path / "split"), stop_after=2)
     assert part["interrupted"] and part["step"] == 2
     assert _state(tmp_path / "split" / "last.pt")["step"] == 2
+    stopped = json.loads((tmp_path / "split" / "summary.json").read_text())  # as docs/training.md says
+    assert stopped["stopped_by"] == "stop_after" and stopped["interrupted"] and stopped["step"] == 2
     rest = train(_cfg(tmp_path / "split"), resume="auto")
     assert rest["step"] == 4
 
@@ -223,6 +225,8 @@ def test_ctrl_c_writes_a_checkpoint(tmp_path):
     ck = _state(out / "last.pt")
     assert 1 <= ck["step"] < 100000
     assert "stopped at step" in "".join(lines)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped_by"] == "signal" and summary["step"] == ck["step"]
 
 
 def test_ddp_two_processes_stay_in_sync(tmp_path):
