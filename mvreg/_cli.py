@@ -11,7 +11,25 @@ from typing import Any
 
 import torch
 
-__all__ = ["Progress", "argv_with_config", "parse_and_run", "parse_device"]
+__all__ = ["HelpFormatter", "Progress", "argv_with_config", "parse_and_run", "parse_device"]
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """``--help`` with each option's default said once: appended as ``(default: X)`` unless the help already
+    says its default, and never for required options, flags, or options whose default is unset (``None``)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (
+            "default" in text.lower()
+            or action.required
+            or action.default is None
+            or action.default is argparse.SUPPRESS
+            or action.nargs == 0  # store_true / store_false flags: the flag's absence is the default
+            or not action.option_strings
+        ):
+            return text
+        return text + " (default: %(default)s)"
 
 
 def parse_device(name: str) -> torch.device:

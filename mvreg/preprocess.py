@@ -57,8 +57,14 @@ def check_image(image: torch.Tensor, name: str = "image") -> torch.Tensor:
     if bad.any():
         raise ValueError(f"{name} contains {int(bad.sum())} NaN or infinite pixel(s)")
     flat = image.flatten(-2)
-    if (flat.amax(-1) == flat.amin(-1)).any():
-        raise ValueError(f"{name} is constant: there is nothing to register")
+    const = flat.amax(-1) == flat.amin(-1)
+    if const.any():
+        if const.ndim:  # a batch: name the image by its index (e.g. group and view of the targets)
+            idx = tuple(int(i) for i in const.nonzero()[0])
+            name, value = f"{name} {idx} of {tuple(const.shape)}", float(flat[idx][0])
+        else:
+            value = float(flat[0])
+        raise ValueError(f"{name} is constant ({value:g}): there is nothing to register")
     return image
 
 
@@ -282,7 +288,11 @@ def load_image(path) -> tuple[np.ndarray, dict]:
         try:
             arr = np.load(path, allow_pickle=False)
         except Exception as exc:
-            raise ValueError(f"could not read {path} as a .npy array: {exc}") from exc
+            # numpy's own message for a corrupt file suggests allow_pickle, which would be wrong advice here
+            raise ValueError(
+                f"{path} is not a valid NumPy array file (.npy): corrupt, truncated, or holding Python objects "
+                f"({type(exc).__name__})"
+            ) from exc
     elif suffix in (".png", ".tif", ".tiff"):
         try:
             from PIL import Image
@@ -328,5 +338,7 @@ def load_image(path) -> tuple[np.ndarray, dict]:
     arr = arr.astype(np.float32)
     if not np.isfinite(arr).all():
         raise ValueError(f"{path} contains {int((~np.isfinite(arr)).sum())} NaN or infinite pixel(s)")
+    if arr.max() == arr.min():
+        raise ValueError(f"image {path} is constant ({float(arr.flat[0]):g}): there is nothing to register")
     meta["height"], meta["width"] = arr.shape
     return arr, meta

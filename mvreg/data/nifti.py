@@ -55,6 +55,7 @@ def load_ct(path) -> tuple[torch.Tensor, torch.Tensor]:
         )
     if float(hu.max() - hu.min()) == 0.0:
         raise ValueError(f"CT volume {path} is constant ({float(hu.min())}); there is nothing to register")
+    _warn_if_not_hu(hu, path)
     affine = torch.as_tensor(affine, dtype=torch.float64)
     if (
         affine.shape != (4, 4)
@@ -65,3 +66,19 @@ def load_ct(path) -> tuple[torch.Tensor, torch.Tensor]:
             f"CT volume {path} has an invalid (singular or non-finite) affine: {affine.tolist()}"
         )
     return hu.to(torch.float32).contiguous(), affine
+
+
+def _warn_if_not_hu(hu: torch.Tensor, path) -> None:
+    """One line on stderr when a CT's values do not look like HU (air about −1000, water 0, bone several hundred):
+    a volume of attenuation coefficients (μ, mm⁻¹: 0–0.03), a normalised image or stored values without their
+    rescale intercept load fine but render wrong DRRs."""
+    import sys
+
+    lo, hi = float(hu.min()), float(hu.max())
+    if hi - lo < 500 or lo > -200 or hi < 100:
+        print(
+            f"[mvreg] warning: CT volume {path} spans {lo:g} to {hi:g}, which does not look like HU (air -1000, "
+            "water 0, bone > 300); mvreg expects HU: a mu (1/mm) or normalised volume, or stored values without "
+            "the rescale intercept, renders wrong DRRs",
+            file=sys.stderr,
+        )

@@ -42,6 +42,8 @@ def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConf
         bone_multiplier=reg_cfg.bone_multiplier,
         return_best=reg_cfg.return_best,
         trajectory_every=reg_cfg.trajectory_every,
+        max_move_mm=reg_cfg.max_move_mm,
+        min_field_fraction=reg_cfg.min_field_fraction,
     )
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from .._cli import Progress, parse_and_run
+from .._cli import HelpFormatter, Progress, parse_and_run
 from ..degrade import Degradation
 from ..io.atomic import write_json_atomic, write_text_atomic
 from ..io.checkpoints import load_checkpoint
@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Evaluate coarse (regressor) and fine registration on random same-CT pairs of simulated X-rays (or "
             "DeepFluoro's real ones) and write Markdown / JSON tables shaped like the paper's Tables I and II."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     m = p.add_argument_group("methods")
     m.add_argument("--cross", nargs="+", metavar="PT", help="cross-view checkpoints (model.pt), one per CT")

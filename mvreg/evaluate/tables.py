@@ -49,6 +49,7 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         vals = {k: [r[k] for r in rows] for k in METRICS}
         summary = _stage_summary(vals)
         summary["failed"] = sum(r.get("status") == "failed" for r in rows)
+        summary["warnings"] = sum(r.get("status") == "warning" for r in rows)
         summary["n"] = len(rows)
         # what a row rests on: the registered pairs with a counted view, and the distinct X-rays counted
         summary["pairs"] = len({(r["ct"], r.get("pair")) for r in rows})

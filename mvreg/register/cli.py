@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from .._cli import Progress, parse_and_run
+from .._cli import HelpFormatter, Progress, parse_and_run
 from ..io.atomic import write_json_atomic
 from ..io.checkpoints import load_checkpoint, load_regressor
 from ..io.files import detector_dict, detector_from_dict, read_json, read_poses, read_twists
@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
             "(--init-poses), then the paper's multi-view fine registration. Writes a JSON file with every view's "
             "T_world_from_cam (mm), similarity, iterations, time and trajectory. See docs/registration.md."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     src = p.add_argument_group("initialisation")
     src.add_argument(
@@ -457,11 +457,12 @@ def _summary(doc: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Exit status 0: registered; 1: a view's registration failed (reported in the result file); 2: bad input."""
+    """Exit status 0: registered (every view "ok", or "warning": registered, but implausibly — the result file
+    says why); 1: a view's registration failed (reported in the result file); 2: bad input."""
     args, doc = parse_and_run(build_parser(), argv, "register", run)
     if doc is None:
         return 2
     print(_summary(doc))
     print(f"[mvreg.register] wrote {args.out}")
-    return 0 if doc["status"] == "ok" else 1
+    return 1 if doc["status"] == "failed" else 0
 

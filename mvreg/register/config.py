@@ -46,6 +46,12 @@ class RegisterConfig:
             similarity then no longer depends on the bone contrast the DRRs assumed.
         fit_bone_range: ``(lo, hi)`` bounds of that factor, relative to ``bone_multiplier``.
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
+        max_move_mm: a view that did not fail is a ``"warning"`` when its pose moved the CT (the mean
+            displacement of the corners of its central half) more than this from the initial pose (mm; 0: off).
+            Fine registration corrects a coarse pose; a larger move usually means it latched onto something
+            else.
+        min_field_fraction: a view is a ``"warning"`` when the share of the CT projecting onto the detector fell
+            below this fraction of its share at the start (0: off).
         check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
         trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
     """
@@ -78,6 +84,8 @@ class RegisterConfig:
     fit_bone: bool = False
     fit_bone_range: tuple[float, float] = (0.25, 4.0)
     fail_drop: float = 0.0
+    max_move_mm: float = 100.0
+    min_field_fraction: float = 0.5
     check_every: int = 50
     trajectory_every: int = 1
 
@@ -113,6 +121,10 @@ class RegisterConfig:
                 f"fit_bone_range must be (lo, hi) with 0 < lo <= 1 <= hi, got {self.fit_bone_range}"
             )
         self.fit_bone_range = (lo, hi)
+        if not (math.isfinite(self.max_move_mm) and self.max_move_mm >= 0):
+            raise ValueError(f"max_move_mm must be finite and >= 0 (0: no check), got {self.max_move_mm}")
+        if not 0 <= self.min_field_fraction <= 1:
+            raise ValueError(f"min_field_fraction must be in [0, 1] (0: no check), got {self.min_field_fraction}")
         if not 0 <= self.worst_weight <= 1:
             raise ValueError(f"worst_weight must be in [0, 1], got {self.worst_weight}")
         if not 0 <= self.patch_weight <= 1:

@@ -24,7 +24,8 @@ class RegistrationResult:
         T_initial: ``(G, N, 4, 4)`` the starting poses.
         similarity_initial, similarity: ``(G, N)`` at the full resolution, at the start and at the returned poses.
         similarity_last: ``(G, N)`` of the last iteration (at its scale, before its update).
-        status: per group, per view ``"ok"`` or ``"failed"``; ``reasons`` the failure reasons (``""`` if ok).
+        status: per group, per view ``"ok"``, ``"warning"`` (registered, but implausibly: see
+            :mod:`mvreg.register.checks`) or ``"failed"``; ``reasons`` the reasons (``""`` if ok).
         iterations: per group, the iterations run (early stopping may end a group sooner).
         time_s: optimisation wall time (device synchronised), ``setup_s`` the preparation before it.
         trajectory: ``{"iteration": (T,), "scale": (T,), "similarity": (T, G, N), "pose_iteration": (P,),
@@ -80,7 +81,7 @@ class RegistrationResult:
                     "similarity_per_run": self.restarts["similarity"][:, g, i].tolist(),
                 }
         return {
-            "status": "ok" if all(s == "ok" for s in self.status[g]) else "failed",
+            "status": "failed" if "failed" in self.status[g] else "warning" if "warning" in self.status[g] else "ok",
             "iterations": self.iterations[g],
             "time_s": self.time_s,
             "setup_s": self.setup_s,

@@ -111,6 +111,22 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
     )
     g.add_argument("--restart-seed", type=int, default=d.restart_seed, help="random seed of the restarts")
     g.add_argument(
+        "--max-move",
+        type=float,
+        default=d.max_move_mm,
+        metavar="MM",
+        help="a view whose pose moved the CT more than this from its initial pose is reported as a warning "
+        "(mm; 0: no check)",
+    )
+    g.add_argument(
+        "--min-field",
+        type=float,
+        default=d.min_field_fraction,
+        metavar="F",
+        help="a view whose CT share on the detector fell below F times its share at the start is reported as a "
+        "warning (0: no check)",
+    )
+    g.add_argument(
         "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"
     )
 
@@ -146,6 +162,8 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         else args.bone_multiplier,
         trajectory_every=args.trajectory_every,
         restart_seed=getattr(args, "restart_seed", RegisterConfig.restart_seed),
+        max_move_mm=getattr(args, "max_move", RegisterConfig.max_move_mm),
+        min_field_fraction=getattr(args, "min_field", RegisterConfig.min_field_fraction),
     )
 
 

@@ -8,6 +8,7 @@ import math
 
 import torch
 
+from .checks import warn_implausible
 from .config import RegisterConfig
 from .loop import RegistrationResult, _judge, register_once
 from .poses import PoseModel
@@ -58,9 +59,9 @@ def register(
     cfg = RegisterConfig() if cfg is None else cfg
     kw = {"method": method, "progress": progress, "bone": bone}
     first = register_once(volume, affine, detector, targets, model, cfg, **kw)
-    if cfg.restarts == 0:
-        return first
-    return _restart(first, volume, affine, detector, targets, model, cfg, kw)
+    res = first if cfg.restarts == 0 else _restart(first, volume, affine, detector, targets, model, cfg, kw)
+    warn_implausible(res.status, res.reasons, res.T_initial, res.T_world_from_cam, volume.shape, affine, detector, cfg)
+    return res
 
 
 def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from ..degrade import Degradation, degrade
+from .._cli import HelpFormatter
 from ..io.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
 from ..io.files import detector_dict
 
@@ -22,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m mvreg.simulate",
         description="Simulate degraded X-rays of a CT at sampled poses (the training distribution), and write "
         "the images, their detector and the true poses for python -m mvreg.register.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument(

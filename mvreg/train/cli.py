@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 from .. import config as C
+from .._cli import HelpFormatter
 from .loop import train
 from .resume import _apply
 
@@ -53,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Precedence: --preset < --config file < options. Under torchrun --nproc_per_node K it trains with "
             "DistributedDataParallel (NCCL on GPU, gloo on CPU); --batch-size is per process."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         argument_default=argparse.SUPPRESS,
     )
     S = argparse.SUPPRESS

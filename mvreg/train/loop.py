@@ -239,6 +239,12 @@ def _train(
         f"{' | fixed PA+LAT views' if cfg.sampling.mode == 'fixed' else ''} | "
         f"device {device} | steps {start_step}->{total} | setup {time.perf_counter() - t_setup:.1f}s | out {out}",
     )
+    if total < cfg.optim.warmup_steps:
+        _say(
+            dist_,
+            f"[mvreg.train] warning: --steps {total} is below the {cfg.optim.warmup_steps} warm-up steps "
+            f"(optim.warmup_steps): the learning rate never reaches its peak {cfg.optim.lr:g}",
+        )
     if start_step == 0 and not history:
         t_val = time.perf_counter()
         metrics = validate(model, scene, cfg, val, dist_)

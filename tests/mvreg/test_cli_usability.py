@@ -250,3 +250,67 @@ def test_evaluate_writes_its_tables_under_an_ascii_locale(tmp_path):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, encoding="utf-8", errors="replace")
     assert proc.returncode == 0, proc.stderr
     assert "±" in (out / "tables.md").read_text(encoding="utf-8")
+
+
+def test_help_says_each_default_once_and_none_for_required_options():
+    import re
+
+    from mvreg.train import cli as TC
+
+    for parser in (TC.build_parser(), R.build_parser(), E.build_parser(), S.build_parser()):
+        text = re.sub(r"\s+", " ", parser.format_help())
+        assert "(default: None)" not in text, parser.prog
+        for action in parser._actions:
+            if not action.option_strings or not action.help:
+                continue
+            help_text = parser._get_formatter()._expand_help(action)
+            assert help_text.lower().count("default") <= 1, (parser.prog, action.option_strings, help_text)
+            if action.required:
+                assert "default" not in help_text.lower(), (parser.prog, action.option_strings)
+    out = re.sub(r"\s+", " ", S.build_parser().format_help())
+    assert "(default: 2)" in out  # --views: a real default, said once
+
+
+def test_small_things_a_new_user_trips_on(tmp_path, capsys, monkeypatch):
+    import runpy
+    import sys
+
+    import nibabel as nib
+    import numpy as np
+
+    from mvreg.data import load_ct
+    from mvreg.preprocess import check_image, load_image
+    from mvreg.train import cli as TC
+
+    bad = tmp_path / "view0.npy"
+    bad.write_bytes(b"\x93NUMPY garbage, not an array")
+    with pytest.raises(ValueError, match="not a valid NumPy array") as exc:
+        load_image(bad)
+    assert "pickle" not in str(exc.value)
+    flat = tmp_path / "flat.npy"
+    np.save(flat, np.full((8, 8), 7.0, np.float32))
+    with pytest.raises(ValueError, match=r"image .*flat\.npy is constant \(7\)"):
+        load_image(flat)
+    x = torch.rand(2, 2, 1, 8, 8)
+    x[1, 0] = 3.0
+    with pytest.raises(ValueError, match=r"X-ray \(1, 0, 0\) of \(2, 2, 1\) is constant"):
+        check_image(x, "X-ray")
+    # a CT in mu (1/mm) instead of HU loads, with a warning
+    mu = np.zeros((8, 8, 8), np.float32)
+    mu[2:6, 2:6, 2:6] = 0.02
+    nib.save(nib.Nifti1Image(mu, np.eye(4)), str(tmp_path / "mu.nii.gz"))
+    capsys.readouterr()
+    load_ct(tmp_path / "mu.nii.gz")
+    assert "does not look like HU" in capsys.readouterr().err
+    hu = np.where(mu > 0, 400.0, -1000.0).astype(np.float32)
+    nib.save(nib.Nifti1Image(hu, np.eye(4)), str(tmp_path / "hu.nii.gz"))
+    load_ct(tmp_path / "hu.nii.gz")
+    assert "HU" not in capsys.readouterr().err
+    # python -m mvreg says what it starts
+    monkeypatch.setattr(TC, "main", lambda argv=None: 0)
+    monkeypatch.setattr(sys, "argv", ["mvreg"])
+    with pytest.raises(SystemExit) as done:
+        runpy.run_module("mvreg", run_name="__main__")
+    assert done.value.code == 0
+    err = capsys.readouterr().err
+    assert "python -m mvreg is python -m mvreg.train" in err and "800 steps" in err and "--help" in err

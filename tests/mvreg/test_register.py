@@ -173,7 +173,12 @@ def test_exp_step_and_the_analytic_tangent_gradient():
 def test_register_recovers_known_poses(problem, sim, schedule):
     scene, vol, _eps, T, targets, T0, _ = problem
     pm = R.PoseModel.independent(T0, R._volume_box(scene.hu.shape, scene.affine)[0])
-    cfg = R.RegisterConfig(iterations=120, similarity=sim, schedule=schedule, patch_size=7)
+    # At a constant learning rate Adam ends in a limit cycle of a few mm around the optimum, and which point of
+    # it the last iterate lands on follows the last bits of the float64 pose algebra (MKL's CPU-specific code
+    # paths): the best-similarity iterate is the well-posed answer there, the last one after a decaying schedule.
+    cfg = R.RegisterConfig(
+        iterations=120, similarity=sim, schedule=schedule, patch_size=7, return_best=schedule == "none"
+    )
     res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
     before = M.mtre_3d(T, T0, scene.points)
     after = M.mtre_3d(T, res.T_world_from_cam, scene.points)
@@ -192,6 +197,22 @@ def test_register_recovers_known_poses(problem, sim, schedule):
         and len(doc["trajectory"]["similarity"]) == 120
     )
     json.dumps(doc)
+
+
+def test_recovery_does_not_depend_on_the_cpus_floating_point_path():
+    """The recovery test again under MKL's vendor-neutral code path (what MKL runs on AMD CPUs) and torch's
+    scalar (non-SIMD) kernels, one thread: the other CPUs' rounding, forced on this one."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "1"}
+    test = f"{__file__}::test_register_recovers_known_poses"
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", test]
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "2 passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-2000:]
 
 
 def test_coarse_to_fine_and_plateau_stop(problem):
@@ -791,3 +812,35 @@ def test_fit_bone_removes_the_bias_of_a_wrong_bone_contrast():
         )  # fmt: skip
     with pytest.raises(ValueError, match="fit_bone_range"):
         R.RegisterConfig(fit_bone_range=(1.2, 2.0))
+
+
+def test_implausible_registrations_are_warnings_not_ok(problem):
+    """A pose that moved the CT far from its start, or pushed it out of the field, is a "warning" with its
+    reason even when its similarity rose; the clean recovery stays "ok"."""
+    from mvreg.register.checks import field_fraction, warn_implausible
+
+    scene, vol, _eps, T, targets, T0, center = problem
+    shape, affine, det = tuple(scene.hu.shape), scene.affine, scene.detector
+    f = field_fraction(T, shape, affine, det)  # the 360 mm phantom, magnified, overfills the 279 mm detector
+    assert ((f > 0.1) & (f < 0.5)).all(), f
+    far = T.clone()
+    far[..., :3, 3] += 600.0 * T[..., :3, 0]  # 600 mm along the camera's columns: the CT leaves the detector
+    assert (field_fraction(far, shape, affine, det) < 0.5 * f).all()
+    status, reasons = [["ok", "failed"], ["ok", "ok"]], [["", "the DRR is empty"], ["", ""]]
+    cfg = R.RegisterConfig()
+    ends = torch.stack([far[0], T[1]])
+    warn_implausible(status, reasons, T, ends, shape, affine, det, cfg)
+    assert status == [["warning", "failed"], ["ok", "ok"]] and reasons[0][1] == "the DRR is empty"
+    assert "moved the CT 600 mm" in reasons[0][0] and "left most of the field" in reasons[0][0]
+    off = R.RegisterConfig(max_move_mm=0, min_field_fraction=0)
+    status = [["ok", "ok"], ["ok", "ok"]]
+    warn_implausible(status, [["", ""], ["", ""]], T, ends, shape, affine, det, off)
+    assert status == [["ok", "ok"]] * 2
+    with pytest.raises(ValueError, match="max_move_mm"):
+        R.RegisterConfig(max_move_mm=-1)
+    # end to end: a bound below the ~12 mm the views move makes each a warning that names the move
+    pm = R.PoseModel.independent(T0, center)
+    res = R.register(vol, scene.affine, det, targets, pm, R.RegisterConfig(iterations=20, max_move_mm=2.0))
+    assert all(s == "warning" for row in res.status for s in row), res.status
+    assert all("moved the CT" in r for row in res.reasons for r in row)
+    assert res.group_json(0)["status"] == "warning"

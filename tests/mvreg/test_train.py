@@ -271,3 +271,10 @@ def test_train_on_cuda_with_amp(tmp_path):
     assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
     rows = _rows(tmp_path / "gpu" / "val.csv")
     assert [int(r["step"]) for r in rows] == [0, 2, 3]
+
+
+def test_steps_below_the_warmup_warn(tmp_path, capsys):
+    train(_cfg(tmp_path / "w", steps=2, extra=("--set", "optim.warmup_steps=5")))
+    assert "--steps 2 is below the 5 warm-up steps" in capsys.readouterr().out
+    train(_cfg(tmp_path / "ok", steps=2))
+    assert "warm-up" not in capsys.readouterr().out

@@ -1,0 +1,86 @@
+"""Plausibility warnings for registered views whose similarity looks fine: what a user cannot see from the
+similarity alone. A view that did not fail gets ``status = "warning"`` and the reasons when its pose moved the
+CT further from the initial pose than the prior allows (``RegisterConfig.max_move_mm``), or when the CT left
+most of the detector's field (less than ``min_field_fraction`` of the share of the CT that projected onto it at
+the start)."""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["field_fraction", "warn_implausible"]
+
+
+def _ct_grid(shape, affine, n: int = 5) -> torch.Tensor:
+    """``(n³, 3)`` world points (mm) on a regular grid spanning the CT's voxel box."""
+    affine = torch.as_tensor(affine, dtype=torch.float64).cpu()
+    axes = [torch.linspace(-0.5, s - 0.5, n, dtype=torch.float64) for s in shape]
+    idx = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return idx @ affine[:3, :3].T + affine[:3, 3]
+
+
+def field_fraction(T: torch.Tensor, shape, affine, detector) -> torch.Tensor:
+    """The share of the CT (a 5³ grid over its box) that projects onto the detector, in front of the source.
+
+    Args:
+        T: ``(..., 4, 4)`` ``T_world_from_cam`` (mm). shape: the CT's ``(X, Y, Z)``; affine: ``(4, 4)`` voxel →
+            world (mm); detector: a ``warp_drr.Detector``.
+
+    Returns:
+        ``(...)`` float64 fractions in [0, 1].
+    """
+    p = _ct_grid(tuple(shape), affine)
+    T = T.double().cpu()
+    R, s = T[..., :3, :3], T[..., :3, 3]
+    cam = torch.einsum("...ji,...pj->...pi", R, p - s[..., None, :])  # Rᵀ (p − s)
+    K = detector.K.double().cpu()
+    z = cam[..., 2]
+    uvw = cam @ K.T
+    uv = uvw[..., :2] / uvw[..., 2:].clamp_min(1e-9)
+    inside = (
+        (z > 1e-6)
+        & (uv[..., 0] >= -0.5)
+        & (uv[..., 0] <= detector.width - 0.5)
+        & (uv[..., 1] >= -0.5)
+        & (uv[..., 1] <= detector.height - 0.5)
+    )
+    return inside.double().mean(-1)
+
+
+def _moved_mm(T0: torch.Tensor, T1: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """``(...)`` mean distance (mm) by which the change from pose ``T0`` to ``T1`` moves ``points`` ``(P, 3)``
+    in the camera frame (the mTRE between the two poses)."""
+    from ..metrics import mtre_3d
+
+    return mtre_3d(T0.double().cpu(), T1.double().cpu(), points.double().cpu())
+
+
+def warn_implausible(status, reasons, T_initial, T_end, shape, affine, detector, cfg) -> None:
+    """Turn ``"ok"`` views into ``"warning"`` (in place) with their reasons: ``status`` / ``reasons`` per group,
+    per view; ``T_initial``, ``T_end`` ``(G, N, 4, 4)`` (mm); the CT's ``shape`` and ``affine``; ``cfg`` a
+    :class:`RegisterConfig` (``max_move_mm``, ``min_field_fraction``; 0 turns a check off)."""
+    from ..metrics import box_points
+
+    moved = _moved_mm(T_initial, T_end, box_points(tuple(shape), affine))
+    f0 = field_fraction(T_initial, shape, affine, detector)
+    f1 = field_fraction(T_end, shape, affine, detector)
+    for g, row in enumerate(status):
+        for i, st in enumerate(row):
+            if st != "ok":
+                continue
+            why = []
+            m = float(moved[g, i])
+            if cfg.max_move_mm and m > cfg.max_move_mm:
+                why.append(
+                    f"the pose moved the CT {m:.0f} mm from the initial pose (more than max_move_mm = "
+                    f"{cfg.max_move_mm:g}): the similarity may have found another structure"
+                )
+            a, b = float(f0[g, i]), float(f1[g, i])
+            if cfg.min_field_fraction and b < cfg.min_field_fraction * a:
+                why.append(
+                    f"the CT left most of the field: {100 * b:.0f} % of it projects onto the detector, "
+                    f"{100 * a:.0f} % did at the start"
+                )
+            if why:
+                row[i] = "warning"
+                reasons[g][i] = "; ".join(why)
