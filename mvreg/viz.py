@@ -14,7 +14,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["CYAN", "ORANGE", "edge_map", "edge_overlay", "registration_figures", "require_matplotlib"]
+__all__ = [
+    "CYAN",
+    "ORANGE",
+    "edge_map",
+    "edge_overlay",
+    "overlay_sheet",
+    "registration_figures",
+    "require_matplotlib",
+]
 
 #: The paper's colours: true pose cyan, estimated pose orange, their overlap light aquamarine.
 CYAN = (0.0, 1.0, 1.0)
@@ -121,3 +129,21 @@ def registration_figures(out_dir, scene, detector, images, result, truth=None, n
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def overlay_sheet(path, panels, columns: int) -> Path:
+    """One PNG of edge overlays (the paper's Fig. 1 style), ``columns`` per row: ``panels`` a list of
+    ``(title, xray (H, W), drr_est (H, W), drr_true (H, W))``. Raises ``ImportError`` without matplotlib."""
+    plt = require_matplotlib()
+    path = Path(path)
+    rows = max(1, -(-len(panels) // columns))
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.4 * rows), squeeze=False)
+    for k, ax in enumerate(axes.flat):
+        ax.set_axis_off()
+        if k < len(panels):
+            title, xray, est, true = panels[k]
+            ax.imshow(edge_overlay(xray, est, true))
+            ax.set_title(title, fontsize=7)
+    _save_atomic(fig, path)
+    plt.close(fig)
+    return path

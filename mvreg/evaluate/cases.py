@@ -192,6 +192,7 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
+                        "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                     }
                 )
         counted = int(case.counted.sum())

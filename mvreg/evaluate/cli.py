@@ -144,7 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
     o = p.add_argument_group("output")
     o.add_argument("--out", default="runs/evaluate", metavar="DIR", help="results.json and tables.md go here")
     o.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together in one batch")
-    o.add_argument("--figures", action="store_true", help="box plot and overlays (needs matplotlib)")
+    o.add_argument(
+        "--figures",
+        action="store_true",
+        help="mtre_boxplot.png and, per method, overlays_<method>.png: the DRR edges at the estimated (orange) "
+        "and true (cyan) poses over the X-ray for the worst and best fine registrations (needs matplotlib)",
+    )
     o.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     o.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     o.add_argument(
@@ -333,6 +338,35 @@ def _figures(out: Path, summary, records) -> None:
     plt.close(fig)
 
 
+def _overlays(out: Path, records, cases, k: int = 3) -> list[Path]:
+    """Per method, ``overlays_<method>.png``: the ``k`` worst (top row) and ``k`` best (bottom row) counted fine
+    registrations by 3D mTRE, each its X-ray with the DRR edges at the estimated and true poses."""
+    import warp_drr
+
+    from ..viz import overlay_sheet
+
+    by_label = {c.label: c for c in cases}
+    paths = []
+    for method in dict.fromkeys(r["method"] for r in records):
+        rows = [r for r in records if r["method"] == method and r["stage"] == "fine" and r["counted"]]
+        rows.sort(key=lambda r: r["mtre_3d_mm"])
+        picked = list(reversed(rows[-k:])) + [r for r in rows[:k] if r not in rows[-k:]]
+        panels = []
+        for r in picked:
+            case = by_label[r["ct"]]
+            volume = case.scene.contrast(2.5)
+            drr = warp_drr.DRR(volume, case.scene.affine, case.detector, check=False)
+            T = torch.stack([torch.tensor(r["T_world_from_cam"]), case.T_true[r["pair"], r["view"]].cpu()])
+            with torch.no_grad():
+                est, true = drr(T.to(volume.device).float())[:, 0].cpu()
+            xray = case.images[r["pair"], r["view"], 0].cpu()
+            panels.append((f"{r['image']}: {r['mtre_3d_mm']:.1f} mm ({r['status']})", xray, est, true))
+        if panels:
+            name = "".join(ch if ch.isalnum() else "_" for ch in method)
+            paths.append(overlay_sheet(out / f"overlays_{name}.png", panels, columns=min(k, len(panels))))
+    return paths
+
+
 def run(args) -> dict[str, Any]:
     from .._cli import parse_device as _device
 
@@ -410,6 +444,7 @@ def run(args) -> dict[str, Any]:
     if args.figures:
         try:
             _figures(out, summary, records)
+            _overlays(out, records, cases)
         except ImportError as exc:
             print(f"mvreg.evaluate: figures skipped: {exc}", file=sys.stderr)
     return doc

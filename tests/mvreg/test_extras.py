@@ -51,6 +51,8 @@ def test_register_and_evaluate_figures(sim, tmp_path):
     assert E.main(["--init-noise", "1,5", "--pairs", "2", "--size", "24", "--phantom-shape", "24",
                    "--iterations", "2", "--device", "cpu", "--out", str(out), "--figures"]) == 0  # fmt: skip
     assert (out / "mtre_boxplot.png").stat().st_size > 1000
+    # the overlays --help promises: worst and best cases, DRR edges over the X-ray
+    assert (out / "overlays_perturbed_truth.png").stat().st_size > 1000
 
 
 def test_dicom_xray_with_geometry_tags(tmp_path):
