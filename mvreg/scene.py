@@ -7,7 +7,7 @@ predicted and cross-view poses — see the same contrast.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -153,6 +153,8 @@ class Scene:
     contrast: ContrastVolume
     view_refs: torch.Tensor | None = None
     world: str = "RAS"
+    # the volume set_contrast renders: one tensor reused for every batch (see set_contrast)
+    _contrast_buffer: torch.Tensor | None = field(default=None, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:
@@ -162,7 +164,18 @@ class Scene:
         """Render with this bone multiplier from now on."""
         # The volume is computed from the validated HU volume by finite operations, so it skips the finiteness
         # scan, which would synchronise the host with the GPU on every batch.
-        self.drr.set_volume(self.contrast(bone_multiplier), check=False)
+        volume = self.contrast(bone_multiplier)
+        buf = self._contrast_buffer
+        if buf is None or buf.shape != volume.shape or buf.dtype != volume.dtype or buf.device != volume.device:
+            self._contrast_buffer = buf = volume
+        else:
+            # Written into the same tensor every batch: the renderer caches a kernel argument per tensor
+            # address, and each cached argument keeps its tensor alive, so a fresh volume per batch stayed
+            # resident (a CT-sized allocation per step, ~140 MB for 512 x 512 x 133, until the cache filled).
+            buf.copy_(volume)
+            del volume
+        if self.drr.volume is not buf:
+            self.drr.set_volume(buf, check=False)
 
     @property
     def n_fixed_views(self) -> int | None:

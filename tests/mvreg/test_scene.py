@@ -88,3 +88,35 @@ def test_scene_contrast_changes_the_render():
     assert (a - b).abs().max() > 1e-3
     ref_t = sampling.pa_reference((32, 32, 32), scene.affine, sod=760.0)
     torch.testing.assert_close(scene.T_world_from_iso, ref_t[0])
+
+
+def test_a_new_bone_contrast_per_batch_does_not_keep_old_volumes_alive():
+    """Training sets a new contrast every step; the renderer caches a kernel argument per tensor address and the
+    cached argument holds its tensor, so a fresh CT-sized volume per step stayed resident (the memory growth of
+    a 512 x 512 x 133 CT). The contrast is now written into one tensor: live volume storages stay constant."""
+    import gc
+
+    scene = _scene()
+    n = scene.hu.numel()
+
+    def live_volumes():
+        import warnings
+
+        gc.collect()
+        with warnings.catch_warnings():  # isinstance on deprecated torch module attributes warns
+            warnings.simplefilter("ignore", FutureWarning)
+            return {
+                t.untyped_storage().data_ptr()
+                for t in gc.get_objects()
+                if isinstance(t, torch.Tensor) and t.dtype == torch.float32 and t.numel() == n
+            }
+
+    T = scene.poses(torch.zeros(2, 6, dtype=torch.float64)).float()
+    counts = []
+    for m in (1.0, 2.0, 3.0, 4.0, 5.0):
+        scene.set_contrast(m)
+        pose = T.clone().requires_grad_(True)
+        scene.drr(pose).sum().backward()
+        counts.append(len(live_volumes()))
+    assert counts[-1] == counts[1], counts
+    torch.testing.assert_close(scene.drr.volume, scene.contrast(5.0))  # the buffer holds the latest contrast
