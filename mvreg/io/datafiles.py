@@ -14,8 +14,11 @@ from typing import Any
 __all__ = ["DATA_KEYS", "fingerprint", "record_data_files", "resolve_data_files"]
 
 # cfg.data fields that name files, with the option that overrides each and how errors name them.
-DATA_KEYS = {"volume": ("--volume", "CT volume"), "landmarks": ("--landmarks", "landmarks file"),
-             "mask": ("--mask", "structure mask")}
+DATA_KEYS = {
+    "volume": ("--volume", "CT volume"),
+    "landmarks": ("--landmarks", "landmarks file"),
+    "mask": ("--mask", "structure mask"),
+}
 
 # Files above this are fingerprinted by their size and first and last _PART bytes (a DeepFluoro HDF5 file is
 # GBs): enough to tell one CT from another, without reading gigabytes on every load.
@@ -65,7 +68,12 @@ def record_data_files(data_cfg, out_dir) -> dict[str, dict[str, Any]]:
             rel = os.path.relpath(absolute, out)
         except ValueError:  # another drive (Windows): no relative path
             rel = None
-        rec[key] = {"typed": str(typed), "path": str(absolute), "relative": rel, "fingerprint": fingerprint(absolute)}
+        rec[key] = {
+            "typed": str(typed),
+            "path": str(absolute),
+            "relative": rel,
+            "fingerprint": fingerprint(absolute),
+        }
     return rec
 
 
@@ -102,7 +110,10 @@ def resolve_data_files(cfg, reference: dict, ckpt_path, overrides: dict | None =
         if typed is None:
             continue
         if rec is None:
-            candidates = [Path(typed)] if Path(typed).is_absolute() else [Path(os.path.normpath(folder / typed)), Path(typed)]
+            if Path(typed).is_absolute():
+                candidates = [Path(typed)]
+            else:
+                candidates = [Path(os.path.normpath(folder / typed)), Path(typed)]
             found = next((c for c in candidates if c.exists()), None)
             if found is None:
                 tried = ", ".join(str(c) for c in candidates)

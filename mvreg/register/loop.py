@@ -81,7 +81,7 @@ class RegistrationResult:
                     "similarity_per_run": self.restarts["similarity"][:, g, i].tolist(),
                 }
         return {
-            "status": "failed" if "failed" in self.status[g] else "warning" if "warning" in self.status[g] else "ok",
+            "status": next((s for s in ("failed", "warning") if s in self.status[g]), "ok"),
             "iterations": self.iterations[g],
             "time_s": self.time_s,
             "setup_s": self.setup_s,

@@ -60,7 +60,9 @@ def register(
     kw = {"method": method, "progress": progress, "bone": bone}
     first = register_once(volume, affine, detector, targets, model, cfg, **kw)
     res = first if cfg.restarts == 0 else _restart(first, volume, affine, detector, targets, model, cfg, kw)
-    warn_implausible(res.status, res.reasons, res.T_initial, res.T_world_from_cam, volume.shape, affine, detector, cfg)
+    warn_implausible(
+        res.status, res.reasons, res.T_initial, res.T_world_from_cam, volume.shape, affine, detector, cfg
+    )
     return res
 
 
