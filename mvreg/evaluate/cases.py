@@ -42,6 +42,8 @@ def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConf
         bone_multiplier=reg_cfg.bone_multiplier,
         return_best=reg_cfg.return_best,
         trajectory_every=reg_cfg.trajectory_every,
+        max_move_mm=reg_cfg.max_move_mm,
+        min_field_fraction=reg_cfg.min_field_fraction,
     )
 
 
@@ -190,6 +192,7 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
+                        "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                     }
                 )
         counted = int(case.counted.sum())

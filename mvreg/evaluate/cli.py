@@ -15,10 +15,11 @@ from typing import Any
 
 import torch
 
-from .._cli import Progress, parse_and_run
+from .._cli import HelpFormatter, Progress, parse_and_run
 from ..degrade import Degradation
 from ..io.atomic import write_json_atomic, write_text_atomic
 from ..io.checkpoints import load_checkpoint
+from ..io.datafiles import resolve_data_files
 from ..io.files import detector_from_dict
 from ..register import (
     check_ct,
@@ -53,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Evaluate coarse (regressor) and fine registration on random same-CT pairs of simulated X-rays (or "
             "DeepFluoro's real ones) and write Markdown / JSON tables shaped like the paper's Tables I and II."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     m = p.add_argument_group("methods")
     m.add_argument("--cross", nargs="+", metavar="PT", help="cross-view checkpoints (model.pt), one per CT")
@@ -97,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument(
         "--specimens", metavar="LIST", help="with --deepfluoro and --init-noise: specimens, e.g. 1,2,3"
     )
+    d.add_argument(
+        "--volume",
+        nargs="+",
+        metavar="PATH",
+        help="the checkpoints' CTs found elsewhere, one per CT (default: the paths the checkpoints record, or "
+        "the same paths relative to their folders)",
+    )
+    d.add_argument("--landmarks", nargs="+", metavar="PATH", help="the checkpoints' landmarks files, one per CT")
     d.add_argument("--phantom-seeds", default="0", help="without checkpoints: phantom CTs, e.g. 0,1,2")
     d.add_argument(
         "--phantom-shape", type=int, default=64, help="without checkpoints: phantom voxels per side"
@@ -135,7 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
     o = p.add_argument_group("output")
     o.add_argument("--out", default="runs/evaluate", metavar="DIR", help="results.json and tables.md go here")
     o.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together in one batch")
-    o.add_argument("--figures", action="store_true", help="box plot and overlays (needs matplotlib)")
+    o.add_argument(
+        "--figures",
+        action="store_true",
+        help="mtre_boxplot.png and, per method, overlays_<method>.png: the DRR edges at the estimated (orange) "
+        "and true (cyan) poses over the X-ray for the worst and best fine registrations (needs matplotlib)",
+    )
     o.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     o.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     o.add_argument(
@@ -216,14 +230,31 @@ def _cases(args, device) -> list[_Case]:
                 entries.append((cfg.validate(), {"perturbed truth": None}))
     else:
         n = max(len(cross), len(single), len(diffpose))
+        for opt, values in (("--volume", args.volume), ("--landmarks", args.landmarks)):
+            if values is not None and len(values) != n:
+                raise ValueError(f"{opt} takes one path per CT: {n} checkpoint(s) per method, {len(values)} paths")
         for k in range(n):
             methods = {}
-            if diffpose:
-                methods[DIFFPOSE_METHOD] = load_checkpoint(diffpose[k])
-            if single:
-                methods[ABLATION_METHOD] = load_checkpoint(single[k])
-            if cross:
-                methods["cross-view"] = load_checkpoint(cross[k])
+            for method, paths in ((DIFFPOSE_METHOD, diffpose), (ABLATION_METHOD, single), ("cross-view", cross)):
+                if not paths:
+                    continue
+                ck = load_checkpoint(paths[k], resolve=False)
+                volume = args.volume[k] if args.volume else None
+                if volume is None and args.deepfluoro and str(ck["config"].data.volume or "").lower().endswith(
+                    (".h5", ".hdf5")
+                ):
+                    volume = args.deepfluoro
+                resolve_data_files(
+                    ck["config"],
+                    ck["reference"],
+                    ck["path"],
+                    {
+                        "volume": volume,
+                        "landmarks": args.landmarks[k] if args.landmarks else None,
+                        "mask": args.mask,
+                    },
+                )
+                methods[method] = ck
             ref = next(iter(methods.values()))
             cfg = C.from_dict(C.to_dict(ref["config"]))
             if args.deepfluoro and str(cfg.data.volume or "").lower().endswith((".h5", ".hdf5")):
@@ -307,6 +338,35 @@ def _figures(out: Path, summary, records) -> None:
     plt.close(fig)
 
 
+def _overlays(out: Path, records, cases, k: int = 3) -> list[Path]:
+    """Per method, ``overlays_<method>.png``: the ``k`` worst (top row) and ``k`` best (bottom row) counted fine
+    registrations by 3D mTRE, each its X-ray with the DRR edges at the estimated and true poses."""
+    import warp_drr
+
+    from ..viz import overlay_sheet
+
+    by_label = {c.label: c for c in cases}
+    paths = []
+    for method in dict.fromkeys(r["method"] for r in records):
+        rows = [r for r in records if r["method"] == method and r["stage"] == "fine" and r["counted"]]
+        rows.sort(key=lambda r: r["mtre_3d_mm"])
+        picked = list(reversed(rows[-k:])) + [r for r in rows[:k] if r not in rows[-k:]]
+        panels = []
+        for r in picked:
+            case = by_label[r["ct"]]
+            volume = case.scene.contrast(2.5)
+            drr = warp_drr.DRR(volume, case.scene.affine, case.detector, check=False)
+            T = torch.stack([torch.tensor(r["T_world_from_cam"]), case.T_true[r["pair"], r["view"]].cpu()])
+            with torch.no_grad():
+                est, true = drr(T.to(volume.device).float())[:, 0].cpu()
+            xray = case.images[r["pair"], r["view"], 0].cpu()
+            panels.append((f"{r['image']}: {r['mtre_3d_mm']:.1f} mm ({r['status']})", xray, est, true))
+        if panels:
+            name = "".join(ch if ch.isalnum() else "_" for ch in method)
+            paths.append(overlay_sheet(out / f"overlays_{name}.png", panels, columns=min(k, len(panels))))
+    return paths
+
+
 def run(args) -> dict[str, Any]:
     from .._cli import parse_device as _device
 
@@ -384,6 +444,7 @@ def run(args) -> dict[str, Any]:
     if args.figures:
         try:
             _figures(out, summary, records)
+            _overlays(out, records, cases)
         except ImportError as exc:
             print(f"mvreg.evaluate: figures skipped: {exc}", file=sys.stderr)
     return doc

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from ..degrade import Degradation, degrade
+from .._cli import HelpFormatter
 from ..io.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
 from ..io.files import detector_dict
 
@@ -22,13 +23,22 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m mvreg.simulate",
         description="Simulate degraded X-rays of a CT at sampled poses (the training distribution), and write "
         "the images, their detector and the true poses for python -m mvreg.register.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument(
         "--checkpoint",
         metavar="PT",
         help="take the CT, detector and pose distribution from a mvreg.train checkpoint (default: the phantom)",
+    )
+    p.add_argument(
+        "--volume",
+        metavar="PATH",
+        help="with --checkpoint: the CT it was trained on, found elsewhere (default: the path the checkpoint "
+        "records, or the same path relative to the checkpoint's folder)",
+    )
+    p.add_argument(
+        "--landmarks", metavar="PATH", help="with --checkpoint: its landmarks file, found elsewhere"
     )
     p.add_argument("--size", type=int, default=64, help="detector pixels per side (without --checkpoint)")
     p.add_argument(
@@ -59,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
 
         device = parse_device(args.device)
         if args.checkpoint:
-            cfg = load_checkpoint(args.checkpoint)["config"]
+            cfg = load_checkpoint(args.checkpoint, volume=args.volume, landmarks=args.landmarks)["config"]
+        elif args.volume is not None or args.landmarks is not None:
+            raise ValueError("--volume and --landmarks point a --checkpoint at its files: give --checkpoint too")
         else:
             cfg = C.preset("cpu")
             cfg.detector.size = args.size
