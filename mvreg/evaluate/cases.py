@@ -42,6 +42,7 @@ def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConf
         bone_multiplier=reg_cfg.bone_multiplier,
         return_best=reg_cfg.return_best,
         trajectory_every=reg_cfg.trajectory_every,
+        engine=reg_cfg.engine,
     )
 
 

@@ -48,6 +48,11 @@ class RegisterConfig:
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
         trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
+        engine: what runs the iterations — ``"loop"`` (the host drives every operation), ``"static"`` (one
+            whole iteration as one function on tensors allocated once, called eagerly), ``"graph"`` (that
+            iteration captured as a CUDA graph and replayed; CUDA only; falls back to ``"static"`` with a logged
+            warning when capture fails) or ``"auto"`` (``"graph"`` on CUDA, ``"loop"`` on CPU). The results
+            agree to float32 rounding.
     """
 
     iterations: int = 500
@@ -80,6 +85,7 @@ class RegisterConfig:
     fail_drop: float = 0.0
     check_every: int = 50
     trajectory_every: int = 1
+    engine: str = "auto"
 
     def __post_init__(self):
         self.scales = tuple(int(s) for s in self.scales)
@@ -130,6 +136,8 @@ class RegisterConfig:
         for name in ("step_size", "plateau_patience", "max_plateaus", "check_every", "trajectory_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.engine not in ("auto", "loop", "static", "graph"):
+            raise ValueError(f"engine must be one of auto, loop, static, graph; got {self.engine!r}")
         if not (0 < self.step_gamma <= 1 and 0 < self.plateau_factor < 1):
             raise ValueError("step_gamma must be in (0, 1] and plateau_factor in (0, 1)")
 

@@ -11,6 +11,7 @@ import torch
 
 from ..preprocess import border_mask, check_image, resize, resize_detector
 from .config import RegisterConfig
+from .graph import _StaticLevel, resolve_engine
 from .optim import _LocalSteps, _TiedSteps, adam_update
 from .similarity import bone_fit, similarity_target, view_weights
 
@@ -35,6 +36,11 @@ class RegistrationResult:
             first, from the given starts) and the run each returned pose comes from.
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
+        engine: what ran the iterations (``cfg.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
+            ``"static (CUDA graph capture failed: ...)"``; several scales that ran differently are listed.
+        engine_timing: ``None`` for ``"loop"``; else ``{"capture_s", "launch_s", "device_s",
+            "iterations_launched"}``: warm-up and capture (s), host time issuing the iterations without
+            synchronising (s), their device time by CUDA events (s; ``None`` on CPU) and how many were issued.
     """
 
     T_world_from_cam: torch.Tensor
@@ -50,6 +56,8 @@ class RegistrationResult:
     trajectory: dict[str, torch.Tensor] = field(repr=False)
     restarts: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     bone_factor: torch.Tensor | None = None
+    engine: str = "loop"
+    engine_timing: dict | None = field(default=None, repr=False)
 
     def group_json(self, g: int, names=None) -> dict[str, Any]:
         """One group's result as JSON-ready data (poses as nested lists, mm)."""
@@ -251,75 +259,41 @@ def register_once(
     t0 = time.perf_counter()
     global_it = 0
     total_its = sum(n for *_, n, _ in levels)
+    engine = resolve_engine(cfg.engine, device)
+    ran = []  # what each scale's iterations ran as
+    timing = {"capture_s": 0.0, "launch_s": 0.0, "device_s": None, "iterations_launched": 0}
     for level, (drr, sim_fn, n_it, factor) in enumerate(levels):
-        # Every scale starts a fresh optimiser (moments, schedule, plateau counters), as xvr does.
-        m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
-        v = torch.zeros_like(m)
-        lr_scale = torch.ones(G, dtype=torch.float64, device=device)
-        plateau_best = torch.full((G,), float("inf"), device=device)
-        plateau_bad = torch.zeros(G, device=device)
-        plateaus = torch.zeros(G, device=device)
-        best_score = torch.full((G, rows), -float("inf"), device=device)
-        best_state = steps.state.clone()
-        for it in range(n_it):
-            T, leaf = steps.poses()
-            sim, _ = similarity(drr, sim_fn, T)
-            weights = view_weights(sim.detach(), cfg.weighting, cfg.worst_weight)
-            loss_g = (weights * (1 - sim)).sum(1)
-            grad = steps.grad(loss_g.sum(), leaf)
-            with torch.no_grad():
-                s = sim.detach()
-                score = s if rows == N else s.mean(1, keepdim=True)
-                better = (score > best_score) & active[:, None]
-                best_score = torch.where(better, score, best_score)
-                mask = better.view(G, rows, *([1] * (steps.state.ndim - 2)))
-                best_state = torch.where(mask, steps.state, best_state)
-                factor_it = lr_scale
-                if cfg.schedule == "step":
-                    factor_it = lr_scale * cfg.step_gamma ** (it // cfg.step_size)
-                delta = torch.zeros_like(m)
-                adam_update(
-                    delta,
-                    grad.double(),
-                    m,
-                    v,
-                    it + 1,
-                    lr * factor_it.view(G, 1, 1),
-                    active=active.view(G, 1, 1),
-                )
-                steps.apply(delta)  # delta = −lr · m̂ / (√v̂ + eps): the descent step
-                done_its += active.long()
-                if cfg.schedule == "plateau":
-                    lv = loss_g.detach()
-                    improved = lv < plateau_best - cfg.plateau_threshold * plateau_best.abs().clamp_max(1e30)
-                    plateau_best = torch.where(improved & active, lv, plateau_best)
-                    plateau_bad = torch.where(
-                        improved | ~active, torch.zeros_like(plateau_bad), plateau_bad + 1
-                    )
-                    hit = plateau_bad > cfg.plateau_patience
-                    lr_scale = torch.where(hit, lr_scale * cfg.plateau_factor, lr_scale)
-                    plateaus = plateaus + hit.float()
-                    plateau_bad = torch.where(hit, torch.zeros_like(plateau_bad), plateau_bad)
-                    active = active & (plateaus < cfg.max_plateaus)
-                sims.append(s)
-                lr_log.append(factor_it)
+        if engine != "loop":
+            prog = _StaticLevel(
+                steps, lambda T, d=drr, f=sim_fn: similarity(d, f, T)[0], cfg, lr, n_it, G, N, active, done_its
+            )
+            ran.append(prog.run(engine))
+            n_exec = prog.executed()
+            timing["capture_s"] += prog.capture_s
+            timing["launch_s"] += prog.launch_s
+            timing["iterations_launched"] += n_it
+            if device.type == "cuda":
+                timing["device_s"] = (timing["device_s"] or 0.0) + prog.device_s()
+            steps.state = prog.state
+            active, done_its, best_score, best_state = prog.active, prog.done_its, prog.best_score, prog.best_state
+            sims += list(prog.sim_log[:n_exec])
+            lr_log += list(prog.lr_log[:n_exec])
+            for k in range(n_exec):
                 its.append(global_it)
                 scale_log.append(factor)
                 if global_it % cfg.trajectory_every == 0:
-                    pose_log.append(T.detach())
+                    pose_log.append(prog.pose_log[k])
                     pose_its.append(global_it)
-            global_it += 1
-            if progress is not None:
-                progress(global_it, total_its, s)
-            if (it + 1) % cfg.check_every == 0 or it == n_it - 1:
-                finite = torch.isfinite(steps.state).flatten(1).all(1)
-                if not bool(finite.all()):
-                    # a diverged group: back to its best iterate, and stop it
-                    keep = finite.view(G, *([1] * (steps.state.ndim - 1)))
-                    steps.state = torch.where(keep, steps.state, best_state)
-                    active = active & finite
-                if not bool(active.any()):
-                    break
+                global_it += 1
+            if progress is not None and n_exec:
+                progress(global_it, total_its, sims[-1])
+        else:
+            ran.append("loop")
+            state_out = _host_level(
+                steps, drr, sim_fn, n_it, factor, similarity, cfg, lr, G, N, rows, active, done_its,
+                (sims, lr_log, its, scale_log, pose_log, pose_its), global_it, total_its, progress,
+            )  # fmt: skip
+            active, done_its, best_score, best_state, global_it = state_out
         if cfg.return_best and level == len(levels) - 1:
             # the last iterate has not been scored: score it and keep the better of it and the best
             with torch.no_grad():
@@ -361,7 +335,89 @@ def register_once(
         setup_s=setup_s,
         trajectory=traj,
         bone_factor=bone_factor,
+        engine=ran[0] if len(set(ran)) == 1 else ", ".join(ran),
+        engine_timing=timing if engine != "loop" else None,
     )
+
+
+def _host_level(
+    steps, drr, sim_fn, n_it, factor, similarity, cfg, lr, G, N, rows, active, done_its, logs, global_it,
+    total_its, progress,
+):
+    """One scale's iterations driven by the host (``engine="loop"``): returns ``(active, done_its, best_score,
+    best_state, global_it)`` and appends to the trajectory ``logs`` (sims, lr factors, iterations, scales, poses,
+    pose iterations)."""
+    sims, lr_log, its, scale_log, pose_log, pose_its = logs
+    device = steps.state.device
+    # Every scale starts a fresh optimiser (moments, schedule, plateau counters), as xvr does.
+    m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
+    v = torch.zeros_like(m)
+    lr_scale = torch.ones(G, dtype=torch.float64, device=device)
+    plateau_best = torch.full((G,), float("inf"), device=device)
+    plateau_bad = torch.zeros(G, device=device)
+    plateaus = torch.zeros(G, device=device)
+    best_score = torch.full((G, rows), -float("inf"), device=device)
+    best_state = steps.state.clone()
+    for it in range(n_it):
+        T, leaf = steps.poses()
+        sim, _ = similarity(drr, sim_fn, T)
+        weights = view_weights(sim.detach(), cfg.weighting, cfg.worst_weight)
+        loss_g = (weights * (1 - sim)).sum(1)
+        grad = steps.grad(loss_g.sum(), leaf)
+        with torch.no_grad():
+            s = sim.detach()
+            score = s if rows == N else s.mean(1, keepdim=True)
+            better = (score > best_score) & active[:, None]
+            best_score = torch.where(better, score, best_score)
+            mask = better.view(G, rows, *([1] * (steps.state.ndim - 2)))
+            best_state = torch.where(mask, steps.state, best_state)
+            factor_it = lr_scale
+            if cfg.schedule == "step":
+                factor_it = lr_scale * cfg.step_gamma ** (it // cfg.step_size)
+            delta = torch.zeros_like(m)
+            adam_update(
+                delta,
+                grad.double(),
+                m,
+                v,
+                it + 1,
+                lr * factor_it.view(G, 1, 1),
+                active=active.view(G, 1, 1),
+            )
+            steps.apply(delta)  # delta = −lr · m̂ / (√v̂ + eps): the descent step
+            done_its += active.long()
+            if cfg.schedule == "plateau":
+                lv = loss_g.detach()
+                improved = lv < plateau_best - cfg.plateau_threshold * plateau_best.abs().clamp_max(1e30)
+                plateau_best = torch.where(improved & active, lv, plateau_best)
+                plateau_bad = torch.where(
+                    improved | ~active, torch.zeros_like(plateau_bad), plateau_bad + 1
+                )
+                hit = plateau_bad > cfg.plateau_patience
+                lr_scale = torch.where(hit, lr_scale * cfg.plateau_factor, lr_scale)
+                plateaus = plateaus + hit.float()
+                plateau_bad = torch.where(hit, torch.zeros_like(plateau_bad), plateau_bad)
+                active = active & (plateaus < cfg.max_plateaus)
+            sims.append(s)
+            lr_log.append(factor_it)
+            its.append(global_it)
+            scale_log.append(factor)
+            if global_it % cfg.trajectory_every == 0:
+                pose_log.append(T.detach())
+                pose_its.append(global_it)
+        global_it += 1
+        if progress is not None:
+            progress(global_it, total_its, s)
+        if (it + 1) % cfg.check_every == 0 or it == n_it - 1:
+            finite = torch.isfinite(steps.state).flatten(1).all(1)
+            if not bool(finite.all()):
+                # a diverged group: back to its best iterate, and stop it
+                keep = finite.view(G, *([1] * (steps.state.ndim - 1)))
+                steps.state = torch.where(keep, steps.state, best_state)
+                active = active & finite
+            if not bool(active.any()):
+                break
+    return active, done_its, best_score, best_state, global_it
 
 
 def _bone_labels(bone, volume) -> torch.Tensor:

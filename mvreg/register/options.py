@@ -111,6 +111,14 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
     )
     g.add_argument("--restart-seed", type=int, default=d.restart_seed, help="random seed of the restarts")
     g.add_argument(
+        "--engine",
+        choices=("auto", "loop", "static", "graph"),
+        default=d.engine,
+        help="what runs the iterations: graph (each iteration one CUDA graph replay), static (the same "
+        "iteration called eagerly), loop (the host drives every step); auto: graph on CUDA, loop on CPU. "
+        "Results agree to float32 rounding",
+    )
+    g.add_argument(
         "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"
     )
 
@@ -146,6 +154,7 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         else args.bone_multiplier,
         trajectory_every=args.trajectory_every,
         restart_seed=getattr(args, "restart_seed", RegisterConfig.restart_seed),
+        engine=getattr(args, "engine", RegisterConfig.engine),
     )
 
 

@@ -64,22 +64,30 @@ def register(
 
 
 def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:
-    """The ``R · G`` groups of the restarts (run-major: group ``r · G + g``), started around ``first``'s poses."""
+    """The ``R · G`` groups of the restarts (run-major: group ``r · G + g``), started around ``first``'s poses.
+
+    Every group draws the same perturbations (one generator seeded with ``restart_seed`` per group), so a group
+    registered in a batch restarts exactly as it would alone."""
     R = cfg.restarts
     G, N = model.shape
-    gen = torch.Generator().manual_seed(cfg.restart_seed)
     std = torch.tensor(
         [math.radians(cfg.restart_rot_deg)] * 3 + [cfg.restart_trans_mm] * 3, dtype=torch.float64
     )
+
+    def per_group(*shape):  # (R, G, *shape) perturbations, the same for every group
+        noise = torch.randn(R, 1, *shape, generator=torch.Generator().manual_seed(cfg.restart_seed),
+                            dtype=torch.float64)  # fmt: skip
+        return noise.expand(R, G, *shape) * std
+
     T1 = first.T_world_from_cam.double()
     if model.center is not None:
-        noise = torch.randn(R * G * N, 6, generator=gen, dtype=torch.float64) * std
+        noise = per_group(N, 6).reshape(R * G * N, 6)
         around = PoseModel.independent(T1.repeat(R, 1, 1, 1).reshape(1, R * G * N, 4, 4), model.center.cpu())
         starts = around.poses(noise[None]).reshape(R * G, N, 4, 4)
         return PoseModel.independent(starts, model.center.cpu())
     A, B, d = (t.double().cpu() for t in (model.A, model.B, model.offsets))
     x1 = PoseModel.tied_from_poses(T1, A, B, d).x0  # the first run's shared twist, (G, 1, 6)
-    noise = torch.randn(R * G, 1, 6, generator=gen, dtype=torch.float64) * std
+    noise = per_group(1, 6).reshape(R * G, 1, 6)
     rep = (R, 1, 1, 1)
     return PoseModel(
         A=A.repeat(rep), B=B.repeat(rep), offsets=d.repeat(R, 1, 1), x0=x1.repeat(R, 1, 1) + noise
@@ -149,4 +157,15 @@ def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> Regist
         bone_factor=None
         if first.bone_factor is None
         else torch.cat([first.bone_factor[None], rest.bone_factor.view(R, G, N)]).gather(0, chosen[None])[0],
+        engine=first.engine if first.engine == rest.engine else f"{first.engine}; restarts: {rest.engine}",
+        engine_timing=_add_timing(first.engine_timing, rest.engine_timing),
     )
+
+
+def _add_timing(a, b):
+    """The sum of two runs' ``engine_timing`` (``None`` stays ``None``)."""
+    if a is None or b is None:
+        return a or b
+    out = {k: a[k] + b[k] for k in ("capture_s", "launch_s", "iterations_launched")}
+    out["device_s"] = None if a["device_s"] is None else a["device_s"] + b["device_s"]
+    return out
