@@ -76,6 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
     im = p.add_argument_group("X-rays")
     im.add_argument("--images", nargs="+", metavar="FILE", help=".npy, 16-bit .png / .tif, or .dcm (pydicom)")
     im.add_argument(
+        "--pairs",
+        nargs="+",
+        metavar="DIR",
+        help="register many pairs in one batch: pair folders (view*.npy / .png / .tif / .dcm, the initial poses "
+        "init.json, optional truth.json and detector.json, as mvreg.simulate writes them), or a folder of such "
+        "folders; --init-poses / --true-poses / --twists / --detector then name files inside each pair folder. "
+        "Writes one document with every pair's result; each pair's result is the one it gets alone",
+    )
+    im.add_argument(
         "--projections",
         metavar="I,J",
         help="DeepFluoro projection numbers of --specimen (images, detector, truth)",
@@ -306,7 +315,31 @@ def _physics_defaults(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """The command: returns the result document (also written to ``args.out``)."""
+    """The command: returns the result document (also written to ``args.out``); with ``--pairs``, the batch
+    document (:func:`_run_batch`)."""
+    if getattr(args, "pairs", None):
+        return _run_batch(args)
+    device, reg_cfg, ckpt, cfg, scene, t0 = _setup(args)
+    pair = _prepare(args, scene, ckpt, device, reg_cfg, cfg)
+    volume = registration_volume(scene, reg_cfg)
+    setup_s = time.perf_counter() - t0
+    res = _register(args, scene, pair.det, pair.images[:, None][None], pair.model, reg_cfg, cfg, volume, device)
+    doc = _document(args, scene, ckpt, pair, res, 0, reg_cfg, device, setup_s)
+    write_json_atomic(args.out, doc)
+    if args.figures:
+        from .. import viz
+
+        try:
+            viz.registration_figures(
+                args.figures, scene, pair.det, pair.images, res, pair.truth, pair.names, volume
+            )
+        except ImportError as exc:
+            print(f"mvreg.register: figures skipped: {exc}", file=sys.stderr)
+    return doc
+
+
+def _setup(args):
+    """What every pair shares: device, registration settings, checkpoint, scene config and scene, start time."""
     from ..scene import build_scene_from_config
 
     if args.threads:
@@ -327,6 +360,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     scene = build_scene_from_config(cfg, device)
     if ckpt is not None:
         check_ct(ckpt["reference"], scene, ckpt["path"])
+    return device, reg_cfg, ckpt, cfg, scene, t0
+
+
+def _prepare(args, scene, ckpt, device, reg_cfg, cfg) -> argparse.Namespace:
+    """One pair (group of views): its images, detector, names, truth, recipe, initial poses, regressor twists
+    and :class:`PoseModel`."""
+    init_dicom = getattr(args, "init_from_dicom", False)
     raw, detector, names, truth, recipe = _load_views(args, scene, ckpt)
     images, det = recipe.apply(raw, detector)
     N = images.shape[0]
@@ -371,61 +411,174 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if eps_hat is not None
             else PoseModel.tied_from_poses(T0[None], A, refs, d)
         )
-    volume = registration_volume(scene, reg_cfg)
-    setup_s = time.perf_counter() - t0
-    res = register(
+    return argparse.Namespace(
+        images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm, fixed=fixed
+    )
+
+
+def _register(args, scene, det, targets, model, reg_cfg, cfg, volume, device):
+    """:func:`register` of ``targets (G, N, 1, H, W)`` from ``model``'s starts."""
+    return register(
         volume,
         scene.affine,
         det,
-        images[:, None][None].to(device),
-        pm,
+        targets.to(device),
+        model,
         reg_cfg,
         method=cfg.data.method,
         progress=Progress("mvreg.register", getattr(args, "progress", "auto")),
         bone=registration_bone(scene) if reg_cfg.fit_bone else None,
     )
+
+
+def _document(args, scene, ckpt, pair, res, g: int, reg_cfg, device, setup_s) -> dict[str, Any]:
+    """The result document of group ``g`` of ``res`` (one pair)."""
+    init_dicom = getattr(args, "init_from_dicom", False)
     doc = {
         "format": RESULT_FORMAT,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "command": "python -m mvreg.register " + " ".join(sys.argv[1:]) if sys.argv else "",
         "ct": scene.source,
         "world": scene.world,
-        "images": names,
-        "detector": detector_dict(det),
-        "preprocess": recipe.describe(),
+        "images": pair.names,
+        "detector": detector_dict(pair.det),
+        "preprocess": pair.recipe.describe(),
         "initialisation": "regressor " + ckpt["path"]
         if ckpt is not None and args.init_poses is None
         else "given poses",
-        "views_relation": "fixed PA+LAT rig" if fixed else "temporal",
+        "views_relation": "fixed PA+LAT rig" if pair.fixed else "temporal",
         "config": asdict(reg_cfg),
         "preset": args.preset,
         "returned": reg_cfg.returned_iterate,
         "device": str(device),
+        "engine": res.engine,
         "load_s": setup_s,
-        **res.group_json(0, names),
+        **res.group_json(g, pair.names),
     }
     if init_dicom:
         doc["initialisation"] = "DICOM C-arm tags (mvreg.carm)"
-    if eps_hat is not None:
+    if pair.eps_hat is not None:
         for i, v in enumerate(doc["views"]):
-            v["twist_regressor"] = eps_hat[i].tolist()
-    if truth is not None:
-        before = _errors_json(truth, res.T_initial[0], scene, det)
-        after = _errors_json(truth, res.T_world_from_cam[0], scene, det)
+            v["twist_regressor"] = pair.eps_hat[i].tolist()
+    if pair.truth is not None:
+        before = _errors_json(pair.truth, res.T_initial[g], scene, pair.det)
+        after = _errors_json(pair.truth, res.T_world_from_cam[g], scene, pair.det)
         for v, b, a in zip(doc["views"], before, after):
             v["errors_initial"], v["errors"] = b, a
-    write_json_atomic(args.out, doc)
-    if args.figures:
-        from .. import viz
-
-        try:
-            viz.registration_figures(args.figures, scene, det, images, res, truth, names, volume)
-        except ImportError as exc:
-            print(f"mvreg.register: figures skipped: {exc}", file=sys.stderr)
     return doc
 
 
+_IMAGE_SUFFIXES = (".npy", ".png", ".tif", ".tiff", ".dcm")  # preferred first when one view has several
+
+
+def pair_folders(paths) -> list[Path]:
+    """The pair folders of ``--pairs``: each path a pair folder (it holds ``view*`` images), or a folder whose
+    sub-folders are (sorted by name)."""
+    out = []
+    for p in map(Path, paths):
+        if not p.is_dir():
+            raise FileNotFoundError(f"--pairs: {p} is not a folder")
+        if _pair_images(p):
+            out.append(p)
+            continue
+        subs = sorted(d for d in p.iterdir() if d.is_dir() and _pair_images(d))
+        if not subs:
+            raise ValueError(f"--pairs: {p} holds no view* images (.npy, .png, .tif, .dcm) and no pair folders")
+        out += subs
+    return out
+
+
+def _pair_images(folder: Path) -> list[str]:
+    """A pair folder's views: ``view*`` files by name, one file per view (``.npy`` before ``.png`` ...)."""
+    by_stem: dict[str, Path] = {}
+    for f in folder.iterdir():
+        if f.is_file() and f.name.startswith("view") and f.suffix.lower() in _IMAGE_SUFFIXES:
+            old = by_stem.get(f.stem)
+            rank = _IMAGE_SUFFIXES.index(f.suffix.lower())
+            if old is None or rank < _IMAGE_SUFFIXES.index(old.suffix.lower()):
+                by_stem[f.stem] = f
+    return [str(by_stem[k]) for k in sorted(by_stem)]
+
+
+def _pair_args(args, folder: Path, given: dict) -> argparse.Namespace:
+    """``args`` for one pair folder: its images, and its init / truth / twists / detector files (names given
+    with the options, else init.json, truth.json, detector.json when present)."""
+    a = argparse.Namespace(**vars(args))
+    a.images = _pair_images(folder)
+    a.pairs = None
+
+    def inside(name, default):
+        if name is not None:
+            f = folder / name
+            if not f.is_file():
+                raise FileNotFoundError(f"--pairs: {f} does not exist")
+            return str(f)
+        f = folder / default if default else None
+        return str(f) if f is not None and f.is_file() else None
+
+    from_images = args.checkpoint is not None or getattr(args, "init_from_dicom", False)
+    a.init_poses = inside(given["init_poses"], None if from_images else "init.json")
+    a.true_poses = inside(given["true_poses"], "truth.json")
+    a.twists = inside(given["twists"], None)
+    a.detector = inside(given["detector"], "detector.json")
+    return a
+
+
+def _run_batch(args) -> dict[str, Any]:
+    """``--pairs``: every pair folder registered in one batch (``G`` groups of one :func:`register` call);
+    returns (and writes to ``args.out``) ``{"format", "pairs": [one result document per pair], "status", ...}``."""
+    if args.images or args.projections:
+        raise ValueError("give either --pairs or --images / --projections, not both")
+    if args.figures:
+        raise ValueError("--figures draws one pair: register that pair alone (--images) for its figures")
+    folders = pair_folders(args.pairs)
+    given = {k: getattr(args, k) for k in ("init_poses", "true_poses", "twists", "detector")}
+    per_pair = [_pair_args(args, f, given) for f in folders]
+    for a, f in zip(per_pair, folders):
+        if a.init_poses is None and a.checkpoint is None and not getattr(a, "init_from_dicom", False):
+            raise ValueError(f"--pairs: {f} has no init.json (initial poses); give --checkpoint or --init-poses NAME")
+    first = per_pair[0]
+    device, reg_cfg, ckpt, cfg, scene, t0 = _setup(first)  # physics defaults from the first pair's files
+    for a in per_pair:
+        a.drr_intensity, a.bone_multiplier = first.drr_intensity, first.bone_multiplier
+    pairs = [_prepare(a, scene, ckpt, device, reg_cfg, cfg) for a in per_pair]
+    shapes = {(tuple(p.images.shape), tuple(sorted(detector_dict(p.det).items()))) for p in pairs}
+    if len(shapes) != 1:
+        raise ValueError(
+            "--pairs: the pairs differ in view count, image size or detector after preprocessing; "
+            "a batch shares one detector (register them in separate batches)"
+        )
+    targets = torch.stack([p.images[:, None] for p in pairs])
+    model = PoseModel.batch([p.model for p in pairs])
+    volume = registration_volume(scene, reg_cfg)
+    setup_s = time.perf_counter() - t0
+    res = _register(first, scene, pairs[0].det, targets, model, reg_cfg, cfg, volume, device)
+    docs = []
+    for g, (p, f) in enumerate(zip(pairs, folders)):
+        doc = _document(per_pair[g], scene, ckpt, p, res, g, reg_cfg, device, setup_s)
+        doc["pair"] = str(f)
+        docs.append(doc)
+    batch = {
+        "format": RESULT_FORMAT + "-batch",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "command": "python -m mvreg.register " + " ".join(sys.argv[1:]) if sys.argv else "",
+        "device": str(device),
+        "engine": res.engine,
+        "time_s": res.time_s,
+        "status": "ok" if all(d["status"] == "ok" for d in docs) else "failed",
+        "pairs": docs,
+    }
+    write_json_atomic(args.out, batch)
+    return batch
+
+
 def _summary(doc: dict[str, Any]) -> str:
+    if "pairs" in doc:
+        head = (
+            f"[mvreg.register] {len(doc['pairs'])} pairs in one batch in {doc['time_s']:.2f} s on {doc['device']} "
+            f"({doc['engine']}) | status {doc['status']}"
+        )
+        return "\n".join([head] + [f"{d['pair']}:\n" + _summary(d) for d in doc["pairs"]])
     lines = [
         (
             f"[mvreg.register] {doc['ct']} | {len(doc['views'])} view(s) | {doc['iterations']} iterations in "

@@ -54,9 +54,11 @@ def exp_step(xi: torch.Tensor) -> torch.Tensor:
 
     The closed forms need no small-angle branch here: the coefficients of ``[ω]×²`` lose relative precision as
     ``θ → 0`` (absolute error ~ε/θ²) but multiply a term of size θ², so the result stays accurate to ~ε·‖v‖; the
-    ``1e-300`` keeps ``θ = 0`` finite. Use float64."""
+    ``1e-100`` keeps ``θ = 0`` finite (a group that no longer moves takes zero steps: ``Exp(0) = I`` exactly;
+    ``θ³`` of a smaller floor would underflow to 0 and give 0 / 0) and leaves any ``θ² > 1e-84`` unchanged.
+    Use float64."""
     w, v = xi[..., :3], xi[..., 3:]
-    t2 = (w * w).sum(-1)[..., None, None] + 1e-300
+    t2 = (w * w).sum(-1)[..., None, None] + 1e-100
     t = torch.sqrt(t2)
     sin, cos = torch.sin(t), torch.cos(t)
     a = sin / t

@@ -86,3 +86,19 @@ class PoseModel:
         B = torch.as_tensor(B, dtype=torch.float64, device=eps_hat.device).expand(G, N, 4, 4)
         d = torch.zeros_like(eps_hat) if offsets is None else offsets.double()
         return cls(A=A.clone(), B=B.clone(), offsets=d.clone(), x0=(eps_hat - d).mean(1, keepdim=True))
+
+    @classmethod
+    def batch(cls, models) -> PoseModel:
+        """The groups of several models (same views per group, same parametrisation) as one model, in order: a
+        batch that :func:`mvreg.register.register` registers in one call, each group as it would alone."""
+        models = list(models)
+        if not models:
+            raise ValueError("PoseModel.batch needs at least one model")
+        kinds = {(m.shape[1], m.x0.shape[1], m.center is None) for m in models}
+        if len(kinds) != 1:
+            raise ValueError(f"PoseModel.batch: the models differ in views, parameters or kind: {sorted(kinds)}")
+        if models[0].center is not None and any(not torch.equal(m.center, models[0].center) for m in models):
+            raise ValueError("PoseModel.batch: independent models must share their rotation centre")
+        cat = {k: torch.cat([getattr(m, k).double() for m in models]) for k in ("A", "B", "offsets", "x0")}
+        return cls(**cat, center=models[0].center)
+

@@ -285,11 +285,11 @@ def test_bad_targets(problem):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _simulate(out, size, vox):
+def _simulate(out, size, vox, seed=2):
     """Two simulated views (mvreg.simulate) and an initial guess 2°-ish / 9 mm away from the truth."""
     from mvreg import simulate
 
-    argv = ["--out", str(out), "--size", str(size), "--phantom-shape", str(vox), "--seed", "2", "--png"]
+    argv = ["--out", str(out), "--size", str(size), "--phantom-shape", str(vox), "--seed", str(seed), "--png"]
     assert simulate.main(argv) == 0
     truth = json.loads((out / "truth.json").read_text())
     T = torch.tensor(truth["T_world_from_cam"], dtype=torch.float64)
