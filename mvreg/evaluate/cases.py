@@ -85,8 +85,9 @@ class _Case:
 def _fine(
     case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
 ):
-    """Fine registration of every pair of a case, ``batch`` pairs per call; returns (T (P, 2, 4, 4), status
-    (P, 2), similarity (P, 2, 2): initial / final, seconds per call)."""
+    """Fine registration of every pair of a case, ``batch`` pairs per call (each pair's result the one it gets
+    alone); returns (T (P, 2, 4, 4), status (P, 2), similarity (P, 2, 2): initial / final, seconds per call,
+    iterations per pair, the engine of each call)."""
     scene = case.scene
     P = T0.shape[0]
     center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
@@ -94,7 +95,7 @@ def _fine(
     refs = scene.view_references(2).cpu()
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.fit_bone else None
-    outs, status, sims, times, iters = [], [], [], [], []
+    outs, status, sims, times, iters, engines = [], [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
         if reg_cfg.mode == "independent":
@@ -132,7 +133,8 @@ def _fine(
         sims.append(torch.stack([res.similarity_initial, res.similarity], -1))
         times.append(res.time_s)
         iters += res.iterations
-    return torch.cat(outs), status, torch.cat(sims), times, iters
+        engines.append(res.engine)
+    return torch.cat(outs), status, torch.cat(sims), times, iters, engines
 
 
 def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
@@ -161,7 +163,7 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
         t0 = time.perf_counter()
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
-        T_fine, status, sims, times, iters = _fine(
+        T_fine, status, sims, times, iters, engines = _fine(
             case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress
         )
         wall = time.perf_counter() - t0
@@ -197,7 +199,8 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
         print(
             f"[mvreg.evaluate] {case.label} {name}: {P} pairs, {counted} X-rays counted | "
             f"{registration_label(cfg_m, case.fixed)} | fine registration {wall:.1f} s "
-            f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {args.batch_pairs})",
+            f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {args.batch_pairs}, "
+            f"{', '.join(sorted(set(engines)))})",
             flush=True,
         )
     return records

@@ -197,6 +197,26 @@ def test_cli_registers_a_folder_of_pairs_as_each_alone(tmp_path):
     assert R.main(["--pairs", str(root), "--images", "a.npy", "--out", str(out)] + common) == 2
 
 
+def test_evaluate_batches_give_each_pair_its_own_result(tmp_path):
+    """mvreg.evaluate's simulated pairs registered 3 at a time or one at a time: the same numbers per view."""
+    from mvreg import evaluate as E
+
+    docs = []
+    for batch in (3, 1):
+        out = tmp_path / f"ev{batch}"
+        argv = ["--init-noise", "1,5", "--pairs", "3", "--size", "24", "--phantom-shape", "24", "--iterations", "6",
+                "--restarts", "1", "--engine", "static", "--batch-pairs", str(batch), "--device", "cpu",
+                "--progress", "off", "--out", str(out)]  # fmt: skip
+        assert E.main(argv) == 0
+        docs.append(json.loads((out / "results.json").read_text()))
+    fine = [[r for r in d["views"] if r["stage"] == "fine"] for d in docs]
+    assert len(fine[0]) == len(fine[1]) == 6
+    for a, b in zip(*fine):
+        assert (a["pair"], a["view"], a["status"]) == (b["pair"], b["view"], b["status"])
+        for k in ("mtre_3d_mm", "similarity", "similarity_initial"):
+            assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-5), k
+
+
 # ----------------------------------------------------------------------------------------------------------
 # CUDA: the captured graph against the eager step (skipped without a GPU)
 # ----------------------------------------------------------------------------------------------------------
