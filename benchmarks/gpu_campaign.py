@@ -324,9 +324,11 @@ def step_train_speed(ctx: Context, deadline: float) -> dict:
 
 def step_register_speed(ctx: Context, deadline: float) -> dict:
     if ctx.rehearsal:
-        sizes = ["--sizes", "32", "--volume-size", "32", "--iterations", "10", "--repeats", "1", "--warmup", "1"]
-    else:
-        sizes = ["--sizes", "256", "--volume-size", "256", "--iterations", "500", "--repeats", "5"]
+        sizes = ["--sizes", "32", "--volume-size", "32", "--iterations", "10", "--repeats", "1", "--warmup", "1",
+                 "--groups", "1", "--engines", "loop,static"]
+    else:  # one pair, host loop and CUDA graph (the 32-pair batch rows: register_speed.py's defaults, on their own)
+        sizes = ["--sizes", "256", "--volume-size", "256", "--iterations", "500", "--repeats", "5",
+                 "--groups", "1", "--engines", "loop,graph"]
     out = ctx.work / "register_speed.json"
     out.unlink(missing_ok=True)
     argv = ctx.bench("register_speed.py", "--device", ctx.device, "--views", "2", *sizes,
@@ -486,7 +488,8 @@ def _targets(results: dict) -> list[dict]:
         if row.get("iterations") != 500 or row.get("image_size") != 256 or row.get("views") != 2:
             continue  # another configuration (a rehearsal): not the target's
         ms = row.get("median_ms")
-        out.append(_target(f"fine registration, 500 iterations of a 2-view pair at 256² ({row.get('similarity')})",
+        label = row.get("similarity") + (f", {row['engine']}" if row.get("engine") else "")
+        out.append(_target(f"fine registration, 500 iterations of a 2-view pair at 256² ({label})",
                            None if ms is None else f"{ms / 1e3:.3f} s", "<= 1 s",
                            None if ms is None else ms <= 1000))
     out += _registration_targets(results.get("train_eval", {}))

@@ -512,13 +512,23 @@ def test_register_speed_benchmark_smoke(tmp_path):
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
     out = tmp_path / "speed.json"
-    argv = ["--device", "cpu", "--sizes", "16", "--volume-size", "16", "--iterations", "5", "--repeats", "2"]
+    argv = ["--device", "cpu", "--sizes", "16", "--volume-size", "16", "--iterations", "5", "--repeats", "2",
+            "--groups", "1,2"]  # fmt: skip
     assert mod.main(argv + ["--warmup", "0", "--similarities", "ncc,mncc", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert data["schema"] == "register_speed/1" and len(data["rows"]) == 2
+    assert data["schema"] == "register_speed/2" and len(data["rows"]) == 2 * 2 * 2  # similarities x groups x engines
     for r in data["rows"]:
         assert r["n"] == 2 and r["iterations"] == 5 and r["ms_per_iteration"] > 0
-        assert len(r["mtre_final_mm"]) == 2 and r["image_size"] == 16
+        assert len(r["mtre_final_mm"]) == 2 * r["groups"] and r["image_size"] == 16
+        assert r["engine"] == r["engine_asked"] in ("loop", "static")
+        assert (r["host_ms_per_iteration"] is None) == (r["engine"] == "loop") and r["device_ms_per_iteration"] is None
+    assert [t["verdict"] for t in data["targets"]] == ["not measured (needs --device cuda, 256², 500 iterations)"] * 3
+    # the same seeds give the same registration with either engine
+    by = {(r["similarity"], r["groups"], r["engine"]): r for r in data["rows"]}
+    for sim in ("ncc", "mncc"):
+        assert by[sim, 2, "loop"]["mtre_final_mm"] == pytest.approx(by[sim, 2, "static"]["mtre_final_mm"], abs=1e-4)
+    with pytest.raises(SystemExit, match="2"):  # a CUDA graph on the CPU: a clear usage error
+        mod.main(argv + ["--engines", "graph"])
 
 
 def test_presets_and_the_returned_iterate():
