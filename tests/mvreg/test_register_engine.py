@@ -197,6 +197,28 @@ def test_cli_registers_a_folder_of_pairs_as_each_alone(tmp_path):
     assert R.main(["--pairs", str(root), "--images", "a.npy", "--out", str(out)] + common) == 2
 
 
+def test_cli_pairs_from_a_checkpoint(tmp_path, tiny_models):
+    """With a regressor the pair folders need no init.json; the errors come from each truth.json."""
+    root = tmp_path / "pairs"
+    for k, seed in enumerate((4, 5)):
+        _simulate(root / f"p{k}", 32, 32, seed=seed)
+        (root / f"p{k}" / "init.json").unlink()
+    common = ["--checkpoint", str(tiny_models["cross"]), "--iterations", "3", "--device", "cpu", "--progress", "off"]
+    out = tmp_path / "batch.json"
+    assert R.main(["--pairs", str(root / "p0"), str(root / "p1"), "--out", str(out)] + common) in (0, 1)
+    doc = json.loads(out.read_text())
+    for k, b in enumerate(doc["pairs"]):
+        pair = root / f"p{k}"
+        alone = tmp_path / f"alone{k}.json"
+        R.main(["--images", str(pair / "view0.npy"), str(pair / "view1.npy"), "--true-poses", str(pair / "truth.json"),
+                "--out", str(alone)] + common)  # fmt: skip
+        a = json.loads(alone.read_text())
+        assert b["initialisation"].startswith("regressor") and "errors" in b["views"][0]
+        for va, vb in zip(a["views"], b["views"]):
+            assert va["twist_regressor"] == vb["twist_regressor"]
+            assert abs(va["errors"]["mtre_3d_mm"] - vb["errors"]["mtre_3d_mm"]) < 1e-4
+
+
 def test_evaluate_batches_give_each_pair_its_own_result(tmp_path):
     """mvreg.evaluate's simulated pairs registered 3 at a time or one at a time: the same numbers per view."""
     from mvreg import evaluate as E
