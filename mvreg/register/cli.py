@@ -1,5 +1,8 @@
 """The ``python -m mvreg.register`` command line: read the checkpoint, CT, X-rays and initial poses, run
-:func:`mvreg.register.register`, write the result JSON."""
+:func:`mvreg.register.register`, write the result JSON.
+
+Over 500 lines: one command whose reading of the inputs (images, detector, poses, checkpoint, DICOM tags), pose
+models and result documents serve both a single group of views and a batch of pair folders (``--pairs``)."""
 
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ from .config import RESULT_FORMAT, RegisterConfig
 from .loop import _volume_box, registration_bone, registration_volume
 from .options import _add_register_options, apply_structure_options, register_config_from_args
 from .poses import PoseModel
+from .pairs import pair_args, pair_folders
 from .restarts import register
 
 __all__ = ["build_parser", "main", "read_poses", "run", "simulation_physics"]
@@ -468,62 +472,6 @@ def _document(args, scene, ckpt, pair, res, g: int, reg_cfg, device, setup_s) ->
     return doc
 
 
-_IMAGE_SUFFIXES = (".npy", ".png", ".tif", ".tiff", ".dcm")  # preferred first when one view has several
-
-
-def pair_folders(paths) -> list[Path]:
-    """The pair folders of ``--pairs``: each path a pair folder (it holds ``view*`` images), or a folder whose
-    sub-folders are (sorted by name)."""
-    out = []
-    for p in map(Path, paths):
-        if not p.is_dir():
-            raise FileNotFoundError(f"--pairs: {p} is not a folder")
-        if _pair_images(p):
-            out.append(p)
-            continue
-        subs = sorted(d for d in p.iterdir() if d.is_dir() and _pair_images(d))
-        if not subs:
-            raise ValueError(f"--pairs: {p} holds no view* images (.npy, .png, .tif, .dcm) and no pair folders")
-        out += subs
-    return out
-
-
-def _pair_images(folder: Path) -> list[str]:
-    """A pair folder's views: ``view*`` files by name, one file per view (``.npy`` before ``.png`` ...)."""
-    by_stem: dict[str, Path] = {}
-    for f in folder.iterdir():
-        if f.is_file() and f.name.startswith("view") and f.suffix.lower() in _IMAGE_SUFFIXES:
-            old = by_stem.get(f.stem)
-            rank = _IMAGE_SUFFIXES.index(f.suffix.lower())
-            if old is None or rank < _IMAGE_SUFFIXES.index(old.suffix.lower()):
-                by_stem[f.stem] = f
-    return [str(by_stem[k]) for k in sorted(by_stem)]
-
-
-def _pair_args(args, folder: Path, given: dict) -> argparse.Namespace:
-    """``args`` for one pair folder: its images, and its init / truth / twists / detector files (names given
-    with the options, else init.json, truth.json, detector.json when present)."""
-    a = argparse.Namespace(**vars(args))
-    a.images = _pair_images(folder)
-    a.pairs = None
-
-    def inside(name, default):
-        if name is not None:
-            f = folder / name
-            if not f.is_file():
-                raise FileNotFoundError(f"--pairs: {f} does not exist")
-            return str(f)
-        f = folder / default if default else None
-        return str(f) if f is not None and f.is_file() else None
-
-    from_images = args.checkpoint is not None or getattr(args, "init_from_dicom", False)
-    a.init_poses = inside(given["init_poses"], None if from_images else "init.json")
-    a.true_poses = inside(given["true_poses"], "truth.json")
-    a.twists = inside(given["twists"], None)
-    a.detector = inside(given["detector"], "detector.json")
-    return a
-
-
 def _run_batch(args) -> dict[str, Any]:
     """``--pairs``: every pair folder registered in one batch (``G`` groups of one :func:`register` call);
     returns (and writes to ``args.out``) ``{"format", "pairs": [one result document per pair], "status", ...}``."""
@@ -533,7 +481,7 @@ def _run_batch(args) -> dict[str, Any]:
         raise ValueError("--figures draws one pair: register that pair alone (--images) for its figures")
     folders = pair_folders(args.pairs)
     given = {k: getattr(args, k) for k in ("init_poses", "true_poses", "twists", "detector")}
-    per_pair = [_pair_args(args, f, given) for f in folders]
+    per_pair = [pair_args(args, f, given) for f in folders]
     for a, f in zip(per_pair, folders):
         if a.init_poses is None and a.checkpoint is None and not getattr(a, "init_from_dicom", False):
             raise ValueError(f"--pairs: {f} has no init.json (initial poses); give --checkpoint or --init-poses NAME")

@@ -144,10 +144,15 @@ def bone_fit(target: torch.Tensor, mask: torch.Tensor | None = None, bounds=(0.2
 _SOBEL = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
 
 
+_SOBEL_ON: dict = {}
+
+
 def _sobel(x: torch.Tensor) -> torch.Tensor:
     """``(M, 1, H, W)`` → ``(M, 2, H − 2, W − 2)``: the Sobel derivatives along the columns and the rows."""
-    k = _SOBEL.to(x)
-    return F.conv2d(x, torch.stack([k, k.T])[:, None])
+    key = (str(x.device), x.dtype)
+    if key not in _SOBEL_ON:  # made once per device: a host → device copy per call could not be graph-captured
+        _SOBEL_ON[key] = torch.stack([_SOBEL, _SOBEL.T])[:, None].to(x)
+    return F.conv2d(x, _SOBEL_ON[key])
 
 
 def _gradient_correlation(target: torch.Tensor, m: torch.Tensor | None):

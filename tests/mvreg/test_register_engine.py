@@ -77,6 +77,41 @@ def test_static_iteration_equals_the_host_loop(pairs, name):
         torch.testing.assert_close(loop.bone_factor, static.bone_factor, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_the_static_iteration_never_reads_a_value_back(pairs, monkeypatch, name):
+    """What CUDA graph capture forbids, caught on the CPU: inside the step no tensor value reaches Python
+    (``bool``, ``float``, ``int``, ``item``, ``tolist``, ``nonzero``, ``cpu``, ``numpy``)."""
+    scene, vol, eps, T, targets, T0, center = pairs
+    kw = CONFIGS[name]
+    step = RG._StaticLevel.step
+    inside = []
+
+    def guarded(self):
+        inside.append(True)
+        try:
+            step(self)
+        finally:
+            inside.pop()
+
+    def forbid(method):
+        original = getattr(torch.Tensor, method)
+
+        def check(self, *a, **k):
+            if inside:
+                raise AssertionError(f"the static step reads a tensor value back (Tensor.{method})")
+            return original(self, *a, **k)
+
+        monkeypatch.setattr(torch.Tensor, method, check)
+
+    for method in ("__bool__", "__float__", "__int__", "item", "tolist", "nonzero", "cpu", "numpy"):
+        forbid(method)
+    monkeypatch.setattr(RG._StaticLevel, "step", guarded)
+    cfg = R.RegisterConfig(iterations=2, engine="static", **kw)
+    model = _tied(scene, eps[:1], T0[:1]) if kw.get("mode") == "joint" else R.PoseModel.independent(T0[:1], center)
+    res = R.register(vol, scene.affine, scene.detector, targets[:1], model, cfg, bone=scene.hu > 350)
+    assert res.engine == "static"
+
+
 def test_a_diverging_group_goes_back_to_its_best_iterate_in_both_engines(pairs):
     """A rotation learning rate of 1e300 rad makes the poses NaN (sin ∞); the check every 4
     iterations takes each group back to its best iterate and stops it: in the step as in the loop."""
