@@ -10,7 +10,9 @@ eagerly, ``graph`` that iteration replayed as a CUDA graph).
 
 Columns: the median (min–max) time of a registration, ms per iteration, pairs per second, and for the static /
 graph engines the host time per iteration (``time.perf_counter`` around the launches or graph replays, without
-synchronising: what the host spends issuing an iteration) and the device time per iteration (CUDA events).
+synchronising: the median over the first 32 iterations of one launch or graph replay, before a GPU slower than
+the host fills the launch queue; the JSON's ``issue_ms_per_iteration`` is the whole run's host time per
+iteration, queue waits included) and the device time per iteration (CUDA events).
 The issue's targets on one H100, checked at the end (rows of 256², 500 iterations, 2 views): 500 iterations of
 one pair ≤ 0.5 s, 32 pairs in one batch ≥ 4 pairs/s, host time per iteration of the graph replay ≤ 0.2 ms.
 
@@ -119,9 +121,12 @@ def bench(
     mtre1 = M.mtre_3d(T, last.T_world_from_cam, scene.points)
     timing = [r.engine_timing for r in results if r.engine_timing]
 
-    def per_iteration_ms(key):
-        vals = sorted(1e3 * t[key] / t["iterations_launched"] for t in timing if t.get(key) is not None)
+    def median(vals):
+        vals = sorted(vals)
         return vals[len(vals) // 2] if vals else None
+
+    def per_iteration_ms(key):
+        return median([1e3 * t[key] / t["iterations_launched"] for t in timing if t.get(key) is not None])
 
     capture = sorted(1e3 * t["capture_s"] for t in timing) if last.engine == "graph" else []
     return {
@@ -142,7 +147,8 @@ def bench(
         "ms_per_iteration": stats["median_ms"] / iterations,
         "pairs_per_s": groups / (stats["median_ms"] / 1e3),
         "drrs_per_s": groups * views * iterations / (stats["median_ms"] / 1e3),
-        "host_ms_per_iteration": per_iteration_ms("launch_s"),
+        "host_ms_per_iteration": median([1e3 * t["call_s"] for t in timing]),
+        "issue_ms_per_iteration": per_iteration_ms("launch_s"),
         "device_ms_per_iteration": per_iteration_ms("device_s"),
         "capture_ms_median": capture[len(capture) // 2] if capture else None,
         "mtre_initial_mm": mtre0.flatten().tolist(),

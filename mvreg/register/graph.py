@@ -20,6 +20,7 @@ from .similarity import view_weights
 log = logging.getLogger("mvreg.register")
 
 ENGINES = ("auto", "loop", "static", "graph")
+_TIMED_CALLS = 32  # iterations whose host time is taken one by one (see _StaticLevel.run)
 
 
 def resolve_engine(engine: str, device: torch.device) -> str:
@@ -159,8 +160,8 @@ class _StaticLevel:
         captured (logged as a warning).
 
         Timing, for the benchmarks: ``capture_s`` (warm-up and capture), ``launch_s`` (host time spent issuing
-        the iterations, measured without synchronising) and, on CUDA, :meth:`device_s` (CUDA events around
-        them)."""
+        the iterations, measured without synchronising), ``call_s`` (the median host time of one of the first
+        32 iterations' launch or replay) and, on CUDA, :meth:`device_s` (CUDA events around them)."""
         cuda = self.state.device.type == "cuda"
         t0 = time.perf_counter()
         graph = None
@@ -174,13 +175,20 @@ class _StaticLevel:
         if cuda:
             self._events = (torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True))
             self._events[0].record()
+        calls = []
         t1 = time.perf_counter()
-        for _ in range(self.n_it):
+        for k in range(self.n_it):
+            t = time.perf_counter()
             if graph is not None:
                 graph.replay()
             else:
                 self.step()
+            if k < _TIMED_CALLS:
+                calls.append(time.perf_counter() - t)
         self.launch_s = time.perf_counter() - t1
+        # the host's own cost of one iteration: the median of the first calls, before a GPU slower than the host
+        # fills the launch queue and the host waits in it (the total above then tends to the device time)
+        self.call_s = sorted(calls)[len(calls) // 2]
         if cuda:
             self._events[1].record()
         self.steps.state = self.state

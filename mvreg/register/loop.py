@@ -38,9 +38,11 @@ class RegistrationResult:
             (relative to the config's ``bone_multiplier``).
         engine: what ran the iterations (``cfg.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
             ``"static (CUDA graph capture failed: ...)"``; several scales that ran differently are listed.
-        engine_timing: ``None`` for ``"loop"``; else ``{"capture_s", "launch_s", "device_s",
+        engine_timing: ``None`` for ``"loop"``; else ``{"capture_s", "launch_s", "call_s", "device_s",
             "iterations_launched"}``: warm-up and capture (s), host time issuing the iterations without
-            synchronising (s), their device time by CUDA events (s; ``None`` on CPU) and how many were issued.
+            synchronising (s), the host time of one iteration's launch or graph replay (s; the median of a scale's
+            first 32, the largest over the scales), their device time by CUDA events (s; ``None`` on CPU) and how
+            many were issued.
     """
 
     T_world_from_cam: torch.Tensor
@@ -261,7 +263,7 @@ def register_once(
     total_its = sum(n for *_, n, _ in levels)
     engine = resolve_engine(cfg.engine, device)
     ran = []  # what each scale's iterations ran as
-    timing = {"capture_s": 0.0, "launch_s": 0.0, "device_s": None, "iterations_launched": 0}
+    timing = {"capture_s": 0.0, "launch_s": 0.0, "call_s": 0.0, "device_s": None, "iterations_launched": 0}
     for level, (drr, sim_fn, n_it, factor) in enumerate(levels):
         if engine != "loop":
             prog = _StaticLevel(
@@ -271,6 +273,7 @@ def register_once(
             n_exec = prog.executed()
             timing["capture_s"] += prog.capture_s
             timing["launch_s"] += prog.launch_s
+            timing["call_s"] = max(timing["call_s"], prog.call_s)
             timing["iterations_launched"] += n_it
             if device.type == "cuda":
                 timing["device_s"] = (timing["device_s"] or 0.0) + prog.device_s()

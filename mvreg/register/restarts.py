@@ -167,5 +167,6 @@ def _add_timing(a, b):
     if a is None or b is None:
         return a or b
     out = {k: a[k] + b[k] for k in ("capture_s", "launch_s", "iterations_launched")}
+    out["call_s"] = max(a["call_s"], b["call_s"])
     out["device_s"] = None if a["device_s"] is None else a["device_s"] + b["device_s"]
     return out
