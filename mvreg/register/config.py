@@ -26,7 +26,7 @@ class RegisterConfig:
         schedule: ``"none"`` (the paper's constant rates), ``"step"`` (× ``step_gamma`` every ``step_size``
             iterations, DiffPose's StepLR(25, 0.9)) or ``"plateau"`` (× ``plateau_factor`` after ``patience``
             iterations without a relative loss improvement of ``plateau_threshold``; a group stops after
-            ``max_plateaus`` plateaus: early stopping, as xvr).
+            ``max_plateaus`` plateaus — early stopping, as xvr — and goes back to its best iterate of the scale).
         border: the outer fraction of each image side that the similarity ignores (e.g. where collimator
             shutters may lie; DiffPose crops 50 of 1536 px, 3.3 %); 0 counts every pixel.
         scales: coarse-to-fine downsampling factors, e.g. ``(4, 2, 1)``; ``(1,)`` registers at the image size.

@@ -127,6 +127,7 @@ class _StaticLevel:
             steps.apply(delta)
             new_state = steps.state
             self.done_its.add_(active.long())
+            held = ~active  # groups that no longer move (they took a zero step)
             if cfg.schedule == "plateau":
                 lv = loss_g.detach()
                 best = self.plateau_best
@@ -138,13 +139,14 @@ class _StaticLevel:
                 self.plateaus.add_(hit.float())
                 self.plateau_bad.copy_(torch.where(hit, torch.zeros_like(bad), bad))
                 active = active & (self.plateaus < cfg.max_plateaus)
-            # the host loop's check every check_every iterations (and at the scale's last): a diverged group
-            # goes back to its best iterate and stops; when no group runs any more, the scale ends
+            # the host loop's check every check_every iterations (and at the scale's last): a diverged group,
+            # or one stopped early, goes back to its best iterate of the scale and stops; when no group runs any
+            # more, the scale ends
             is_check = ((it + 1) % cfg.check_every == 0) | (it == self.n_it - 1)
             finite = torch.isfinite(new_state).flatten(1).all(1)
-            keep = finite | ~is_check
+            keep = (finite & ~held) | ~is_check
             new_state = torch.where(keep.view(G, *([1] * (new_state.ndim - 1))), new_state, self.best_state)
-            active = active & keep
+            active = active & (finite | ~is_check)
             stop = is_check & ~active.any()
             # after the scale has ended the remaining iterations change nothing (the host loop breaks)
             self.state.copy_(torch.where(self.running, new_state, self.state))

@@ -389,6 +389,7 @@ def _host_level(
             )
             steps.apply(delta)  # delta = −lr · m̂ / (√v̂ + eps): the descent step
             done_its += active.long()
+            held = ~active  # groups that no longer move (they took a zero step)
             if cfg.schedule == "plateau":
                 lv = loss_g.detach()
                 improved = lv < plateau_best - cfg.plateau_threshold * plateau_best.abs().clamp_max(1e30)
@@ -413,9 +414,10 @@ def _host_level(
             progress(global_it, total_its, s)
         if (it + 1) % cfg.check_every == 0 or it == n_it - 1:
             finite = torch.isfinite(steps.state).flatten(1).all(1)
-            if not bool(finite.all()):
-                # a diverged group: back to its best iterate, and stop it
-                keep = finite.view(G, *([1] * (steps.state.ndim - 1)))
+            back = ~finite | held
+            if bool(back.any()):
+                # a diverged group, or one stopped early: back to its best iterate of the scale (and stopped)
+                keep = (~back).view(G, *([1] * (steps.state.ndim - 1)))
                 steps.state = torch.where(keep, steps.state, best_state)
                 active = active & finite
             if not bool(active.any()):
