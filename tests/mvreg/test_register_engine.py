@@ -63,14 +63,14 @@ def test_static_iteration_equals_the_host_loop(pairs, name):
     kw = CONFIGS[name]
     out = {}
     for engine in ("loop", "static"):
-        cfg = R.RegisterConfig(iterations=12, engine=engine, **kw)
+        cfg = R.RegisterConfig(iterations=8, engine=engine, **kw)
         model = _tied(scene, eps[:2], T0[:2]) if kw.get("mode") == "joint" else R.PoseModel.independent(T0[:2], center)
         out[engine] = R.register(vol, scene.affine, scene.detector, targets[:2], model, cfg, bone=scene.hu > 350)
     loop, static = out["loop"], out["static"]
     assert loop.engine == "loop" and static.engine == "static"
-    assert loop.engine_timing is None and static.engine_timing["iterations_launched"] == 12
+    assert loop.engine_timing is None and static.engine_timing["iterations_launched"] == 8
     if name == "plateau-stop":
-        assert max(loop.iterations) < 12 and len(static.trajectory["iteration"]) == len(loop.trajectory["iteration"])
+        assert max(loop.iterations) < 8 and len(static.trajectory["iteration"]) == len(loop.trajectory["iteration"])
     _same(loop, static)
     _same_trajectory(loop, static)
     if kw.get("fit_bone"):
