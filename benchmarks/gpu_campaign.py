@@ -331,9 +331,11 @@ def step_train_speed(ctx: Context, deadline: float) -> dict:
 
 def step_register_speed(ctx: Context, deadline: float) -> dict:
     if ctx.rehearsal:
-        sizes = ["--sizes", "32", "--volume-size", "32", "--iterations", "10", "--repeats", "1", "--warmup", "1"]
-    else:
-        sizes = ["--sizes", "256", "--volume-size", "256", "--iterations", "500", "--repeats", "5"]
+        sizes = ["--sizes", "32", "--volume-size", "32", "--iterations", "10", "--repeats", "1", "--warmup", "1",
+                 "--groups", "1", "--engines", "loop,static"]
+    else:  # one pair and a batch of 32, the host loop and the CUDA graph
+        sizes = ["--sizes", "256", "--volume-size", "256", "--iterations", "500", "--repeats", "3",
+                 "--groups", "1,32", "--engines", "loop,graph"]
     out = ctx.work / "register_speed.json"
     out.unlink(missing_ok=True)
     argv = ctx.bench("register_speed.py", "--device", ctx.device, "--views", "2", *sizes,
@@ -536,9 +538,24 @@ def _targets(results: dict) -> list[dict]:
         if row.get("iterations") != 500 or row.get("image_size") != 256 or row.get("views") != 2:
             continue  # another configuration (a rehearsal): not the target's
         ms = row.get("median_ms")
-        out.append(_target(f"fine registration, 500 iterations of a 2-view pair at 256² ({row.get('similarity')})",
+        label = row.get("similarity") + (f", {row['engine']}" if row.get("engine") else "")
+        if row.get("groups", 1) != 1:
+            continue  # the batch rows have their own target below
+        out.append(_target(f"fine registration, 500 iterations of a 2-view pair at 256² ({label})",
                            None if ms is None else f"{ms / 1e3:.3f} s", "<= 0.5 s",
                            None if ms is None else ms <= 500))
+        host = row.get("host_ms_per_iteration")
+        if row.get("engine") and str(row["engine"]).startswith("graph"):
+            out.append(_target(f"host time per registration iteration, graph replay ({row.get('similarity')})",
+                               None if host is None else f"{host:.3g} ms", "<= 0.2 ms",
+                               None if host is None else host <= 0.2))
+    for row in results.get("register_speed", {}).get("rows") or []:
+        if row.get("iterations") != 500 or row.get("image_size") != 256 or row.get("groups") != 32:
+            continue
+        v = row.get("pairs_per_s")
+        out.append(_target(f"32 pairs in one batch, 500 iterations each, 256² ({row.get('similarity')}, "
+                           f"{row.get('engine')})", None if v is None else f"{v:.3g} pairs/s", ">= 4 pairs/s",
+                           None if v is None else v >= 4))
     out += _registration_targets(results.get("train_eval", {}))
     return out
 

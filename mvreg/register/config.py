@@ -26,7 +26,7 @@ class RegisterConfig:
         schedule: ``"none"`` (the paper's constant rates), ``"step"`` (× ``step_gamma`` every ``step_size``
             iterations, DiffPose's StepLR(25, 0.9)) or ``"plateau"`` (× ``plateau_factor`` after ``patience``
             iterations without a relative loss improvement of ``plateau_threshold``; a group stops after
-            ``max_plateaus`` plateaus: early stopping, as xvr).
+            ``max_plateaus`` plateaus — early stopping, as xvr — and goes back to its best iterate of the scale).
         border: the outer fraction of each image side that the similarity ignores (e.g. where collimator
             shutters may lie; DiffPose crops 50 of 1536 px, 3.3 %); 0 counts every pixel.
         scales: coarse-to-fine downsampling factors, e.g. ``(4, 2, 1)``; ``(1,)`` registers at the image size.
@@ -54,6 +54,11 @@ class RegisterConfig:
             below this fraction of its share at the start (0: off).
         check_every: iterations between the (host-synchronising) early-stopping and NaN checks.
         trajectory_every: record the poses every this many iterations (similarities are kept every iteration).
+        engine: what runs the iterations — ``"loop"`` (the host drives every operation), ``"static"`` (one
+            whole iteration as one function on tensors allocated once, called eagerly), ``"graph"`` (that
+            iteration captured as a CUDA graph and replayed; CUDA only; falls back to ``"static"`` with a logged
+            warning when capture fails) or ``"auto"`` (``"graph"`` on CUDA, ``"loop"`` on CPU). The results
+            agree to float32 rounding.
     """
 
     iterations: int = 500
@@ -88,6 +93,7 @@ class RegisterConfig:
     min_field_fraction: float = 0.5
     check_every: int = 50
     trajectory_every: int = 1
+    engine: str = "auto"
 
     def __post_init__(self):
         self.scales = tuple(int(s) for s in self.scales)
@@ -142,6 +148,8 @@ class RegisterConfig:
         for name in ("step_size", "plateau_patience", "max_plateaus", "check_every", "trajectory_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.engine not in ("auto", "loop", "static", "graph"):
+            raise ValueError(f"engine must be one of auto, loop, static, graph; got {self.engine!r}")
         if not (0 < self.step_gamma <= 1 and 0 < self.plateau_factor < 1):
             raise ValueError("step_gamma must be in (0, 1] and plateau_factor in (0, 1)")
 

@@ -127,6 +127,14 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
         "warning (0: no check)",
     )
     g.add_argument(
+        "--engine",
+        choices=("auto", "loop", "static", "graph"),
+        default=d.engine,
+        help="what runs the iterations: graph (each iteration one CUDA graph replay), static (the same "
+        "iteration called eagerly), loop (the host drives every step); auto: graph on CUDA, loop on CPU. "
+        "Results agree to float32 rounding",
+    )
+    g.add_argument(
         "--trajectory-every", type=int, default=d.trajectory_every, help="record poses every N iterations"
     )
 
@@ -164,6 +172,7 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         restart_seed=getattr(args, "restart_seed", RegisterConfig.restart_seed),
         max_move_mm=getattr(args, "max_move", RegisterConfig.max_move_mm),
         min_field_fraction=getattr(args, "min_field", RegisterConfig.min_field_fraction),
+        engine=getattr(args, "engine", RegisterConfig.engine),
     )
 
 
