@@ -690,6 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", type=_csv, default=None, help="comma list of steps to run")
     p.add_argument("--skip", type=_csv, default=[], help="comma list of steps to leave out")
     p.add_argument("--pairs", type=int, default=50, help="simulated pairs for mvreg.evaluate")
+    p.add_argument("--shares", default=None,
+                   help="budget shares of the steps run, e.g. cuda_tests=0.25,drr_speed=0.35 (default: "
+                   + ",".join(f"{k}={v:g}" for k, v in SHARES.items()) + "; renormalised over the steps run)")
     p.add_argument("--tests", default="tests",
                    help="comma list of test paths the cuda_tests step collects (default: tests)")
     p.add_argument("--commit", default=None,
@@ -722,13 +725,23 @@ def main(argv=None) -> int:
                            f"{campaign['created']} · budget "
                            f"{args.budget_s:.0f} s · steps {', '.join(steps)}\n")
     write_json_atomic(out / "campaign.json", campaign)
+    shares = dict(SHARES)
+    for item in (args.shares or "").split(","):
+        if item.strip():
+            name, _, value = item.partition("=")
+            if name.strip() not in SHARES:
+                raise SystemExit(f"--shares: unknown step {name.strip()!r}; the steps are {list(STEPS)}")
+            try:
+                shares[name.strip()] = float(value)
+            except ValueError:
+                raise SystemExit(f"--shares: {item!r} is not step=fraction") from None
     carry = 0.0
-    share_sum = sum(SHARES[s] for s in steps) or 1.0
+    share_sum = sum(shares[s] for s in steps) or 1.0
     for i, name in enumerate(steps):
         now = time.monotonic()
         left = end - now
         if i < len(steps) - 1:
-            allot = min(left, SHARES[name] / share_sum * args.budget_s + carry)
+            allot = min(left, shares[name] / share_sum * args.budget_s + carry)
         else:
             allot = left
         deadline = now + max(allot, 0.0)
