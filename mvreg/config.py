@@ -32,6 +32,9 @@ from typing import Any
 from .data.phantom import DEFAULT_FOV_MM
 from .sampling import DIFFPOSE_SOD_MM, PoseDistribution
 
+#: How a training step runs (``train.step_mode``, see :class:`TrainConfig`).
+STEP_MODES = ("auto", "eager", "graph")
+
 _DIST = PoseDistribution()  # the sampling defaults (DiffPose's spreads in our axes)
 
 __all__ = [
@@ -321,6 +324,10 @@ class TrainConfig:
         ckpt_every: checkpoint every this many steps (and always at the end).
         amp: bfloat16 autocast for the network on CUDA (renders stay float32).
         threads: CPU threads for torch (0 = torch's default).
+        step_mode: how a training step runs (:data:`STEP_MODES`): ``"eager"`` (op by op), ``"graph"`` (CUDA
+            only: the whole step captured once as a CUDA graph and replayed) or ``"auto"`` (graph on one CUDA
+            process, eager otherwise; a capture that fails falls back to eager with one line saying why).
+        channels_last: the network's weights and activations in channels-last memory order (CUDA only).
     """
 
     steps: int = 1000
@@ -335,6 +342,8 @@ class TrainConfig:
     ckpt_every: int = 500
     amp: bool = False
     threads: int = 0
+    step_mode: str = "auto"
+    channels_last: bool = False
 
     def validate(self) -> None:
         for name in ("steps", "batch_size", "steps_per_epoch", "val_samples", "log_every", "ckpt_every"):
@@ -345,6 +354,10 @@ class TrainConfig:
             raise ConfigError(f"train.threads must be an integer >= 0, got {self.threads!r}")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
             raise ConfigError(f"train.device must be 'auto', 'cpu', 'cuda' or 'cuda:K', got {self.device!r}")
+        if self.step_mode not in STEP_MODES:
+            raise ConfigError(f"train.step_mode must be one of {', '.join(STEP_MODES)}, got {self.step_mode!r}")
+        if self.step_mode == "graph" and self.device == "cpu":
+            raise ConfigError("train.step_mode = 'graph' needs a CUDA device (use 'auto' or 'eager' on the CPU)")
 
 
 @dataclass

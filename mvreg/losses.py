@@ -98,10 +98,13 @@ def cross_view_twists(eps_pred: torch.Tensor, eps_true: torch.Tensor) -> torch.T
     B, N, _ = eps_pred.shape
     if N < 2:
         raise ValueError(f"the cross-view term needs at least 2 views, got {N}")
-    # full[b, i, j] = ε̂_j − ε_j + ε_i
-    full = eps_pred[:, None, :, :] - eps_true[:, None, :, :] + eps_true[:, :, None, :]
-    off_diagonal = ~torch.eye(N, dtype=torch.bool, device=eps_pred.device)
-    return full[:, off_diagonal].reshape(B, N, N - 1, 6)
+    # j[i, k] = the k-th view other than i, in increasing order. Integer indices, not a boolean mask: masked
+    # indexing must count its hits on the host (a synchronisation, and impossible inside a CUDA graph).
+    i = torch.arange(N, device=eps_pred.device)[:, None]
+    k = torch.arange(N - 1, device=eps_pred.device)[None, :]
+    j = k + (k >= i).long()  # (N, N - 1)
+    # entry [b, i, k] = ε̂_j − ε_j + ε_i
+    return eps_pred[:, j] - eps_true[:, j] + eps_true[:, :, None, :]
 
 
 @dataclass

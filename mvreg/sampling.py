@@ -44,6 +44,7 @@ __all__ = [
     "poses_from_twists",
     "reference_view",
     "sample_twists",
+    "twists_from_normal",
     "views_from_twists",
     "volume_center",
 ]
@@ -174,10 +175,25 @@ def sample_twists(
     z = torch.randn(n_samples, n_views, 6, generator=generator, dtype=torch.float64, device=gen_device)
     mu = distribution.mean(torch.float64, gen_device)
     sigma = distribution.std(torch.float64, gen_device)
-    first = mu + sigma * z[:, :1]
-    twists = math.sqrt(distribution.twist_variance_factor) * sigma * z[:, 1:]
-    eps = torch.cat([first, first + twists], dim=1)
+    eps = twists_from_normal(z, mu, sigma, distribution.twist_variance_factor)
     return eps.to(device=device if device is not None else gen_device, dtype=dtype)
+
+
+def twists_from_normal(z: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor, k: float) -> torch.Tensor:
+    """The twists :func:`sample_twists` makes from its standard normal draws, on their device.
+
+    Args:
+        z: ``(B, N, 6)`` standard normal draws.
+        mu, sigma: ``(6,)`` mean and standard deviation of ``ε_1`` (rad, mm), on ``z``'s device.
+        k: the twist variance factor (``ε ~ N(0, k·σ²)`` between views).
+
+    Returns:
+        ``(B, N, 6)`` twists ``(ω rad, v mm)`` in ``z``'s dtype: ``ε_1 = μ + σ z_1``, ``ε_i = ε_1 + √k σ z_i``.
+        Pure tensor arithmetic (no host synchronisation), so it can run inside a captured CUDA graph.
+    """
+    first = mu + sigma * z[:, :1]
+    twists = math.sqrt(k) * sigma * z[:, 1:]
+    return torch.cat([first, first + twists], dim=1)
 
 
 def pairwise_twists(eps: torch.Tensor) -> torch.Tensor:

@@ -99,6 +99,30 @@ class ContrastVolume:
             raise ValueError(f"bone_multiplier must be positive, got {bone_multiplier}")
         return self._masked(self._volume(m))
 
+    def at(self, bone_multiplier: torch.Tensor) -> torch.Tensor:
+        """The ``(X, Y, Z)`` float32 volume for a multiplier held in a 0-d float64 tensor on the volume's device.
+
+        Equal to ``self(float(bone_multiplier))``, computed by tensor operations alone: no host
+        synchronisation, and a captured CUDA graph replays it for whatever value the tensor holds. The
+        multiplier is not validated here (that would need its value on the host); it must be positive.
+        """
+        m = bone_multiplier
+        if self.kind == "mu":
+            return self._masked(torch.where(self.bone, self.base * m, self.base))
+        if self.nonbone_range is None and self.bone_range is None:
+            raise ValueError("the CT is constant; its DiffDRR density is undefined")
+        # min/max as clamps: lo = min(base_min, m·bone_min), hi = max(base_max, m·bone_max), in float64 as the
+        # Python-float path computes them
+        if self.bone_range is None:
+            lo, hi = self.nonbone_range
+        elif self.nonbone_range is None:
+            lo, hi = m * self.bone_range[0], m * self.bone_range[1]
+        else:
+            lo = (m * self.bone_range[0]).clamp(max=self.nonbone_range[0])
+            hi = (m * self.bone_range[1]).clamp(min=self.nonbone_range[1])
+        scaled = torch.where(self.bone, self.base * m, self.base)
+        return self._masked((scaled - lo) / (hi - lo))
+
     def _masked(self, volume: torch.Tensor) -> torch.Tensor:
         return volume if self.structure is None else volume * self.structure
 

@@ -230,8 +230,9 @@ def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"expected R (..., 3, 3) and t (..., 3), got {tuple(R.shape)} and {tuple(t.shape)}")
     batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
     top = torch.cat([R.expand(*batch, 3, 3), t.expand(*batch, 3)[..., None]], dim=-1)
-    bottom = torch.zeros(*batch, 1, 4, dtype=R.dtype, device=R.device)
-    bottom[..., 0, 3] = 1
+    # The bottom row from an on-device eye: a Python scalar written into a CUDA tensor is a host-to-device copy
+    # (a synchronisation, and illegal while a CUDA graph is being captured).
+    bottom = torch.eye(4, dtype=R.dtype, device=R.device)[3:].expand(*batch, 1, 4)
     return torch.cat([top, bottom], dim=-2)
 
 
@@ -296,7 +297,10 @@ def double_geodesic(T1: torch.Tensor, T2: torch.Tensor, focal_length: float | to
     """
     theta = geodesic_rotation(T1, T2)
     dt = T1[..., :3, 3] - T2[..., :3, 3]
-    half_f = torch.as_tensor(focal_length, dtype=theta.dtype, device=theta.device) / 2
+    if isinstance(focal_length, torch.Tensor):
+        half_f = focal_length.to(dtype=theta.dtype, device=theta.device) / 2
+    else:  # a Python number stays one: as_tensor(number, device=cuda) would be a host-to-device copy
+        half_f = float(focal_length) / 2
     sq = (half_f * theta) ** 2 + (dt * dt).sum(-1)
     tiny = torch.finfo(sq.dtype).tiny
     return torch.sqrt(sq.clamp_min(tiny)) * (sq > 0).to(sq.dtype)

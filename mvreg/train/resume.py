@@ -7,7 +7,10 @@ from typing import Any
 from .. import config as C
 
 # What a resumed run may change; everything else must match the checkpoint's configuration.
-_RESUME_MUTABLE = {("train", k) for k in ("steps", "out", "device", "log_every", "ckpt_every", "threads")}
+_RESUME_MUTABLE = {
+    ("train", k)
+    for k in ("steps", "out", "device", "log_every", "ckpt_every", "threads", "step_mode", "channels_last")
+}
 
 
 def _apply(cfg: C.Config, overrides: dict[str, dict[str, Any]], source: str) -> C.Config:
