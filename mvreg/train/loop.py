@@ -21,7 +21,7 @@ from ..model import PoseRegressor
 from .dist import Dist, _record_replicas, _setup_distributed, _unwrap
 from .log import RunLog, _fmt_time, _say, _summary_table, _val_line
 from .resume import _resume_config
-from .step import _sync_time, lr_factor, step_seed, training_step
+from .step import TrainStep, _sync_time, lr_factor, make_optimizer, resolve_step_mode, set_capturable, step_seed
 from .validation import _validation_set, validate
 
 
@@ -188,7 +188,11 @@ def _train(
         out_scale=scale,
         out_bias=bias,
     ).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    step_mode, mode_note = resolve_step_mode(cfg.train.step_mode, device, dist_.enabled)
+    channels_last = cfg.train.channels_last and device.type == "cuda"
+    if channels_last:  # before DDP and the optimizer, which keep references to the parameters
+        model = model.to(memory_format=torch.channels_last)
+    optimizer = make_optimizer(model.parameters(), cfg, capturable=step_mode == "graph")
     total = cfg.train.steps
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, total, cfg.optim.warmup_steps, cfg.optim.final_lr_ratio)
@@ -197,6 +201,7 @@ def _train(
     if ckpt is not None:
         _unwrap(model).load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
+        set_capturable(optimizer, step_mode == "graph")  # the checkpoint may come from the other mode
         scheduler.load_state_dict(ckpt["scheduler"])
         torch.set_rng_state(ckpt["torch_rng"])
         start_step, history = int(ckpt["step"]), list(ckpt.get("history", []))
@@ -225,13 +230,17 @@ def _train(
     val = _validation_set(cfg, scene, dist_)
     B, N, H = cfg.train.batch_size, cfg.sampling.views, cfg.detector.size
     use_amp = cfg.train.amp and device.type == "cuda"
+    if mode_note:
+        _say(dist_, f"[mvreg.train] {mode_note}")
     views_per_step = B * N * dist_.world
     _say(
         dist_,
         f"[mvreg.train] {scene.source} {tuple(scene.hu.shape)} | {H}x{H} DRRs, {N} views x {B} samples x "
         f"{dist_.world} process(es) per step | {'single-view baseline' if cfg.loss.single_view else 'cross-view loss'}"
         f"{' | fixed PA+LAT views' if cfg.sampling.mode == 'fixed' else ''} | "
-        f"device {device} | steps {start_step}->{total} | setup {time.perf_counter() - t_setup:.1f}s | out {out}",
+        f"device {device} | {step_mode} steps{' | bf16 network' if use_amp else ''}"
+        f"{' | channels-last' if channels_last else ''} | steps {start_step}->{total} | "
+        f"setup {time.perf_counter() - t_setup:.1f}s | out {out}",
     )
     if start_step == 0 and not history:
         t_val = time.perf_counter()
@@ -258,8 +267,19 @@ def _train(
                     out / "model.pt",
                 )
 
-    gen = torch.Generator()
-    dev_gen = torch.Generator(device=device) if device.type == "cuda" else gen
+    run_step = TrainStep(
+        model,
+        scene,
+        optimizer,
+        scheduler,
+        cfg,
+        distribution,
+        weights,
+        mode=step_mode,
+        amp=use_amp,
+        channels_last=channels_last,
+        say=lambda line: _say(dist_, line),
+    )
     step = start_step
     session_steps = 0
     t_loop = _sync_time(device)
@@ -278,19 +298,7 @@ def _train(
                 _say(dist_, "[mvreg.train] the time budget ran out before the first step of this session")
                 stopped_by = "time_budget"
                 break
-            out_loss, grad_norm, multiplier = training_step(
-                model,
-                scene,
-                optimizer,
-                scheduler,
-                cfg,
-                distribution,
-                weights,
-                seed=step_seed(cfg.train.seed, dist_.rank, step),
-                gen=gen,
-                dev_gen=dev_gen,
-                use_amp=use_amp,
-            )
+            multiplier = run_step(step_seed(cfg.train.seed, dist_.rank, step))
             step += 1
             session_steps += 1
             steps_since += 1
@@ -309,10 +317,13 @@ def _train(
             last = step == total or budget_hit
 
             if step % cfg.train.log_every == 0 or last:
-                loss_v = float(out_loss.total.detach())  # host sync only at log points
-                if not math.isfinite(loss_v):
+                stats = run_step.read_log()  # the loop's one host sync between validations
+                loss_v = stats.pop("loss")
+                bad = stats.pop("nonfinite")
+                if bad or not math.isfinite(loss_v):
                     raise FloatingPointError(
-                        f"training loss became {loss_v} at step {step}; lower --lr or check the CT"
+                        f"training loss became non-finite ({bad} step(s) up to step {step}, last {loss_v}); "
+                        "lower --lr or check the CT"
                     )
                 now = time.perf_counter()
                 rate = steps_since * views_per_step / max(now - t_last, 1e-9)
@@ -321,10 +332,9 @@ def _train(
                     "epoch": step / cfg.train.steps_per_epoch,
                     "loss": loss_v,
                     "lr": scheduler.get_last_lr()[0],
-                    "grad_norm": float(grad_norm),
                     "views_per_s": rate,
                     "bone_multiplier": multiplier,
-                    **{k: float(v) for k, v in out_loss.parts.items()},
+                    **stats,
                 }
                 log.write("train", rec)
                 eta = (total - step) * (now - t_last) / max(steps_since, 1)
@@ -400,6 +410,7 @@ def _train(
         "time_budget_s": None if budget is None else budget.seconds,
         "elapsed_s": None if budget is None else budget.elapsed(),
         "views_per_s": rate,
+        "step_mode": run_step.mode,  # what ran: "graph" or "eager" (after a failed capture too)
         "val": final,
         "history": history,
         "out": str(out),

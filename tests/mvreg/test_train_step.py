@@ -1,0 +1,210 @@
+"""The training step as device work (``TrainStep``): the same numbers as the plain ``training_step``, the log
+read back in one transfer, the step modes, optimizer state across modes; on CUDA, graph replay against eager."""
+
+import copy
+import math
+
+import pytest
+import torch
+
+from mvreg import config as C
+from mvreg.losses import LossWeights
+from mvreg.model import PoseRegressor
+from mvreg.scene import build_scene_from_config
+from mvreg.train import lr_factor, step_seed, training_step
+from mvreg.train.step import TrainStep, make_optimizer, resolve_step_mode, set_capturable
+
+
+def _cfg(device="cpu", views=2, single_view=False, noise=0.05):
+    cfg = C.preset("cpu")
+    cfg.train.device = device
+    cfg.train.batch_size = 2
+    cfg.sampling.views = views
+    cfg.detector.size = 32
+    cfg.data.phantom_shape = (32, 32, 32)
+    cfg.data.noise_max = noise
+    cfg.model.hidden = 16
+    cfg.loss.single_view = single_view
+    return cfg.validate()
+
+
+def _setup(cfg, device, *, capturable=False):
+    scene = build_scene_from_config(cfg, torch.device(device))
+    dist = cfg.sampling.distribution()
+    torch.manual_seed(0)
+    model = PoseRegressor(hidden=cfg.model.hidden, out_scale=dist.std(), out_bias=dist.mean()).to(device)
+    opt = make_optimizer(model.parameters(), cfg, capturable=capturable)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, 10, 2, 0.1))
+    weights = LossWeights(cfg.loss.beta_local, cfg.loss.beta_cross, cfg.loss.gamma, cfg.loss.single_view)
+    return scene, dist, model, opt, sched, weights
+
+
+@pytest.mark.parametrize(
+    "views,single_view,noise", [(2, False, 0.05), (3, False, 0.0), (1, True, 0.05)], ids=["pairs", "triples", "single"]
+)
+def test_eager_step_equals_training_step(views, single_view, noise):
+    """Same seeds, same draws, same arithmetic: losses, gradient norms, multipliers and weights agree exactly."""
+    cfg = _cfg(views=views, single_view=single_view, noise=noise)
+    scene_a, dist, model_a, opt_a, sched_a, weights = _setup(cfg, "cpu")
+    scene_b, _, model_b, opt_b, sched_b, _ = _setup(cfg, "cpu")
+    gen = torch.Generator()
+    new = TrainStep(model_b, scene_b, opt_b, sched_b, cfg, dist, weights, mode="eager")
+    for step in range(3):
+        seed = step_seed(7, 0, step)
+        out, grad_norm, mult_a = training_step(
+            model_a, scene_a, opt_a, sched_a, cfg, dist, weights, seed=seed, gen=gen, dev_gen=gen
+        )
+        mult_b = new(seed)
+        log = new.read_log()
+        assert mult_b == mult_a
+        total = float(out.total.detach())
+        assert log["loss"] == total and log["loss_mean"] == total
+        assert log["grad_norm"] == float(grad_norm) and log["nonfinite"] == 0
+        assert set(log) == {"loss", "grad_norm", "loss_mean", "nonfinite", *out.parts}
+        for k, v in out.parts.items():
+            assert log[k] == float(v), k
+        assert sched_b.get_last_lr() == sched_a.get_last_lr()
+    for (name, pa), pb in zip(model_a.named_parameters(), model_b.parameters()):
+        assert torch.equal(pa, pb), name
+    # the step changed the weights (the comparison is not between two untouched models)
+    torch.manual_seed(0)
+    init = PoseRegressor(hidden=cfg.model.hidden).state_dict()
+    assert not torch.equal(init["head.0.weight"], model_b.state_dict()["head.0.weight"])
+
+
+def test_read_log_sums_between_reads_and_counts_nonfinite_losses():
+    cfg = _cfg()
+    scene, dist, model, opt, sched, weights = _setup(cfg, "cpu")
+    step = TrainStep(model, scene, opt, sched, cfg, dist, weights)
+    with pytest.raises(RuntimeError, match="before the first step"):
+        step.read_log()
+    # the per-step losses of a reference run with the same seeds
+    scene_r, _, model_r, opt_r, sched_r, _ = _setup(cfg, "cpu")
+    gen = torch.Generator()
+    losses = []
+    for s in range(3):
+        out, _, _ = training_step(model_r, scene_r, opt_r, sched_r, cfg, dist, weights, seed=s, gen=gen, dev_gen=gen)
+        losses.append(float(out.total))
+        step(s)
+    log = step.read_log()
+    assert log["loss"] == losses[-1]
+    assert log["loss_mean"] == pytest.approx(sum(losses) / 3, rel=1e-12)
+    step(3)
+    log = step.read_log()  # the sums restart at each read: one step since the last
+    assert log["loss_mean"] == log["loss"]
+    # a diverged network: every step's loss is NaN, and the log says how many
+    with torch.no_grad():
+        model.head[0].weight.fill_(float("nan"))
+    step(4)
+    step(5)
+    log = step.read_log()
+    assert log["nonfinite"] == 2 and math.isnan(log["loss"])
+    assert step.read_log()["nonfinite"] == 0  # counted once
+
+
+def test_step_modes_resolve_and_reject_bad_input():
+    cpu, cuda = torch.device("cpu"), torch.device("cuda", 0)
+    assert resolve_step_mode("auto", cpu) == ("eager", None)
+    assert resolve_step_mode("eager", cpu) == ("eager", None)
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        resolve_step_mode("graph", cpu)
+    assert resolve_step_mode("auto", cuda) == ("graph", None)
+    assert resolve_step_mode("graph", cuda) == ("graph", None)
+    assert resolve_step_mode("eager", cuda) == ("eager", None)
+    assert resolve_step_mode("auto", cuda, distributed=True) == ("eager", None)
+    mode, note = resolve_step_mode("graph", cuda, distributed=True)
+    assert mode == "eager" and "processes" in note
+    with pytest.raises(ValueError, match="step mode must be one of"):
+        resolve_step_mode("fast", cpu)
+    cfg = _cfg()
+    scene, dist, model, opt, sched, weights = _setup(cfg, "cpu")
+    with pytest.raises(ValueError, match="graph mode needs a CUDA device"):
+        TrainStep(model, scene, opt, sched, cfg, dist, weights, mode="graph")
+    with pytest.raises(ValueError, match="resolve 'auto' first"):
+        TrainStep(model, scene, opt, sched, cfg, dist, weights, mode="auto")
+    with pytest.raises(C.ConfigError, match="train.step_mode must be one of"):
+        cfg.train.step_mode = "fast"
+        cfg.validate()
+    cfg.train.step_mode, cfg.train.device = "graph", "cpu"
+    with pytest.raises(C.ConfigError, match="needs a CUDA device"):
+        cfg.validate()
+
+
+def test_optimizer_state_crosses_step_modes():
+    """A checkpoint of a capturable (graph-mode) Adam resumes eagerly with the same updates, and back."""
+    params = [torch.nn.Parameter(torch.randn(5, generator=torch.Generator().manual_seed(1)))]
+    cfg = _cfg()
+    a = make_optimizer(params, cfg)
+    params[0].grad = torch.ones(5)
+    a.step()
+    saved = copy.deepcopy(a.state_dict())  # as a checkpoint holds it (state_dict() shares a's tensors)
+    saved["param_groups"][0]["capturable"] = True  # as a graph-mode run writes it
+    twin = [torch.nn.Parameter(params[0].detach().clone())]
+    b = make_optimizer(twin, cfg)
+    b.load_state_dict(saved)
+    set_capturable(b, False)
+    assert b.param_groups[0]["capturable"] is False and b.state[twin[0]]["step"].device.type == "cpu"
+    params[0].grad = twin[0].grad = torch.full((5,), 0.5)
+    a.step()
+    b.step()
+    assert torch.equal(params[0], twin[0])
+    set_capturable(b, True)  # on the parameters' device (here the CPU: only the flag is observable)
+    assert b.param_groups[0]["capturable"] is True
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CUDA: graph replay against eager steps
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("single_view", [False, True], ids=["cross", "single"])
+def test_graph_steps_equal_eager_steps_on_cuda(single_view):
+    """Three warm-up steps, the capture and three replays give the eager run's losses and weights."""
+    torch.backends.cudnn.benchmark = False  # one convolution algorithm for both runs
+    cfg = _cfg("cuda", views=1 if single_view else 2, single_view=single_view)
+    runs = {}
+    for mode in ("eager", "graph"):
+        scene, dist, model, opt, sched, weights = _setup(cfg, "cuda", capturable=True)
+        lines = []
+        step = TrainStep(model, scene, opt, sched, cfg, dist, weights, mode=mode, say=lines.append)
+        logs = []
+        for s in range(7):
+            step(step_seed(3, 0, s))
+            logs.append(step.read_log())
+        if mode == "graph":
+            assert step.captured and step.fallback is None, lines
+        runs[mode] = (logs, [p.detach().clone() for p in model.parameters()], sched.get_last_lr())
+    (le, pe, lre), (lg, pg, lrg) = runs["eager"], runs["graph"]
+    assert lre == lrg
+    for a, b in zip(le, lg):
+        assert b["nonfinite"] == 0
+        for k in a:
+            assert b[k] == pytest.approx(a[k], rel=1e-4, abs=1e-6), k
+    for a, b in zip(pe, pg):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.cuda
+def test_graph_mode_trains_checkpoints_and_resumes_on_cuda(tmp_path):
+    """mvreg.train in graph mode (the CUDA default), with validation and a checkpoint mid-run; an eager
+    checkpoint resumes in graph mode and the other way round."""
+    from mvreg.train import build_parser, config_from_args, train
+
+    base = [
+        "--device", "cuda", "--batch-size", "2", "--views", "2", "--image-size", "32", "--val-samples", "4",
+        "--steps-per-epoch", "4", "--log-every", "2", "--set", "data.phantom_shape=32,32,32",
+        "--set", "model.hidden=32", "--set", "optim.warmup_steps=1",
+    ]
+
+    def cfg(out, *extra):
+        return config_from_args(build_parser().parse_args([*base, "--out", str(out), "--steps", "8", *extra]))
+
+    full = train(cfg(tmp_path / "graph"))
+    assert full["step_mode"] == "graph" and full["step"] == 8
+    assert all(math.isfinite(v) for v in full["val"].values())
+    part = train(cfg(tmp_path / "mixed", "--set", "train.step_mode=eager"), stop_after=5)
+    assert part["step_mode"] == "eager" and part["step"] == 5
+    rest = train(cfg(tmp_path / "mixed"), resume="auto", overrides={"train": {"step_mode": "auto"}})
+    assert rest["step_mode"] == "graph" and rest["step"] == 8
+    assert rest["val"]["mtre_mm"] == pytest.approx(full["val"]["mtre_mm"], rel=0.05)
