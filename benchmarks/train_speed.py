@@ -1,17 +1,23 @@
 """Training throughput of ``mvreg.train``: training views per second, all renders included.
 
-One training step (``mvreg.train.training_step``, the function the trainer runs) samples ``B × N`` poses,
-renders their target DRRs, runs the network, renders the ``B × N`` predicted and ``B × N × (N − 1)``
-cross-view poses (``B × N`` only for the single-view baseline), back-propagates through the renderer and the
-network and steps Adam. A training view is one input image: views/s = ``B × N`` / step time.
+One training step (``mvreg.train.TrainStep``, the step the trainer runs) samples ``B × N`` poses, renders
+their target DRRs, runs the network, renders the ``B × N`` predicted and ``B × N × (N − 1)`` cross-view poses
+(``B × N`` only for the single-view baseline), back-propagates through the renderer and the network and
+steps Adam. A training view is one input image: views/s = ``B × N`` / step time.
+
+Variants (``--variants``, one row each per size and loss): ``eager`` (op by op) or ``graph`` (the step captured
+once as a CUDA graph and replayed), each optionally ``+bf16`` (bfloat16 autocast for the network) and ``+cl``
+(channels-last network). A graph row whose capture failed says so (``ran`` = eager, ``fallback`` = the reason).
 
 Methodology (benchmarks/README.md): ``--warmup`` untimed steps first (Warp's kernel compile or cache load,
-cuDNN autotuning, allocator growth); each timed step is bracketed by a device synchronisation; the table
-reports the median and the spread (min–max) of ``--steps`` timed steps, the JSON also the quartiles and every
-time. The last column is the paper's schedule, 400,000 training DRRs, at the median rate.
+cuDNN autotuning, allocator growth; a graph row adds its eager warm-up steps and the capture); then
+``--steps`` steps each bracketed by a device synchronisation (median and spread, ``median_ms``), and
+``--repeats`` runs of ``--steps`` back-to-back steps with one synchronisation at the end (``pipelined_ms``,
+what the trainer sees: it never waits on the device between log lines). views/s and the last column, the
+paper's schedule of 400,000 training DRRs, use the pipelined time.
 
-    python benchmarks/train_speed.py                          # CPU: 64² DRRs of a 64³ phantom
-    python benchmarks/train_speed.py --device cuda            # GPU: 128² and 256² DRRs of a 256³ phantom
+    python benchmarks/train_speed.py                          # CPU: 64² DRRs of a 64³ phantom, eager
+    python benchmarks/train_speed.py --device cuda            # GPU: 128² and 256², eager, graph, +bf16, +cl
     python benchmarks/train_speed.py --device cuda --sizes 256 --batch-size 8 --single-view --json out.json
 """
 
@@ -35,10 +41,29 @@ from mvreg import config as C
 from mvreg.losses import LossWeights
 from mvreg.model import PoseRegressor
 from mvreg.scene import build_scene
-from mvreg.train import lr_factor, step_seed, training_step
+from mvreg.train import lr_factor, step_seed
+from mvreg.train.step import TrainStep, make_optimizer
 
-SCHEMA = "train_speed/1"
+SCHEMA = "train_speed/2"
 PAPER_DRRS = 400_000
+
+
+#: Default variants: the CPU has eager steps only; on CUDA every mode and network option is compared.
+CPU_VARIANTS = "eager"
+CUDA_VARIANTS = "eager,graph,graph+bf16,graph+cl,graph+bf16+cl"
+
+
+def parse_variants(text: str, cuda: bool) -> list[dict]:
+    """``"eager,graph+bf16"`` → ``[{"mode": "eager", "amp": False, "channels_last": False}, ...]``."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        mode, *opts = item.split("+")
+        if mode not in ("eager", "graph") or any(o not in ("bf16", "cl") for o in opts) or len(set(opts)) < len(opts):
+            raise ValueError(f"variant {item!r}: expected eager or graph, optionally +bf16 and/or +cl")
+        if not cuda and (mode == "graph" or opts):
+            raise ValueError(f"variant {item!r} needs a CUDA device (the CPU runs eager steps only)")
+        out.append({"name": item, "mode": mode, "amp": "bf16" in opts, "channels_last": "cl" in opts})
+    return out
 
 
 def bench(
@@ -51,10 +76,12 @@ def bench(
     device: torch.device,
     warmup: int,
     steps: int,
-    amp: bool,
+    repeats: int,
+    variant: dict,
     method: str,
 ) -> dict:
-    """Time ``steps`` training steps after ``warmup`` untimed ones; one result row."""
+    """Time one variant: ``warmup`` untimed steps (plus a graph's warm-up and capture), ``steps`` synchronised
+    steps, then ``repeats`` × ``steps`` pipelined ones; one result row."""
     cfg = C.preset("cpu")
     cfg.detector.size = size
     cfg.data.phantom_shape = (volume_size,) * 3
@@ -83,31 +110,30 @@ def bench(
     dist = cfg.sampling.distribution()
     torch.manual_seed(0)
     model = PoseRegressor(out_scale=dist.std(), out_bias=dist.mean()).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup + steps, 0, 1.0))
+    if variant["channels_last"]:
+        model = model.to(memory_format=torch.channels_last)
+    graph = variant["mode"] == "graph"
+    opt = make_optimizer(model.parameters(), cfg, capturable=graph)
+    total = warmup + steps * (1 + repeats) + 8
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, total, 0, 1.0))
     weights = LossWeights(single_view=single_view)
-    gen = torch.Generator()
-    dev_gen = torch.Generator(device=device) if device.type == "cuda" else gen
+    notes = []
+    train_step = TrainStep(
+        model, scene, opt, sched, cfg, dist, weights, mode=variant["mode"], amp=variant["amp"],
+        channels_last=variant["channels_last"], say=notes.append,
+    )
     counter = iter(range(10**9))
 
     def step():
-        training_step(
-            model,
-            scene,
-            opt,
-            sched,
-            cfg,
-            dist,
-            weights,
-            seed=step_seed(0, 0, next(counter)),
-            gen=gen,
-            dev_gen=dev_gen,
-            use_amp=amp and device.type == "cuda",
-        )
+        train_step(step_seed(0, 0, next(counter)))
 
-    first_ms = B.run_warmup(step, device, warmup)
+    # a graph row warms up eagerly and captures inside its untimed steps
+    untimed = warmup + (train_step.warmup_steps + 1 if graph else 0)
+    first_ms = B.run_warmup(step, device, untimed)
     stats = B.time_repeats(step, device, steps)
-    med_s = stats["median_ms"] / 1e3
+    piped = B.time_pipelined(step, device, calls=steps, repeats=repeats)
+    log = train_step.read_log()
+    step_s = piped["median_ms"] / 1e3
     renders = batch * views * (2 if single_view else 1 + views)
     return {
         "image_size": size,
@@ -116,15 +142,26 @@ def bench(
         "views": views,
         "loss": "single-view" if single_view else "cross-view",
         "method": method,
-        "amp": amp,
+        "variant": variant["name"],
+        "step_mode": variant["mode"],
+        "ran": train_step.mode,
+        "captured": train_step.captured,
+        "fallback": train_step.fallback,
+        "amp": variant["amp"],
+        "channels_last": variant["channels_last"],
         "setup_s": setup_s,
+        "untimed_steps": untimed,
         "first_step_ms": first_ms,
         **stats,
+        "pipelined_ms": piped["median_ms"],
+        "pipelined": piped,
+        "last_loss": log["loss"],
+        "nonfinite_losses": log["nonfinite"],
         "views_per_step": batch * views,
         "renders_per_step": renders,
-        "views_per_s": batch * views / med_s,
-        "renders_per_s": renders / med_s,
-        "paper_schedule_s": PAPER_DRRS * med_s / (batch * views),
+        "views_per_s": batch * views / step_s,
+        "renders_per_s": renders / step_s,
+        "paper_schedule_s": PAPER_DRRS * step_s / (batch * views),
     }
 
 
@@ -143,43 +180,69 @@ def main(argv=None) -> int:
     p.add_argument("--views", type=int, default=2, help="views per sample")
     p.add_argument("--single-view", action="store_true", help="also time the single-view baseline loss")
     p.add_argument("--method", default="siddon", choices=("siddon", "trilinear"), help="renderer")
-    p.add_argument("--amp", action="store_true", help="bfloat16 autocast for the network (CUDA)")
+    p.add_argument(
+        "--variants",
+        default=None,
+        help=f"comma-separated step variants: eager|graph[+bf16][+cl] (default: {CPU_VARIANTS!r} on CPU, "
+        f"{CUDA_VARIANTS!r} on CUDA; with --amp / --channels-last: eager and graph with those options)",
+    )
+    p.add_argument("--amp", action="store_true", help="bfloat16 autocast for the network in every row (CUDA)")
+    p.add_argument("--channels-last", action="store_true", help="channels-last network in every row (CUDA)")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps first")
-    p.add_argument("--steps", type=int, default=10, help="timed steps")
+    p.add_argument("--steps", type=int, default=10, help="timed steps (synchronised; and per pipelined run)")
+    p.add_argument("--repeats", type=int, default=3, help="pipelined runs of --steps back-to-back steps")
     p.add_argument("--json", default=None, help="JSON output (default runs/train_speed_<device>.json)")
     args = p.parse_args(argv)
     device = B.resolve_device(args.device)
     cuda = device.type == "cuda"
+    for name in ("warmup", "steps", "repeats"):
+        if getattr(args, name) < (0 if name == "warmup" else 1):
+            p.error(f"--{name} must be {'>= 0' if name == 'warmup' else '>= 1'}, got {getattr(args, name)}")
+    if args.variants is None:
+        opts = ("+bf16" if args.amp else "") + ("+cl" if args.channels_last else "")
+        if opts and not cuda:
+            p.error("--amp and --channels-last are CUDA options")
+        args.variants = f"eager{opts},graph{opts}" if opts else (CUDA_VARIANTS if cuda else CPU_VARIANTS)
+    try:
+        variants = parse_variants(args.variants, cuda)
+    except ValueError as exc:
+        p.error(str(exc))
     sizes = [int(s) for s in (args.sizes or ("128,256" if cuda else "64")).split(",")]
     volume_size = args.volume_size or (256 if cuda else 64)
     t_start = time.perf_counter()
     rows = []
     for size in sizes:
         for single in [False, True] if args.single_view else [False]:
-            rows.append(
-                bench(
-                    size=size,
-                    volume_size=volume_size,
-                    batch=args.batch_size,
-                    views=args.views,
-                    single_view=single,
-                    device=device,
-                    warmup=args.warmup,
-                    steps=args.steps,
-                    amp=args.amp,
-                    method=args.method,
+            for variant in variants:
+                rows.append(
+                    bench(
+                        size=size,
+                        volume_size=volume_size,
+                        batch=args.batch_size,
+                        views=args.views,
+                        single_view=single,
+                        device=device,
+                        warmup=args.warmup,
+                        steps=args.steps,
+                        repeats=args.repeats,
+                        variant=variant,
+                        method=args.method,
+                    )
                 )
-            )
-            B.free_memory(device)
+                B.free_memory(device)
     machine = B.machine_info()
     gpu = B.gpu_info(device)
     where = gpu["name"] if gpu else f"{machine.get('cpu_model')} ({torch.get_num_threads()} torch threads)"
-    headers = ["size", "loss", "step ms median (min-max)", "views/s", "renders/s", "400k DRRs"]
+    headers = ["size", "loss", "variant", "ran", "step ms median (min-max)", "pipelined ms", "views/s",
+               "renders/s", "400k DRRs"]
     table_rows = [
         [
             f"{r['image_size']}²",
             r["loss"],
+            r["variant"],
+            r["ran"] + (" (capture failed)" if r["fallback"] else ""),
             f"{r['median_ms']:.1f} ({r['min_ms']:.1f}-{r['max_ms']:.1f})",
+            f"{r['pipelined_ms']:.1f}",
             f"{r['views_per_s']:.1f}",
             f"{r['renders_per_s']:.1f}",
             f"{r['paper_schedule_s'] / 60:.1f} min",
@@ -189,9 +252,12 @@ def main(argv=None) -> int:
     table = B.format_table(headers, table_rows)
     print(
         f"mvreg training throughput on {where}, phantom {volume_size}³, batch {args.batch_size} × "
-        f"{args.views} views, {args.method}{', bf16 network' if args.amp and cuda else ''}"
+        f"{args.views} views, {args.method}"
     )
     print(table)
+    for r in rows:
+        if r["fallback"]:
+            print(f"note: {r['variant']} at {r['image_size']}² ({r['loss']}): capture failed: {r['fallback']}")
     out = args.json or str(B.REPO_ROOT / "runs" / f"train_speed_{device.type}.json")
     B.write_run_record(
         out, schema=SCHEMA, t_start=t_start, device=device, machine=machine, gpu=gpu, args=args, rows=rows,

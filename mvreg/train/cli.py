@@ -41,6 +41,8 @@ _CLI_FIELDS = {
     "log_every": ("train", "log_every"),
     "ckpt_every": ("train", "ckpt_every"),
     "threads": ("train", "threads"),
+    "step_mode": ("train", "step_mode"),
+    "channels_last": ("train", "channels_last"),
 }
 
 
@@ -124,6 +126,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--amp", action="store_const", const=True, help="bfloat16 autocast for the network (CUDA only)"
     )
     p.add_argument(
+        "--step-mode",
+        choices=C.STEP_MODES,
+        help="how a training step runs: 'graph' (CUDA: captured once as a CUDA graph, then replayed), 'eager' "
+        "(op by op) or 'auto' (the default: graph on one CUDA process, eager otherwise; a failed capture falls "
+        "back to eager with one line saying why)",
+    )
+    p.add_argument(
+        "--channels-last",
+        action="store_const",
+        const=True,
+        help="channels-last memory order for the network (CUDA only)",
+    )
+    p.add_argument(
         "--val-samples", type=int, metavar="N", help="held-out multi-view samples validated every epoch"
     )
     p.add_argument("--log-every", type=int, metavar="N", help="progress line every N steps")
@@ -144,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
         const="auto",
         metavar="CKPT",
         help="continue exactly from a checkpoint (default OUT/last.pt); only --steps, --out, --device, --log-every, "
-        "--ckpt-every and --threads may change",
+        "--ckpt-every, --threads, --step-mode and --channels-last may change",
     )
     p.add_argument(
         "--stop-after",
