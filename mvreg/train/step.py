@@ -329,7 +329,9 @@ class TrainStep:
         try:
             for group, t in zip(groups, self._lr):
                 group["lr"] = t  # a captured Adam reads the rate from this tensor at every replay
-            with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+            # torch's default ("global") capture mode: an unsafe CUDA call from any thread fails the capture
+            # (and so falls back to eager) instead of slipping into the graph
+            with torch.cuda.graph(graph):
                 self._compute()
         finally:
             for group, r in zip(groups, rates):

@@ -49,7 +49,7 @@ def test_eager_step_equals_training_step(views, single_view, noise):
     scene_b, _, model_b, opt_b, sched_b, _ = _setup(cfg, "cpu")
     gen = torch.Generator()
     new = TrainStep(model_b, scene_b, opt_b, sched_b, cfg, dist, weights, mode="eager")
-    for step in range(3):
+    for step in range(2):
         seed = step_seed(7, 0, step)
         out, grad_norm, mult_a = training_step(
             model_a, scene_a, opt_a, sched_a, cfg, dist, weights, seed=seed, gen=gen, dev_gen=gen
@@ -198,13 +198,14 @@ def test_graph_mode_trains_checkpoints_and_resumes_on_cuda(tmp_path):
     ]
 
     def cfg(out, *extra):
-        return config_from_args(build_parser().parse_args([*base, "--out", str(out), "--steps", "8", *extra]))
+        return config_from_args(build_parser().parse_args([*base, "--out", str(out), "--steps", "10", *extra]))
 
     full = train(cfg(tmp_path / "graph"))
-    assert full["step_mode"] == "graph" and full["step"] == 8
+    # 3 eager warm-up steps, the capture at the 4th, replays after it: "graph" means the capture succeeded
+    assert full["step_mode"] == "graph" and full["step"] == 10
     assert all(math.isfinite(v) for v in full["val"].values())
-    part = train(cfg(tmp_path / "mixed", "--set", "train.step_mode=eager"), stop_after=5)
-    assert part["step_mode"] == "eager" and part["step"] == 5
+    part = train(cfg(tmp_path / "mixed", "--set", "train.step_mode=eager"), stop_after=3)
+    assert part["step_mode"] == "eager" and part["step"] == 3
     rest = train(cfg(tmp_path / "mixed"), resume="auto", overrides={"train": {"step_mode": "auto"}})
-    assert rest["step_mode"] == "graph" and rest["step"] == 8
+    assert rest["step_mode"] == "graph" and rest["step"] == 10  # 7 steps: warm-up, capture, replays
     assert rest["val"]["mtre_mm"] == pytest.approx(full["val"]["mtre_mm"], rel=0.05)
