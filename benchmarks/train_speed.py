@@ -66,32 +66,10 @@ def parse_variants(text: str, cuda: bool) -> list[dict]:
     return out
 
 
-def bench(
-    *,
-    size: int,
-    volume_size: int,
-    batch: int,
-    views: int,
-    single_view: bool,
-    device: torch.device,
-    warmup: int,
-    steps: int,
-    repeats: int,
-    variant: dict,
-    method: str,
-) -> dict:
-    """Time one variant: ``warmup`` untimed steps (plus a graph's warm-up and capture), ``steps`` synchronised
-    steps, then ``repeats`` × ``steps`` pipelined ones; one result row."""
-    cfg = C.preset("cpu")
-    cfg.detector.size = size
-    cfg.data.phantom_shape = (volume_size,) * 3
-    cfg.data.method = method
-    cfg.train.batch_size = batch
-    cfg.sampling.views = views
-    cfg.loss.single_view = single_view
-    cfg.validate()
-    t0 = time.perf_counter()
-    scene = build_scene(
+def _scene(cfg, device: torch.device):
+    """The benchmark's scene: the built-in phantom of ``cfg.data.phantom_shape`` and the detector of ``cfg``."""
+    size, method = cfg.detector.size, cfg.data.method
+    return build_scene(
         volume=None,
         landmarks=None,
         world="RAS",
@@ -106,6 +84,40 @@ def bench(
         method=method,
         device=device,
     )
+
+
+def bench(
+    *,
+    size: int,
+    volume_size: int,
+    batch: int,
+    views: int,
+    single_view: bool,
+    device: torch.device,
+    warmup: int,
+    steps: int,
+    repeats: int,
+    variant: dict,
+    method: str,
+    scenes: dict | None = None,
+) -> dict:
+    """Time one variant: ``warmup`` untimed steps (plus a graph's warm-up and capture), ``steps`` synchronised
+    steps, then ``repeats`` × ``steps`` pipelined ones; one result row."""
+    cfg = C.preset("cpu")
+    cfg.detector.size = size
+    cfg.data.phantom_shape = (volume_size,) * 3
+    cfg.data.method = method
+    cfg.train.batch_size = batch
+    cfg.sampling.views = views
+    cfg.loss.single_view = single_view
+    cfg.validate()
+    t0 = time.perf_counter()
+    key = (size, volume_size, method)
+    scene = (scenes or {}).get(key)
+    if scene is None:
+        scene = _scene(cfg, device)
+        if scenes is not None:
+            scenes[key] = scene  # the variants of one size share it (every step sets its volume anyway)
     setup_s = time.perf_counter() - t0
     dist = cfg.sampling.distribution()
     torch.manual_seed(0)
@@ -165,6 +177,28 @@ def bench(
     }
 
 
+def _table(rows: list[dict]) -> str:
+    headers = ["size", "loss", "variant", "ran", "step ms median (min-max)", "pipelined ms", "views/s",
+               "renders/s", "400k DRRs"]
+    return B.format_table(
+        headers,
+        [
+            [
+                f"{r['image_size']}²",
+                r["loss"],
+                r["variant"],
+                r["ran"] + (" (capture failed)" if r["fallback"] else ""),
+                f"{r['median_ms']:.1f} ({r['min_ms']:.1f}-{r['max_ms']:.1f})",
+                f"{r['pipelined_ms']:.1f}",
+                f"{r['views_per_s']:.1f}",
+                f"{r['renders_per_s']:.1f}",
+                f"{r['paper_schedule_s'] / 60:.1f} min",
+            ]
+            for r in rows
+        ],
+    )
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
@@ -210,46 +244,38 @@ def main(argv=None) -> int:
     sizes = [int(s) for s in (args.sizes or ("128,256" if cuda else "64")).split(",")]
     volume_size = args.volume_size or (256 if cuda else 64)
     t_start = time.perf_counter()
-    rows = []
-    for size in sizes:
-        for single in [False, True] if args.single_view else [False]:
-            for variant in variants:
-                rows.append(
-                    bench(
-                        size=size,
-                        volume_size=volume_size,
-                        batch=args.batch_size,
-                        views=args.views,
-                        single_view=single,
-                        device=device,
-                        warmup=args.warmup,
-                        steps=args.steps,
-                        repeats=args.repeats,
-                        variant=variant,
-                        method=args.method,
-                    )
-                )
-                B.free_memory(device)
     machine = B.machine_info()
     gpu = B.gpu_info(device)
     where = gpu["name"] if gpu else f"{machine.get('cpu_model')} ({torch.get_num_threads()} torch threads)"
-    headers = ["size", "loss", "variant", "ran", "step ms median (min-max)", "pipelined ms", "views/s",
-               "renders/s", "400k DRRs"]
-    table_rows = [
-        [
-            f"{r['image_size']}²",
-            r["loss"],
-            r["variant"],
-            r["ran"] + (" (capture failed)" if r["fallback"] else ""),
-            f"{r['median_ms']:.1f} ({r['min_ms']:.1f}-{r['max_ms']:.1f})",
-            f"{r['pipelined_ms']:.1f}",
-            f"{r['views_per_s']:.1f}",
-            f"{r['renders_per_s']:.1f}",
-            f"{r['paper_schedule_s'] / 60:.1f} min",
-        ]
-        for r in rows
-    ]
-    table = B.format_table(headers, table_rows)
+    out = args.json or str(B.REPO_ROOT / "runs" / f"train_speed_{device.type}.json")
+    rows: list[dict] = []
+    scenes: dict = {}
+    for size in sizes:
+        for single in [False, True] if args.single_view else [False]:
+            for variant in variants:
+                row = bench(
+                    size=size,
+                    volume_size=volume_size,
+                    batch=args.batch_size,
+                    views=args.views,
+                    single_view=single,
+                    device=device,
+                    warmup=args.warmup,
+                    steps=args.steps,
+                    repeats=args.repeats,
+                    variant=variant,
+                    method=args.method,
+                    scenes=scenes,
+                )
+                rows.append(row)
+                print(f"{_table([row]).splitlines()[-1]}", flush=True)
+                # rewritten after every row: a run stopped at a deadline keeps the rows it finished
+                B.write_run_record(
+                    out, schema=SCHEMA, t_start=t_start, device=device, machine=machine, gpu=gpu, args=args,
+                    rows=rows, table=_table(rows),
+                )
+                B.free_memory(device)
+    table = _table(rows)
     print(
         f"mvreg training throughput on {where}, phantom {volume_size}³, batch {args.batch_size} × "
         f"{args.views} views, {args.method}"
@@ -258,11 +284,6 @@ def main(argv=None) -> int:
     for r in rows:
         if r["fallback"]:
             print(f"note: {r['variant']} at {r['image_size']}² ({r['loss']}): capture failed: {r['fallback']}")
-    out = args.json or str(B.REPO_ROOT / "runs" / f"train_speed_{device.type}.json")
-    B.write_run_record(
-        out, schema=SCHEMA, t_start=t_start, device=device, machine=machine, gpu=gpu, args=args, rows=rows,
-        table=table,
-    )
     print(f"wrote {out}")
     return 0
 

@@ -84,7 +84,7 @@ def test_read_log_sums_between_reads_and_counts_nonfinite_losses():
     losses = []
     for s in range(3):
         out, _, _ = training_step(model_r, scene_r, opt_r, sched_r, cfg, dist, weights, seed=s, gen=gen, dev_gen=gen)
-        losses.append(float(out.total))
+        losses.append(float(out.total.detach()))
         step(s)
     log = step.read_log()
     assert log["loss"] == losses[-1]
