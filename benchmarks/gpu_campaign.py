@@ -313,19 +313,18 @@ def step_train_speed(ctx: Context, deadline: float) -> dict:
     size = "32" if ctx.rehearsal else "256"
     extra = ["--volume-size", "32", "--steps", "2", "--warmup", "1"] if ctx.rehearsal else []
     batch = "2" if ctx.rehearsal else "8"
-    cmds, records = [], []
-    for label, flags in (("train_speed", []), ("train_speed_amp", ["--amp"])):
-        if flags and ctx.device == "cpu":
-            continue  # bf16 autocast is a CUDA option
-        out = ctx.work / f"{label}.json"
-        out.unlink(missing_ok=True)
-        argv = ctx.bench("train_speed.py", "--device", ctx.device, "--sizes", size, "--batch-size", batch,
-                         "--views", "2", "--single-view", *extra, *flags, "--json", str(out))
-        cmds.append(run_command(Command(label, argv), deadline, ctx.work))
-        rec = _load_json(out)
-        if rec is not None:
-            records.append({"variant": label, "rows": rec.get("rows"), "table": rec.get("table"),
-                            "gpu": rec.get("gpu")})
+    # eager (today's loop) beside the CUDA graph, with bf16 autocast and channels-last where they may win
+    variants = "eager" if ctx.device == "cpu" else "eager,graph,graph+bf16,graph+cl,graph+bf16+cl"
+    out = ctx.work / "train_speed.json"
+    out.unlink(missing_ok=True)
+    argv = ctx.bench("train_speed.py", "--device", ctx.device, "--sizes", size, "--batch-size", batch,
+                     "--views", "2", "--single-view", "--variants", variants, *extra, "--json", str(out))
+    cmds = [run_command(Command("train_speed", argv), deadline, ctx.work)]
+    records = []
+    rec = _load_json(out)
+    if rec is not None:
+        records.append({"variant": "train_speed", "rows": rec.get("rows"), "table": rec.get("table"),
+                        "gpu": rec.get("gpu")})
     return {"commands": cmds, "records": records}
 
 
@@ -355,11 +354,13 @@ def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
     if records is None:  # measured by an earlier campaign call with the same --work
         records = [dict(r, variant="train_speed") for r in [_load_json(ctx.work / "train_speed.json")] if r]
     for rec in records or []:
-        if rec.get("variant") != "train_speed":
-            continue  # the runs below train without --amp: plan with the fp32 rate
         for row in rec.get("rows") or []:
-            if row.get("loss") == "cross-view" and row.get("median_ms"):
-                r = 1e3 / row["median_ms"]
+            # the runs below train as mvreg.train does by default: float32, the CUDA graph where it captured
+            if row.get("loss") != "cross-view" or row.get("amp") or row.get("channels_last"):
+                continue
+            ms = row.get("pipelined_ms") or row.get("median_ms")
+            if ms:
+                r = 1e3 / ms
                 rate = r if rate is None else max(rate, r)
     rate = rate or 5.0
     # setup (256³ phantom, kernel cache), validations and checkpoints take roughly a third of a short window
@@ -529,8 +530,11 @@ def _targets(results: dict) -> list[dict]:
     cross = [r for r in rows if r.get("loss") == "cross-view" and r.get("image_size") == 256]
     best = max(cross, key=lambda r: r.get("views_per_s") or 0, default=None)
     v = best.get("views_per_s") if best else None
-    out.append(_target("training views/s at 256² (renders included), best of fp32 / bf16",
+    out.append(_target("training views/s at 256² (renders included), best step variant",
                        None if v is None else round(v), ">= 1500", None if v is None else v >= 1500))
+    if best:
+        out[-1]["note"] = (f"{best.get('variant')} (ran {best.get('ran')}"
+                           + (f"; fallback: {best['fallback']}" if best.get("fallback") else "") + ")")
     p = best.get("paper_schedule_s") if best else None
     out.append(_target("the paper's 400,000 DRRs", None if p is None else f"{p / 60:.1f} min", "<= 5 min",
                        None if p is None else p <= 300))

@@ -218,7 +218,7 @@ def test_campaign_targets_compare_measured_values_with_thresholds(campaign):
     assert got["bfloat16 storage, Siddon 256² B8 forward + backward / float32"]["verdict"] == "not measured"
     mem = got["peak memory DiffDRR / warp_drr, the worst row where DiffDRR fits"]
     assert mem["measured"] == 40.0 and mem["verdict"] == "NOT met"
-    views = got["training views/s at 256² (renders included), best of fp32 / bf16"]
+    views = got["training views/s at 256² (renders included), best step variant"]
     assert views["measured"] == 1600 and views["verdict"] == "met"  # the 128² row does not count
     reg = [t for t in got.values() if t["target"].startswith("fine registration")]
     assert [t["verdict"] for t in reg] == ["met", "NOT met"]  # the 10-iteration row is another configuration
