@@ -165,6 +165,8 @@ class Context:
     python: str
     pairs: int
     tests: list = field(default_factory=lambda: ["tests"])  # what cuda_tests collects
+    chunks: list = field(default_factory=list)  # drr_speed chunks to run (empty: all)
+    quick: bool = False  # a short window: the targeted rows only, fewer repeats
     results: dict = field(default_factory=dict)  # step name -> its record (later steps read earlier ones)
 
     def bench(self, script: str, *args: str) -> list[str]:
@@ -295,6 +297,8 @@ def step_drr_speed(ctx: Context, deadline: float) -> dict:
     if ctx.rehearsal:
         common += ["--volume-shape", "24,24,16", "--volume-spacing", "8,8,10", "--repeats", "2", "--warmup", "1"]
     chunks = DRR_CHUNKS_REHEARSAL if ctx.rehearsal else DRR_CHUNKS_GPU
+    if ctx.chunks:
+        chunks = [c for c in chunks if c[0] in ctx.chunks]
     cmds, records = [], []
     for name, args in chunks:
         out = ctx.work / f"drr_speed_{name}.json"
@@ -314,7 +318,8 @@ def step_train_speed(ctx: Context, deadline: float) -> dict:
     extra = ["--volume-size", "32", "--steps", "2", "--warmup", "1"] if ctx.rehearsal else []
     batch = "2" if ctx.rehearsal else "8"
     # eager (today's loop) beside the CUDA graph, with bf16 autocast and channels-last where they may win
-    variants = "eager" if ctx.device == "cpu" else "eager,graph,graph+bf16,graph+cl,graph+bf16+cl"
+    variants = "eager" if ctx.device == "cpu" else (
+        "eager,graph,graph+bf16" if ctx.quick else "eager,graph,graph+bf16,graph+cl,graph+bf16+cl")
     out = ctx.work / "train_speed.json"
     out.unlink(missing_ok=True)
     argv = ctx.bench("train_speed.py", "--device", ctx.device, "--sizes", size, "--batch-size", batch,
@@ -337,8 +342,10 @@ def step_register_speed(ctx: Context, deadline: float) -> dict:
                  "--groups", "1,32", "--engines", "loop,graph"]
     out = ctx.work / "register_speed.json"
     out.unlink(missing_ok=True)
+    if ctx.quick and not ctx.rehearsal:
+        sizes = [a if a != "3" else "2" for a in sizes]  # --repeats 3 -> 2
     argv = ctx.bench("register_speed.py", "--device", ctx.device, "--views", "2", *sizes,
-                     "--similarities", "ncc,mncc", "--json", str(out))
+                     "--similarities", "ncc" if ctx.quick else "ncc,mncc", "--json", str(out))
     cmds = [run_command(Command("register_speed", argv), deadline, ctx.work)]
     rec = _load_json(out) or {}
     return {"commands": cmds, "rows": rec.get("rows"), "table": rec.get("table")}
@@ -697,6 +704,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shares", default=None,
                    help="budget shares of the steps run, e.g. cuda_tests=0.25,drr_speed=0.35 (default: "
                    + ",".join(f"{k}={v:g}" for k, v in SHARES.items()) + "; renormalised over the steps run)")
+    p.add_argument("--chunks", default="",
+                   help="comma list of drr_speed chunks to run (default: all; the first is 'target')")
+    p.add_argument("--quick", action="store_true",
+                   help="a short window: registration and training rows at the targets' configuration only "
+                   "(ncc, 2 repeats; eager / graph / graph+bf16)")
     p.add_argument("--tests", default="tests",
                    help="comma list of test paths the cuda_tests step collects (default: tests)")
     p.add_argument("--commit", default=None,
@@ -718,7 +730,8 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     steps = [s for s in STEPS if s in (args.only or STEPS) and s not in args.skip]
     ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs,
-                  tests=[t.strip() for t in args.tests.split(",") if t.strip()])
+                  tests=[t.strip() for t in args.tests.split(",") if t.strip()],
+                  chunks=[c.strip() for c in args.chunks.split(",") if c.strip()], quick=args.quick)
     campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 "budget_s": args.budget_s, "device": args.device, "commit": args.commit or _git_commit(), "rehearsal": args.rehearsal, "steps": steps,
