@@ -139,12 +139,15 @@ def bench(
     def step():
         train_step(step_seed(0, 0, next(counter)))
 
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
     # a graph row warms up eagerly and captures inside its untimed steps
     untimed = warmup + (train_step.warmup_steps + 1 if graph else 0)
     first_ms = B.run_warmup(step, device, untimed)
     stats = B.time_repeats(step, device, steps)
     piped = B.time_pipelined(step, device, calls=steps, repeats=repeats)
     log = train_step.read_log()
+    peak = _peak_memory(device)
     step_s = piped["median_ms"] / 1e3
     renders = batch * views * (2 if single_view else 1 + views)
     return {
@@ -174,12 +177,23 @@ def bench(
         "views_per_s": batch * views / step_s,
         "renders_per_s": renders / step_s,
         "paper_schedule_s": PAPER_DRRS * step_s / (batch * views),
+        **peak,
     }
+
+
+def _peak_memory(device: torch.device) -> dict:
+    """The memory a training process needs: on CUDA the peak of torch's allocations during this row (model,
+    optimizer, volume, activations, renders); on the CPU the process's peak resident set so far (VmHWM: all of
+    it, Python and libraries included, the number to compare with a machine's RAM)."""
+    if device.type == "cuda":
+        return {"peak_device_bytes": torch.cuda.max_memory_allocated(device), "peak_rss_bytes": None}
+    hwm = B._proc_status_kb("VmHWM")
+    return {"peak_device_bytes": None, "peak_rss_bytes": None if hwm is None else hwm * 1024}
 
 
 def _table(rows: list[dict]) -> str:
     headers = ["size", "loss", "variant", "ran", "step ms median (min-max)", "pipelined ms", "views/s",
-               "renders/s", "400k DRRs"]
+               "renders/s", "400k DRRs", "peak memory"]
     return B.format_table(
         headers,
         [
@@ -193,6 +207,8 @@ def _table(rows: list[dict]) -> str:
                 f"{r['views_per_s']:.1f}",
                 f"{r['renders_per_s']:.1f}",
                 f"{r['paper_schedule_s'] / 60:.1f} min",
+                B.fmt_bytes(r["peak_device_bytes"] if r["peak_device_bytes"] is not None else r["peak_rss_bytes"])
+                + (" (GPU)" if r["peak_device_bytes"] is not None else " (RSS)"),
             ]
             for r in rows
         ],

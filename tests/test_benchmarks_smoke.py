@@ -286,6 +286,9 @@ def test_campaign_cpu_rehearsal_runs_every_step(tmp_path):
     assert cuda["tests"] and {t["outcome"] for t in cuda["tests"]} <= {"passed", "skipped"}
     drr = json.loads((out / "drr_speed.json").read_text())
     assert [c["chunk"] for c in drr["chunks"]] == ["target", "trilinear", "half"]
+    train = json.loads((out / "train_speed.json").read_text())
+    rows = [r for rec in train["records"] for r in rec["rows"]]
+    assert rows and all(r["peak_rss_bytes"] > 100e6 and r["peak_device_bytes"] is None for r in rows)
     te = json.loads((out / "train_eval.json").read_text())
     assert set(te["runs"]) == {"cross", "diffpose", "single"}
     assert te["evaluation"]["summary"]["methods"]
