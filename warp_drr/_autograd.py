@@ -181,9 +181,9 @@ def _replay(kernel, num: int, args: list, wp_device, stream) -> None:
     key = (kernel, wp_device.alias)
     hit = cache.get(key)
     if hit is None:
-        block_dim = CUDA_BLOCK_DIM if wp_device.is_cuda else None
-        cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, stream=stream, block_dim=block_dim,
-                        record_cmd=True)
+        # the block size only on CUDA, as wp.launch was always called (a CPU module is loaded with Warp's default)
+        tuning = {"block_dim": CUDA_BLOCK_DIM, "stream": stream} if wp_device.is_cuda else {}
+        cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, record_cmd=True, **tuning)
         cache[key] = (cmd, list(args), num, CUDA_BLOCK_DIM)
         cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
         return
