@@ -167,6 +167,8 @@ class Context:
     tests: list = field(default_factory=lambda: ["tests"])  # what cuda_tests collects
     chunks: list = field(default_factory=list)  # drr_speed chunks to run (empty: all)
     quick: bool = False  # a short window: the targeted rows only, fewer repeats
+    volume: str | None = None  # train_eval's CT (NIfTI etc.; None: the built-in phantom)
+    landmarks: str | None = None  # its landmarks file
     results: dict = field(default_factory=dict)  # step name -> its record (later steps read earlier ones)
 
     def bench(self, script: str, *args: str) -> list[str]:
@@ -394,6 +396,8 @@ def step_train_eval(ctx: Context, deadline: float) -> dict:
                 "--set", "model.hidden=32"]
     else:
         base = ["--preset", "gpu", "--steps-per-epoch", str(max(50, steps // 4)), "--val-samples", "64"]
+    if ctx.volume:
+        base += ["--volume", ctx.volume] + (["--landmarks", ctx.landmarks] if ctx.landmarks else [])
     cmds, runs = [], {}
     for name, flags in TRAIN_RUNS:
         out = ctx.work / name
@@ -420,8 +424,8 @@ def step_train_eval(ctx: Context, deadline: float) -> dict:
         if doc is not None:
             evaluation = {k: doc.get(k) for k in ("command", "wall_s", "machine", "pairs", "register", "summary",
                                                   "tables_markdown")}
-    return {"commands": cmds, "planned_steps": steps, "train_budget_s": round(train_s), "runs": runs,
-            "evaluation": evaluation}
+    return {"commands": cmds, "ct": ctx.volume or "built-in phantom", "landmarks": ctx.landmarks,
+            "planned_steps": steps, "train_budget_s": round(train_s), "runs": runs, "evaluation": evaluation}
 
 
 STEP_FUNCS = {
@@ -605,6 +609,10 @@ def _registration_targets(te: dict) -> list[dict]:
             out.append(_target(f"{stage}: cross-view median 3D mTRE <= {label}",
                                None if a is None or b is None else f"{_r(a)} vs {_r(b)} mm", "cross <= single",
                                None if a is None or b is None else a <= b))
+    ct = (te or {}).get("ct")
+    if ct and ct != "built-in phantom":  # name the CT in every row, so two campaigns' tables can sit side by side
+        for t in out:
+            t["target"] += f" [{Path(ct).name}]"
     runs = (te or {}).get("runs") or {}
     for name, r in runs.items():
         if r.get("stopped_by") == "time_budget" or (r.get("step") or 0) < 25_000:
@@ -659,6 +667,7 @@ def section(name: str, rec: dict) -> str:
             if t:
                 parts.append("\n```\n" + t + "\n```")
     elif name == "train_eval":
+        parts.append(f"\nCT: {rec.get('ct')}" + (f" · landmarks {rec['landmarks']}" if rec.get("landmarks") else ""))
         for run, r in (rec.get("runs") or {}).items():
             val = r.get("val") or {}
             parts.append(f"\n- {run}: step {r.get('step')}/{r.get('total_steps')} ({r.get('stopped_by')}), "
@@ -711,6 +720,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(ncc, 2 repeats; eager / graph / graph+bf16)")
     p.add_argument("--tests", default="tests",
                    help="comma list of test paths the cuda_tests step collects (default: tests)")
+    p.add_argument("--volume", default=None,
+                   help="train_eval trains and evaluates on this CT (HU; any format mvreg.train reads) instead of "
+                   "the built-in phantom, e.g. DiffDRR's chest CT")
+    p.add_argument("--landmarks", default=None,
+                   help="landmarks of --volume for the 3D mTRE, e.g. benchmarks/data/diffdrr_chest_landmarks.csv")
     p.add_argument("--commit", default=None,
                    help="the commit measured, recorded where the checkout has no git metadata (a copied tree)")
     p.add_argument("--rehearsal", action="store_true",
@@ -731,7 +745,13 @@ def main(argv=None) -> int:
     steps = [s for s in STEPS if s in (args.only or STEPS) and s not in args.skip]
     ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs,
                   tests=[t.strip() for t in args.tests.split(",") if t.strip()],
-                  chunks=[c.strip() for c in args.chunks.split(",") if c.strip()], quick=args.quick)
+                  chunks=[c.strip() for c in args.chunks.split(",") if c.strip()], quick=args.quick,
+                  volume=args.volume, landmarks=args.landmarks)
+    if args.landmarks and not args.volume:
+        raise SystemExit("--landmarks needs --volume (the built-in phantom has its own landmarks)")
+    for path in (args.volume, args.landmarks):
+        if path and not Path(path).is_file():
+            raise SystemExit(f"not found: {path}")
     campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 "budget_s": args.budget_s, "device": args.device, "commit": args.commit or _git_commit(), "rehearsal": args.rehearsal, "steps": steps,

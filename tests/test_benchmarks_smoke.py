@@ -2,9 +2,11 @@
 
 import importlib.util
 import json
+import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -329,3 +331,40 @@ def test_drr_speed_times_each_pose_backward(drr_speed, tmp_path):
     assert sorted((r["mode"], r["pose_backward"]) for r in rows) == [
         ("forward", None), ("forward+backward", "auto"), ("forward+backward", "traverse")]
     assert all(r["status"] == "ok" for r in rows)
+
+
+def test_campaign_names_the_ct_of_its_registration_targets(campaign):
+    ev = {"summary": {"methods": ["cross-view"], "total": {"cross-view": {
+        "coarse": {"mtre_3d_mm": {"median": 4.0}}, "fine": {"mtre_3d_mm": {"median": 0.7}}}}}}
+    phantom = {t["target"]: t for t in campaign.targets({"train_eval": {"ct": "built-in phantom", "evaluation": ev}})}
+    assert phantom["coarse (regressor) median 3D mTRE, cross-view"]["verdict"] == "met"
+    chest = {t["target"]: t for t in campaign.targets({"train_eval": {"ct": "/data/cxr.nii.gz", "evaluation": ev}})}
+    assert chest["fine median 3D mTRE, cross-view [cxr.nii.gz]"]["verdict"] == "NOT met"
+    assert not any(name.startswith("fine median") and "[" not in name for name in chest)
+
+
+def test_campaign_landmarks_need_a_volume(tmp_path):
+    lm = ROOT / "benchmarks" / "data" / "diffdrr_chest_landmarks.csv"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu_campaign.py"), "--device", "cpu", "--out", str(tmp_path),
+           "--landmarks", str(lm)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "--landmarks needs --volume" in proc.stderr
+    missing = subprocess.run(cmd + ["--volume", str(tmp_path / "none.nii.gz")], capture_output=True, text=True,
+                             timeout=120)
+    assert missing.returncode != 0 and "not found" in missing.stderr
+
+
+def test_chest_ct_landmarks_lie_in_the_chest_ct():
+    """The committed landmarks of DiffDRR's chest CT: twelve named points inside its field of view (its affine and
+    shape restated from the file: 512 x 512 x 133, 0.703125 x 0.703125 x 2.5 mm, x mirrored)."""
+    from mvreg.data import load_landmarks
+
+    marks = load_landmarks(ROOT / "benchmarks" / "data" / "diffdrr_chest_landmarks.csv")
+    assert len(marks) == 12 and "T8" in marks
+    affine = np.array([[-0.703125, 0, 0, 166.0], [0, 0.703125, 0, -187.59687805], [0, 0, 2.5, -340.0],
+                       [0, 0, 0, 1]])
+    for name, p in marks.items():
+        ijk = np.linalg.solve(affine, np.append(p.numpy(), 1.0))[:3]
+        assert np.all(ijk > 0) and np.all(ijk < np.array([511, 511, 132])), name
+    spine = np.stack([marks[n].numpy() for n in ("T1", "T4", "T8", "T12", "L2")])
+    assert np.all(np.diff(spine[:, 2]) < 0)  # head to feet along the spine
