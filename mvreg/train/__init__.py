@@ -10,13 +10,7 @@ The package, by concern: :mod:`.step` (one training step, the schedule), :mod:`.
 (:mod:`.cli`), which loads only when asked for.
 """
 
-from ..io.atomic import save_atomic
-
-# Internals the tests reach for, kept at the path they had when training was one module.
-from .loop import (
-    _Budget,  # noqa: F401
-    train,
-)
+from .loop import train
 from .step import lr_factor, step_seed, training_step
 from .validation import validate
 
@@ -25,7 +19,6 @@ __all__ = [
     "config_from_args",
     "lr_factor",
     "main",
-    "save_atomic",
     "step_seed",
     "train",
     "training_step",

@@ -10,7 +10,7 @@ from typing import Any
 from .. import config as C
 from .._cli import HelpFormatter
 from .loop import train
-from .resume import _apply
+from .resume import apply_overrides_and_epochs
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -217,7 +217,7 @@ def config_from_args(args: argparse.Namespace) -> C.Config:
         C.apply_single_view_recipe(cfg, given["single_view"])
     if file_data:
         C.apply_overrides(cfg, file_data, source=str(given["config"]))
-    _apply(cfg, _cli_overrides(args), source="command line")
+    apply_overrides_and_epochs(cfg, _cli_overrides(args), source="command line")
     return cfg.validate()
 
 

@@ -25,7 +25,7 @@ class Dist:
         return self.rank == 0
 
 
-def _setup_distributed(device_opt: str) -> tuple[Dist, torch.device]:
+def setup_distributed(device_opt: str) -> tuple[Dist, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if device_opt == "auto":
         kind = "cuda" if torch.cuda.is_available() else "cpu"
@@ -53,16 +53,16 @@ def _setup_distributed(device_opt: str) -> tuple[Dist, torch.device]:
     return Dist(rank=rank, world=world, local_rank=local_rank, enabled=True), device
 
 
-def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
     return model.module if hasattr(model, "module") else model
 
 
-def _record_replicas(model: torch.nn.Module, out: Path, dist_: Dist) -> None:
+def record_replicas(model: torch.nn.Module, out: Path, dist_: Dist) -> None:
     """Write every process's per-tensor parameter sums (and sums of squares) to ``ddp_replicas.json``, so a
     run (or a test) can confirm that the DistributedDataParallel replicas stayed identical."""
     import torch.distributed as dist
 
-    params = [p.detach().double() for p in _unwrap(model).parameters()]
+    params = [p.detach().double() for p in unwrap(model).parameters()]
     mine = {
         "rank": dist_.rank,
         "sum": [float(p.sum()) for p in params],

@@ -13,7 +13,7 @@ from ..io.atomic import write_text_atomic
 from .dist import Dist
 
 
-def _fmt_time(seconds: float) -> str:
+def fmt_time(seconds: float) -> str:
     seconds = max(0, int(seconds))
     h, rem = divmod(seconds, 3600)
     m, s = divmod(rem, 60)
@@ -92,19 +92,19 @@ class RunLog:
             self.tb.close()
 
 
-def _say(dist_: Dist, *msg: Any) -> None:
+def say(dist_: Dist, *msg: Any) -> None:
     if dist_.main:
         print(*msg, flush=True)
 
 
-def _val_line(step: int, m: dict[str, float]) -> str:
+def val_line(step: int, m: dict[str, float]) -> str:
     return (
         f"[val]   step {step:>6} | mTRE {m['mtre_mm']:.2f} mm (median {m['mtre_median_mm']:.2f}) | rot "
         f"{m['rot_deg']:.2f} deg | trans {m['trans_mm']:.2f} mm | mRPE {m['mrpe_mm']:.2f} mm | NCC {m['ncc']:.3f}"
     )
 
 
-def _summary_table(history: list[dict[str, float]], rate: float, device: torch.device) -> str:
+def summary_table(history: list[dict[str, float]], rate: float, device: torch.device) -> str:
     lines = [
         f"[mvreg.train] done: {rate:.1f} training views/s on {device} (renders included, validation excluded)",
         "  step | mTRE mean | mTRE median | rot deg | trans mm |   NCC",

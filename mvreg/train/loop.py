@@ -19,11 +19,11 @@ from ..io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_stat
 from ..io.datafiles import record_data_files
 from ..losses import LossWeights
 from ..model import PoseRegressor
-from .dist import Dist, _record_replicas, _setup_distributed, _unwrap
-from .log import RunLog, _fmt_time, _say, _summary_table, _val_line
-from .resume import _resume_config
-from .step import TrainStep, _sync_time, lr_factor, make_optimizer, resolve_step_mode, set_capturable, step_seed
-from .validation import _validation_set, validate
+from .dist import Dist, record_replicas, setup_distributed, unwrap
+from .log import RunLog, fmt_time, say, summary_table, val_line
+from .resume import resume_config
+from .step import TrainStep, sync_time, lr_factor, make_optimizer, resolve_step_mode, set_capturable, step_seed
+from .validation import validation_set, validate
 
 
 class _Interrupt:
@@ -85,7 +85,7 @@ def _checkpoint(
         "format": CHECKPOINT_FORMAT,
         "step": step,
         "config": C.to_dict(cfg),
-        "model": _unwrap(model).state_dict(),
+        "model": unwrap(model).state_dict(),
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
         "torch_rng": torch.get_rng_state(),
@@ -127,10 +127,10 @@ def train(
     if resume is not None:
         path = Path(cfg.train.out) / "last.pt" if resume == "auto" else Path(resume)
         ckpt = load_training_state(path)
-        cfg = _resume_config(ckpt["config"], overrides or {}, file_data or {})
-    dist_, device = _setup_distributed(cfg.train.device)
+        cfg = resume_config(ckpt["config"], overrides or {}, file_data or {})
+    dist_, device = setup_distributed(cfg.train.device)
     try:
-        budget = None if time_budget is None else _Budget(t_start, time_budget, dist_.enabled)
+        budget = None if time_budget is None else TimeBudget(t_start, time_budget, dist_.enabled)
         return _train(cfg, ckpt, stop_after, dist_, device, budget)
     finally:
         if dist_.enabled:
@@ -139,7 +139,7 @@ def train(
             dist.destroy_process_group()
 
 
-class _Budget:
+class TimeBudget:
     """A wall-clock budget for one training call. ``exhausted()`` says whether one more step would leave too
     little time for what must follow it: a validation and the checkpoints, each estimated by its last measured
     duration, plus the steps until the next point where processes can agree to stop (every step for one process;
@@ -171,7 +171,7 @@ class _Budget:
 
 
 def _train(
-    cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device, budget: _Budget | None = None
+    cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device, budget: TimeBudget | None = None
 ) -> dict[str, Any]:
     from ..scene import build_scene_from_config
 
@@ -204,14 +204,14 @@ def _train(
     )
     start_step, history = 0, []
     if ckpt is not None:
-        _unwrap(model).load_state_dict(ckpt["model"])
+        unwrap(model).load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         set_capturable(optimizer, step_mode == "graph")  # the checkpoint may come from the other mode
         scheduler.load_state_dict(ckpt["scheduler"])
         torch.set_rng_state(ckpt["torch_rng"])
         start_step, history = int(ckpt["step"]), list(ckpt.get("history", []))
         if ckpt.get("world_size", 1) != dist_.world:
-            _say(
+            say(
                 dist_,
                 f"[mvreg.train] note: checkpoint written by {ckpt.get('world_size')} process(es), resuming "
                 f"with {dist_.world}: training continues, but not sample-for-sample as the original run",
@@ -233,13 +233,13 @@ def _train(
     data_files = record_data_files(cfg.data, out) if dist_.main else {}
     log = RunLog(out, dist_.main, start_step if ckpt is not None else None)
     weights = LossWeights(cfg.loss.beta_local, cfg.loss.beta_cross, cfg.loss.gamma, cfg.loss.single_view)
-    val = _validation_set(cfg, scene, dist_)
+    val = validation_set(cfg, scene, dist_)
     B, N, H = cfg.train.batch_size, cfg.sampling.views, cfg.detector.size
     use_amp = cfg.train.amp and device.type == "cuda"
     if mode_note:
-        _say(dist_, f"[mvreg.train] {mode_note}")
+        say(dist_, f"[mvreg.train] {mode_note}")
     views_per_step = B * N * dist_.world
-    _say(
+    say(
         dist_,
         f"[mvreg.train] {scene.source} {tuple(scene.hu.shape)} | {H}x{H} DRRs, {N} views x {B} samples x "
         f"{dist_.world} process(es) per step | {'single-view baseline' if cfg.loss.single_view else 'cross-view loss'}"
@@ -249,7 +249,7 @@ def _train(
         f"setup {time.perf_counter() - t_setup:.1f}s | out {out}",
     )
     if total < cfg.optim.warmup_steps:
-        _say(
+        say(
             dist_,
             f"[mvreg.train] warning: --steps {total} is below the {cfg.optim.warmup_steps} warm-up steps "
             f"(optim.warmup_steps): the learning rate never reaches its peak {cfg.optim.lr:g}",
@@ -261,7 +261,7 @@ def _train(
             budget.validation_s = time.perf_counter() - t_val
         history.append({"step": 0, **metrics})
         log.write("val", {"step": 0, "epoch": 0, **metrics})
-        _say(dist_, _val_line(0, metrics))
+        say(dist_, val_line(0, metrics))
 
     def save(step: int, final: bool = False) -> None:
         state = _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_, data_files)
@@ -290,11 +290,11 @@ def _train(
         mode=step_mode,
         amp=use_amp,
         channels_last=channels_last,
-        say=lambda line: _say(dist_, line),
+        say=lambda line: say(dist_, line),
     )
     step = start_step
     session_steps = 0
-    t_loop = _sync_time(device)
+    t_loop = sync_time(device)
     t_last, steps_since, t_excluded = t_loop, 0, 0.0
     interrupted = False
     stopped_by = "steps"
@@ -307,7 +307,7 @@ def _train(
             # Setup alone used the budget (one process only: under DDP the ranks' clocks could disagree here).
             first = step == start_step and not dist_.enabled
             if first and budget is not None and budget.exhausted(time.perf_counter(), 0):
-                _say(dist_, "[mvreg.train] the time budget ran out before the first step of this session")
+                say(dist_, "[mvreg.train] the time budget ran out before the first step of this session")
                 stopped_by = "time_budget"
                 break
             multiplier = run_step(step_seed(cfg.train.seed, dist_.rank, step))
@@ -351,20 +351,20 @@ def _train(
                 log.write("train", rec)
                 eta = (total - step) * (now - t_last) / max(steps_since, 1)
                 cross = f" cross {rec['loss_cross']:.3f}" if "loss_cross" in rec else ""
-                _say(
+                say(
                     dist_,
                     f"[train] step {step:>6}/{total} | loss {loss_v:.4f} (local {rec['loss_local']:.3f}{cross}) "
                     f"| ncc {rec['ncc_local']:.3f} | lr {rec['lr']:.2e} | |g| {rec['grad_norm']:.2f} "
-                    f"| {rate:.1f} views/s | eta {_fmt_time(eta)}",
+                    f"| {rate:.1f} views/s | eta {fmt_time(eta)}",
                 )
                 t_last, steps_since = time.perf_counter(), 0
 
             if step % cfg.train.steps_per_epoch == 0 or last:
-                t_pause = _sync_time(device)
+                t_pause = sync_time(device)
                 metrics = validate(model, scene, cfg, val, dist_)
                 history.append({"step": step, **metrics})
                 log.write("val", {"step": step, "epoch": step / cfg.train.steps_per_epoch, **metrics})
-                _say(dist_, _val_line(step, metrics))
+                say(dist_, val_line(step, metrics))
                 t_last = time.perf_counter()
                 t_excluded += t_last - t_pause
                 if budget is not None:
@@ -384,7 +384,7 @@ def _train(
                 else:
                     stop_now = False
             if step % cfg.train.ckpt_every == 0 or last or stop_now:
-                t_pause = _sync_time(device)
+                t_pause = sync_time(device)
                 save(step, final=last)
                 t_done = time.perf_counter()
                 t_excluded += t_done - t_pause
@@ -393,7 +393,7 @@ def _train(
                     budget.paused(t_done)
             if budget_hit:
                 stopped_by = "time_budget"
-                _say(
+                say(
                     dist_,
                     f"[mvreg.train] time budget of {budget.seconds:.0f} s reached at step {step}/{total} "
                     f"({budget.elapsed():.0f} s elapsed): wrote {out / 'model.pt'} and {out / 'last.pt'} "
@@ -403,15 +403,15 @@ def _train(
             if stop_now and step < total:
                 interrupted = True
                 stopped_by = "signal" if stop.flag else "stop_after"
-                _say(
+                say(
                     dist_,
                     f"[mvreg.train] stopped at step {step}; checkpoint {out / 'last.pt'} (continue with --resume)",
                 )
                 break
-    t_train = _sync_time(device) - t_loop - t_excluded
+    t_train = sync_time(device) - t_loop - t_excluded
     log.close()
     if dist_.enabled:
-        _record_replicas(model, out, dist_)
+        record_replicas(model, out, dist_)
     final = history[-1] if history else {}
     rate = session_steps * views_per_step / t_train if t_train > 0 else float("nan")
     summary = {
@@ -429,8 +429,8 @@ def _train(
     }
     if dist_.main:
         if not interrupted:
-            _say(dist_, _summary_table(history, rate, device))
+            say(dist_, summary_table(history, rate, device))
         # written however the run stopped: stopped_by tells a signal or --stop-after from a finished run
         write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
-    summary["model"] = _unwrap(model)
+    summary["model"] = unwrap(model)
     return summary

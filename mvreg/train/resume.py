@@ -13,7 +13,7 @@ _RESUME_MUTABLE = {
 }
 
 
-def _apply(cfg: C.Config, overrides: dict[str, dict[str, Any]], source: str) -> C.Config:
+def apply_overrides_and_epochs(cfg: C.Config, overrides: dict[str, dict[str, Any]], source: str) -> C.Config:
     overrides = {s: dict(t) for s, t in overrides.items()}
     epochs = overrides.get("train", {}).pop("__epochs__", None)
     C.apply_overrides(cfg, overrides, source=source)
@@ -25,7 +25,7 @@ def _apply(cfg: C.Config, overrides: dict[str, dict[str, Any]], source: str) -> 
     return cfg
 
 
-def _resume_config(
+def resume_config(
     saved: dict[str, Any], overrides: dict[str, dict[str, Any]], file_data: dict[str, Any]
 ) -> C.Config:
     """The checkpoint's config with the allowed changes; any other requested change is an error."""
@@ -33,7 +33,7 @@ def _resume_config(
     requested = C.from_dict(saved)
     if file_data:
         C.apply_overrides(requested, file_data, source="config file")
-    _apply(requested, overrides, source="command line")
+    apply_overrides_and_epochs(requested, overrides, source="command line")
     changed = []
     for section in C._SECTIONS:
         a, b = getattr(cfg, section), getattr(requested, section)

@@ -58,7 +58,7 @@ def _noisy(images: torch.Tensor, noise_max: float, generator: torch.Generator) -
     return images + level * std * noise
 
 
-def _sync_time(device: torch.device) -> float:
+def sync_time(device: torch.device) -> float:
     """``time.perf_counter()`` after the device's queued work has finished (CUDA runs asynchronously)."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)

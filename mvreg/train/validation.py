@@ -10,10 +10,10 @@ from .. import config as C
 from .. import metrics as M
 from ..losses import ncc
 from ..sampling import sample_twists
-from .dist import Dist, _unwrap
+from .dist import Dist, unwrap
 
 
-def _validation_set(cfg: C.Config, scene, dist_: Dist):
+def validation_set(cfg: C.Config, scene, dist_: Dist):
     """The fixed held-out samples (same on every process, independent of the training seed) and this
     process's shard of them, with its target images rendered once at the validation contrast."""
     dist_cfg = cfg.sampling.distribution()
@@ -41,7 +41,7 @@ def validate(model: torch.nn.Module, scene, cfg: C.Config, val, dist_: Dist) -> 
     its predicted pose. Every view counts once. Gathered over processes."""
     idx, eps, images = val
     # The plain module, not the DDP wrapper: shards may differ in size, and a DDP forward can hold a collective.
-    model = _unwrap(model)
+    model = unwrap(model)
     was_training = model.training
     model.eval()
     scene.set_contrast(cfg.data.val_bone_multiplier)

@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from mvreg import config as C
-from mvreg.train import _Budget, build_parser, config_from_args, lr_factor, main, step_seed, train
+from mvreg.train import build_parser, config_from_args, lr_factor, main, step_seed, train
+from mvreg.train.loop import TimeBudget
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -129,7 +130,7 @@ def test_train_checkpoint_and_exact_resume(tmp_path):
 
 
 def test_budget_reserves_time_for_validation_checkpoint_and_pending_steps():
-    b = _Budget(t_start=100.0, seconds=60.0, distributed=False)
+    b = TimeBudget(t_start=100.0, seconds=60.0, distributed=False)
     b.validation_s, b.save_s = 5.0, 1.0
     b.paused(110.0)
     for t in (112.0, 114.0, 116.0):  # steps of 2 s
