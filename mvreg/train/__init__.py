@@ -5,9 +5,10 @@ and writes checkpoints, logs and the resolved config to ``runs/mvreg``. ``--pres
 Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel (NCCL on GPUs,
 gloo on CPU); every process renders its own samples. See docs/training.md.
 
-The package, by concern: :mod:`.step` (one training step, the schedule), :mod:`.loop` (:func:`train`),
-:mod:`.validation`, :mod:`.log`, :mod:`.dist` (distributed set-up), :mod:`.resume`, and the command line
-(:mod:`.cli`), which loads only when asked for.
+The package, by concern: :mod:`.step` (one training step, the schedule), :mod:`.loop` (:func:`train`: set-up,
+the steps, the finish), :mod:`.stopping` (the time budget, signals), :mod:`.validation`, :mod:`.log`,
+:mod:`.dist` (distributed set-up), :mod:`.resume`, and the command line (:mod:`.cli`), which loads only when
+asked for.
 """
 
 from .loop import train

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import math
-import signal
-import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,41 +20,9 @@ from ..model import PoseRegressor
 from .dist import Dist, record_replicas, setup_distributed, unwrap
 from .log import RunLog, fmt_time, say, summary_table, val_line
 from .resume import resume_config
+from .stopping import StopSignals, TimeBudget
 from .step import TrainStep, sync_time, lr_factor, make_optimizer, resolve_step_mode, set_capturable, step_seed
 from .validation import validation_set, validate
-
-
-class _Interrupt:
-    """SIGINT / SIGTERM set a flag that the loop checks between steps (a checkpoint is then written); a second
-    signal interrupts at once."""
-
-    def __init__(self):
-        self.flag = False
-        self._old = {}
-
-    def __enter__(self):
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                self._old[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread: leave the default handlers
-                pass
-        return self
-
-    def _handle(self, signum, frame):
-        if self.flag:
-            raise KeyboardInterrupt
-        self.flag = True
-        print(
-            f"\n[mvreg.train] received signal {signum}: finishing this step, writing a checkpoint, stopping "
-            "(send it again to stop at once)",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        return False
 
 
 def _reference_info(scene, data_files: dict | None = None) -> dict[str, Any]:
@@ -139,50 +105,52 @@ def train(
             dist.destroy_process_group()
 
 
-class TimeBudget:
-    """A wall-clock budget for one training call. ``exhausted()`` says whether one more step would leave too
-    little time for what must follow it: a validation and the checkpoints, each estimated by its last measured
-    duration, plus the steps until the next point where processes can agree to stop (every step for one process;
-    every ``log_every`` steps under DDP, where the decision costs a collective)."""
+@dataclass
+class TrainingRun:
+    """What one training call sets up and its loop advances: the scene, the model and its optimiser, the step, the
+    validation set, the log and the validation history. Built by :func:`setup_run`."""
 
-    def __init__(self, t_start: float, seconds: float, distributed: bool):
-        self.t_start, self.seconds, self.distributed = t_start, float(seconds), distributed
-        self.validation_s = 0.0
-        self.save_s = 0.0
-        self.step_s = 0.0  # moving average of one step's wall time
-        self._t_prev: float | None = None
+    cfg: C.Config
+    dist: Dist
+    device: torch.device
+    out: Path
+    scene: Any
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    run_step: TrainStep
+    val: Any
+    log: RunLog
+    data_files: dict
+    history: list
+    start_step: int
+    views_per_step: int
 
-    def step_done(self, now: float) -> None:
-        if self._t_prev is not None:
-            dt = now - self._t_prev
-            self.step_s = dt if self.step_s == 0 else 0.8 * self.step_s + 0.2 * dt
-        self._t_prev = now
 
-    def paused(self, now: float) -> None:
-        """Validation or a checkpoint ran: the next step's time starts afresh."""
-        self._t_prev = now
+@dataclass
+class LoopOutcome:
+    """How the loop ended: the last step, the steps this session ran, the training time (validation and
+    checkpoints excluded, s) and why it stopped (``steps``, ``time_budget``, ``signal`` or ``stop_after``)."""
 
-    def exhausted(self, now: float, steps_to_decision: int) -> bool:
-        reserve = self.validation_s + self.save_s + (steps_to_decision + 1) * self.step_s
-        return now - self.t_start + reserve >= self.seconds
+    step: int
+    session_steps: int
+    train_s: float
+    stopped_by: str
 
-    def elapsed(self) -> float:
-        return time.perf_counter() - self.t_start
+    @property
+    def interrupted(self) -> bool:
+        return self.stopped_by in ("signal", "stop_after")
 
 
 def _train(
     cfg: C.Config, ckpt, stop_after, dist_: Dist, device: torch.device, budget: TimeBudget | None = None
 ) -> dict[str, Any]:
-    from ..scene import build_scene_from_config
+    run = setup_run(cfg, ckpt, dist_, device, budget)
+    outcome = run_steps(run, stop_after, budget)
+    return finish_run(run, outcome, budget)
 
-    if cfg.train.threads:
-        torch.set_num_threads(cfg.train.threads)
-    if device.type == "cuda":
-        torch.backends.cudnn.benchmark = True  # fixed input size: let cuDNN pick the fastest convolutions
-    out = Path(cfg.train.out)
-    t_setup = time.perf_counter()
-    scene = build_scene_from_config(cfg, device)
-    distribution = cfg.sampling.distribution()
+
+def _build_model(cfg: C.Config, distribution, device: torch.device, channels_last: bool) -> torch.nn.Module:
     torch.manual_seed(cfg.train.seed)  # identical initial weights on every process
     scale = distribution.std() if cfg.model.standardize_outputs else None
     bias = distribution.mean() if cfg.model.standardize_outputs else None
@@ -193,10 +161,57 @@ def _train(
         out_scale=scale,
         out_bias=bias,
     ).to(device)
-    step_mode, mode_note = resolve_step_mode(cfg.train.step_mode, device, dist_.enabled)
-    channels_last = cfg.train.channels_last and device.type == "cuda"
     if channels_last:  # before DDP and the optimizer, which keep references to the parameters
         model = model.to(memory_format=torch.channels_last)
+    return model
+
+
+def _restore(ckpt, model, optimizer, scheduler, graph_steps: bool, dist_: Dist) -> tuple[int, list]:
+    """Load a checkpoint's model, optimiser, schedule and RNG; returns (its step, its validation history)."""
+    unwrap(model).load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    set_capturable(optimizer, graph_steps)  # the checkpoint may come from the other mode
+    scheduler.load_state_dict(ckpt["scheduler"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    if ckpt.get("world_size", 1) != dist_.world:
+        say(
+            dist_,
+            f"[mvreg.train] note: checkpoint written by {ckpt.get('world_size')} process(es), resuming "
+            f"with {dist_.world}: training continues, but not sample-for-sample as the original run",
+        )
+    return int(ckpt["step"]), list(ckpt.get("history", []))
+
+
+def _wrap_ddp(model: torch.nn.Module, cfg: C.Config, device: torch.device) -> torch.nn.Module:
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    # Buffers are broadcast only for batch norm (its running statistics); the regressor's other buffers
+    # (output scale and bias) are constants, and broadcasting them would add a collective to every forward.
+    return DDP(
+        model,
+        device_ids=[device.index] if device.type == "cuda" else None,
+        broadcast_buffers=cfg.model.norm == "batch",
+    )
+
+
+def setup_run(
+    cfg: C.Config, ckpt, dist_: Dist, device: torch.device, budget: TimeBudget | None = None
+) -> TrainingRun:
+    """Everything before the first step: the scene, the model (restored from ``ckpt`` when resuming), the
+    optimiser and schedule, the output folder, the log, the validation set, and step 0's validation."""
+    from ..scene import build_scene_from_config
+
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input size: let cuDNN pick the fastest convolutions
+    out = Path(cfg.train.out)
+    t_setup = time.perf_counter()
+    scene = build_scene_from_config(cfg, device)
+    distribution = cfg.sampling.distribution()
+    step_mode, mode_note = resolve_step_mode(cfg.train.step_mode, device, dist_.enabled)
+    channels_last = cfg.train.channels_last and device.type == "cuda"
+    model = _build_model(cfg, distribution, device, channels_last)
     optimizer = make_optimizer(model.parameters(), cfg, capturable=step_mode == "graph")
     total = cfg.train.steps
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -204,28 +219,9 @@ def _train(
     )
     start_step, history = 0, []
     if ckpt is not None:
-        unwrap(model).load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        set_capturable(optimizer, step_mode == "graph")  # the checkpoint may come from the other mode
-        scheduler.load_state_dict(ckpt["scheduler"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        start_step, history = int(ckpt["step"]), list(ckpt.get("history", []))
-        if ckpt.get("world_size", 1) != dist_.world:
-            say(
-                dist_,
-                f"[mvreg.train] note: checkpoint written by {ckpt.get('world_size')} process(es), resuming "
-                f"with {dist_.world}: training continues, but not sample-for-sample as the original run",
-            )
+        start_step, history = _restore(ckpt, model, optimizer, scheduler, step_mode == "graph", dist_)
     if dist_.enabled:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        # Buffers are broadcast only for batch norm (its running statistics); the regressor's other buffers
-        # (output scale and bias) are constants, and broadcasting them would add a collective to every forward.
-        model = DDP(
-            model,
-            device_ids=[device.index] if device.type == "cuda" else None,
-            broadcast_buffers=cfg.model.norm == "batch",
-        )
+        model = _wrap_ddp(model, cfg, device)
 
     if dist_.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -238,7 +234,6 @@ def _train(
     use_amp = cfg.train.amp and device.type == "cuda"
     if mode_note:
         say(dist_, f"[mvreg.train] {mode_note}")
-    views_per_step = B * N * dist_.world
     say(
         dist_,
         f"[mvreg.train] {scene.source} {tuple(scene.hu.shape)} | {H}x{H} DRRs, {N} views x {B} samples x "
@@ -254,31 +249,6 @@ def _train(
             f"[mvreg.train] warning: --steps {total} is below the {cfg.optim.warmup_steps} warm-up steps "
             f"(optim.warmup_steps): the learning rate never reaches its peak {cfg.optim.lr:g}",
         )
-    if start_step == 0 and not history:
-        t_val = time.perf_counter()
-        metrics = validate(model, scene, cfg, val, dist_)
-        if budget is not None:
-            budget.validation_s = time.perf_counter() - t_val
-        history.append({"step": 0, **metrics})
-        log.write("val", {"step": 0, "epoch": 0, **metrics})
-        say(dist_, val_line(0, metrics))
-
-    def save(step: int, final: bool = False) -> None:
-        state = _checkpoint(step, cfg, model, optimizer, scheduler, scene, history, dist_, data_files)
-        if dist_.main:
-            save_atomic(state, out / "last.pt")
-            if final:
-                save_atomic(
-                    {
-                        "format": MODEL_FORMAT,
-                        "step": step,
-                        "config": state["config"],
-                        "model": state["model"],
-                        "reference": state["reference"],
-                    },
-                    out / "model.pt",
-                )
-
     run_step = TrainStep(
         model,
         scene,
@@ -292,25 +262,95 @@ def _train(
         channels_last=channels_last,
         say=lambda line: say(dist_, line),
     )
-    step = start_step
-    session_steps = 0
+    run = TrainingRun(cfg, dist_, device, out, scene, model, optimizer, scheduler, run_step, val, log, data_files,
+                      history, start_step, B * N * dist_.world)
+    if start_step == 0 and not history:
+        t_val = time.perf_counter()
+        _validate_and_log(run, 0)
+        if budget is not None:
+            budget.validation_s = time.perf_counter() - t_val
+    return run
+
+
+def _validate_and_log(run: TrainingRun, step: int) -> None:
+    metrics = validate(run.model, run.scene, run.cfg, run.val, run.dist)
+    run.history.append({"step": step, **metrics})
+    run.log.write("val", {"step": step, "epoch": step / run.cfg.train.steps_per_epoch, **metrics})
+    say(run.dist, val_line(step, metrics))
+
+
+def save_run(run: TrainingRun, step: int, final: bool = False) -> None:
+    """``last.pt`` (everything to resume) and, when ``final``, ``model.pt`` (what registration reads); atomic."""
+    state = _checkpoint(step, run.cfg, run.model, run.optimizer, run.scheduler, run.scene, run.history, run.dist,
+                        run.data_files)
+    if run.dist.main:
+        save_atomic(state, run.out / "last.pt")
+        if final:
+            model_state = {k: state[k] for k in ("step", "config", "model", "reference")}
+            save_atomic({"format": MODEL_FORMAT, **model_state}, run.out / "model.pt")
+
+
+def _all_agree(flag: bool, device: torch.device) -> bool:
+    """Under DDP: whether any process raised ``flag`` (every process must stop at the same step, or the others
+    would wait forever in all-reduce)."""
+    import torch.distributed as dist
+
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    dist.all_reduce(t)
+    return bool(t.item() > 0)
+
+
+def _log_progress(run: TrainingRun, step: int, multiplier, rate: float, eta: float) -> None:
+    """Read the step's statistics back (the loop's one host sync between validations), log and print them."""
+    stats = run.run_step.read_log()
+    loss_v = stats.pop("loss")
+    bad = stats.pop("nonfinite")
+    if bad or not math.isfinite(loss_v):
+        raise FloatingPointError(
+            f"training loss became non-finite ({bad} step(s) up to step {step}, last {loss_v}); "
+            "lower --lr or check the CT"
+        )
+    rec = {
+        "step": step,
+        "epoch": step / run.cfg.train.steps_per_epoch,
+        "loss": loss_v,
+        "lr": run.scheduler.get_last_lr()[0],
+        "views_per_s": rate,
+        "bone_multiplier": multiplier,
+        **stats,
+    }
+    run.log.write("train", rec)
+    cross = f" cross {rec['loss_cross']:.3f}" if "loss_cross" in rec else ""
+    say(
+        run.dist,
+        f"[train] step {step:>6}/{run.cfg.train.steps} | loss {loss_v:.4f} (local {rec['loss_local']:.3f}{cross}) "
+        f"| ncc {rec['ncc_local']:.3f} | lr {rec['lr']:.2e} | |g| {rec['grad_norm']:.2f} "
+        f"| {rate:.1f} views/s | eta {fmt_time(eta)}",
+    )
+
+
+def run_steps(run: TrainingRun, stop_after: int | None, budget: TimeBudget | None) -> LoopOutcome:
+    """The steps from ``run.start_step`` to the schedule's end, with logs every ``log_every`` steps, validation
+    every epoch and checkpoints every ``ckpt_every``; stops early, with a checkpoint, at the time budget, a
+    signal, or ``stop_after`` steps of this session."""
+    cfg, dist_, device, out = run.cfg, run.dist, run.device, run.out
+    total, step, session_steps = cfg.train.steps, run.start_step, 0
     t_loop = sync_time(device)
     t_last, steps_since, t_excluded = t_loop, 0, 0.0
-    interrupted = False
     stopped_by = "steps"
     decide_every = cfg.train.log_every if dist_.enabled else 1
     if budget is not None:
         budget.paused(time.perf_counter())
-    model.train()
-    with _Interrupt() as stop:
+    run.model.train()
+    with StopSignals() as stop:
         while step < total:
             # Setup alone used the budget (one process only: under DDP the ranks' clocks could disagree here).
-            first = step == start_step and not dist_.enabled
+            first = step == run.start_step and not dist_.enabled
             if first and budget is not None and budget.exhausted(time.perf_counter(), 0):
                 say(dist_, "[mvreg.train] the time budget ran out before the first step of this session")
                 stopped_by = "time_budget"
                 break
-            multiplier = run_step(step_seed(cfg.train.seed, dist_.rank, step))
+            multiplier = run.run_step(step_seed(cfg.train.seed, dist_.rank, step))
             step += 1
             session_steps += 1
             steps_since += 1
@@ -318,53 +358,22 @@ def _train(
             if budget is not None:
                 now = time.perf_counter()
                 budget.step_done(now)
-                if step < total and (step - start_step) % decide_every == 0:
+                if step < total and (step - run.start_step) % decide_every == 0:
                     budget_hit = budget.exhausted(now, decide_every)
-                    if dist_.enabled:  # every process stops at the same step, or the others would hang
-                        import torch.distributed as dist
-
-                        flag = torch.tensor([1.0 if budget_hit else 0.0], device=device)
-                        dist.all_reduce(flag)
-                        budget_hit = bool(flag.item() > 0)
+                    if dist_.enabled:
+                        budget_hit = _all_agree(budget_hit, device)
             last = step == total or budget_hit
 
             if step % cfg.train.log_every == 0 or last:
-                stats = run_step.read_log()  # the loop's one host sync between validations
-                loss_v = stats.pop("loss")
-                bad = stats.pop("nonfinite")
-                if bad or not math.isfinite(loss_v):
-                    raise FloatingPointError(
-                        f"training loss became non-finite ({bad} step(s) up to step {step}, last {loss_v}); "
-                        "lower --lr or check the CT"
-                    )
                 now = time.perf_counter()
-                rate = steps_since * views_per_step / max(now - t_last, 1e-9)
-                rec = {
-                    "step": step,
-                    "epoch": step / cfg.train.steps_per_epoch,
-                    "loss": loss_v,
-                    "lr": scheduler.get_last_lr()[0],
-                    "views_per_s": rate,
-                    "bone_multiplier": multiplier,
-                    **stats,
-                }
-                log.write("train", rec)
+                rate = steps_since * run.views_per_step / max(now - t_last, 1e-9)
                 eta = (total - step) * (now - t_last) / max(steps_since, 1)
-                cross = f" cross {rec['loss_cross']:.3f}" if "loss_cross" in rec else ""
-                say(
-                    dist_,
-                    f"[train] step {step:>6}/{total} | loss {loss_v:.4f} (local {rec['loss_local']:.3f}{cross}) "
-                    f"| ncc {rec['ncc_local']:.3f} | lr {rec['lr']:.2e} | |g| {rec['grad_norm']:.2f} "
-                    f"| {rate:.1f} views/s | eta {fmt_time(eta)}",
-                )
+                _log_progress(run, step, multiplier, rate, eta)
                 t_last, steps_since = time.perf_counter(), 0
 
             if step % cfg.train.steps_per_epoch == 0 or last:
                 t_pause = sync_time(device)
-                metrics = validate(model, scene, cfg, val, dist_)
-                history.append({"step": step, **metrics})
-                log.write("val", {"step": step, "epoch": step / cfg.train.steps_per_epoch, **metrics})
-                say(dist_, val_line(step, metrics))
+                _validate_and_log(run, step)
                 t_last = time.perf_counter()
                 t_excluded += t_last - t_pause
                 if budget is not None:
@@ -373,19 +382,14 @@ def _train(
 
             stop_now = stop.flag or (stop_after is not None and session_steps >= stop_after)
             if dist_.enabled:
-                # Every process must stop at the same step, or the others would wait forever in all-reduce: the
-                # flags are combined at log points (and every step with --stop-after, which tests use).
+                # the flags are combined at log points (and every step with --stop-after, which tests use)
                 if step % cfg.train.log_every == 0 or stop_after is not None or step == total:
-                    import torch.distributed as dist
-
-                    flag = torch.tensor([1.0 if stop_now else 0.0], device=device)
-                    dist.all_reduce(flag)
-                    stop_now = bool(flag.item() > 0)
+                    stop_now = _all_agree(stop_now, device)
                 else:
                     stop_now = False
             if step % cfg.train.ckpt_every == 0 or last or stop_now:
                 t_pause = sync_time(device)
-                save(step, final=last)
+                save_run(run, step, final=last)
                 t_done = time.perf_counter()
                 t_excluded += t_done - t_pause
                 if budget is not None:
@@ -401,36 +405,41 @@ def _train(
                 )
                 break
             if stop_now and step < total:
-                interrupted = True
                 stopped_by = "signal" if stop.flag else "stop_after"
                 say(
                     dist_,
                     f"[mvreg.train] stopped at step {step}; checkpoint {out / 'last.pt'} (continue with --resume)",
                 )
                 break
-    t_train = sync_time(device) - t_loop - t_excluded
-    log.close()
-    if dist_.enabled:
-        record_replicas(model, out, dist_)
+    return LoopOutcome(step, session_steps, sync_time(device) - t_loop - t_excluded, stopped_by)
+
+
+def finish_run(run: TrainingRun, outcome: LoopOutcome, budget: TimeBudget | None) -> dict[str, Any]:
+    """Close the log, write ``summary.json`` (however the run stopped) and return the summary."""
+    run.log.close()
+    if run.dist.enabled:
+        record_replicas(run.model, run.out, run.dist)
+    history = run.history
     final = history[-1] if history else {}
-    rate = session_steps * views_per_step / t_train if t_train > 0 else float("nan")
+    t_train = outcome.train_s
+    rate = outcome.session_steps * run.views_per_step / t_train if t_train > 0 else float("nan")
     summary = {
-        "step": step,
-        "total_steps": total,
-        "interrupted": interrupted,
-        "stopped_by": stopped_by,
+        "step": outcome.step,
+        "total_steps": run.cfg.train.steps,
+        "interrupted": outcome.interrupted,
+        "stopped_by": outcome.stopped_by,
         "time_budget_s": None if budget is None else budget.seconds,
         "elapsed_s": None if budget is None else budget.elapsed(),
         "views_per_s": rate,
-        "step_mode": run_step.mode,  # what ran: "graph" or "eager" (after a failed capture too)
+        "step_mode": run.run_step.mode,  # what ran: "graph" or "eager" (after a failed capture too)
         "val": final,
         "history": history,
-        "out": str(out),
+        "out": str(run.out),
     }
-    if dist_.main:
-        if not interrupted:
-            say(dist_, summary_table(history, rate, device))
+    if run.dist.main:
+        if not outcome.interrupted:
+            say(run.dist, summary_table(history, rate, run.device))
         # written however the run stopped: stopped_by tells a signal or --stop-after from a finished run
-        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
-    summary["model"] = unwrap(model)
+        write_text_atomic(run.out / "summary.json", json.dumps(summary, indent=2))
+    summary["model"] = unwrap(run.model)
     return summary

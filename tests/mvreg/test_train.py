@@ -16,7 +16,7 @@ import torch
 
 from mvreg import config as C
 from mvreg.train import build_parser, config_from_args, lr_factor, main, step_seed, train
-from mvreg.train.loop import TimeBudget
+from mvreg.train.stopping import TimeBudget
 
 REPO = Path(__file__).resolve().parents[2]
 
