@@ -15,7 +15,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import _common
+import _measure as measure
+import _record as run_record
 
 import warp_drr
 from warp_drr import _autograd
@@ -40,7 +41,7 @@ def ap_poses(batch, device, sdr=510.0):
 
 
 def run(args):
-    device = _common.resolve_device(args.device)
+    device = measure.resolve_device(args.device)
     rows = []
     for dtype_name in args.dtypes.split(","):
         vol, affine = chest_like_volume(device, getattr(torch, dtype_name))
@@ -66,8 +67,8 @@ def run(args):
 
                         row = dict(dtype=dtype_name, method=method, size=size, batch=batch, lanes=lanes,
                                    block=block)
-                        row["forward"] = _common.time_fn(forward, device, repeats=args.repeats, warmup=2)
-                        row["forward+backward"] = _common.time_fn(forward_backward, device,
+                        row["forward"] = measure.time_fn(forward, device, repeats=args.repeats, warmup=2)
+                        row["forward+backward"] = measure.time_fn(forward_backward, device,
                                                                   repeats=args.repeats, warmup=2)
                         # project() on the same rays, explicit, in DiffDRR's (B, H*W, 3) layout, with the
                         # launch's locality ordering on and off.
@@ -81,14 +82,14 @@ def run(args):
                                 with torch.no_grad():
                                     return warp_drr.project(vol, affine, sources, targets, check=False)
 
-                            row["project"][order] = _common.time_fn(project, device, repeats=args.repeats,
+                            row["project"][order] = measure.time_fn(project, device, repeats=args.repeats,
                                                                     warmup=2)
                         _autograd.ORDER_RAYS = "cpu"
                         rows.append(row)
                         print(_line(row), flush=True)
     _autograd.ADAPTIVE_LANES, _autograd.CUDA_BLOCK_DIM, _autograd.ORDER_RAYS = True, 256, "cpu"
-    return dict(machine=_common.machine_info(), gpu=_common.gpu_info(device), git=_common.git_info(),
-                versions=_common.package_versions(["torch", "warp-lang"]), rows=rows)
+    return dict(machine=run_record.machine_info(), gpu=run_record.gpu_info(device), git=run_record.git_info(),
+                versions=run_record.package_versions(["torch", "warp-lang"]), rows=rows)
 
 
 def _line(row):
@@ -115,7 +116,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     result = run(args)
     if args.json:
-        _common.write_json(args.json, result)
+        run_record.write_json(args.json, result)
     return result
 
 

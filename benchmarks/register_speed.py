@@ -42,7 +42,8 @@ if str(HERE) not in sys.path:
 if str(HERE.parent) not in sys.path:  # a fresh clone runs without `pip install -e .`
     sys.path.append(str(HERE.parent))
 
-import _common as B
+import _measure as measure
+import _record as run_record
 import torch
 
 from mvreg import config as C
@@ -110,12 +111,12 @@ def bench(
         run()
     times, setups, results = [], [], []
     for _ in range(repeats):
-        B.sync(device)
+        measure.sync(device)
         res = run()
         times.append(res.time_s)
         setups.append(res.setup_s)
         results.append(res)
-    stats = B.summarize(times)
+    stats = measure.summarize(times)
     last = results[-1]
     mtre0 = M.mtre_3d(T, last.T_initial, scene.points)
     mtre1 = M.mtre_3d(T, last.T_world_from_cam, scene.points)
@@ -216,7 +217,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5, help="timed registrations")
     p.add_argument("--json", default=None, help="JSON output (default runs/register_speed_<device>.json)")
     args = p.parse_args(argv)
-    device = B.resolve_device(args.device)
+    device = measure.resolve_device(args.device)
     cuda = device.type == "cuda"
 
     def ints(text, what):
@@ -260,9 +261,9 @@ def main(argv=None) -> int:
                             engine=engine,
                         )
                     )
-                    B.free_memory(device)
-    machine = B.machine_info()
-    gpu = B.gpu_info(device)
+                    measure.free_memory(device)
+    machine = run_record.machine_info()
+    gpu = run_record.gpu_info(device)
     where = gpu["name"] if gpu else f"{machine.get('cpu_model')} ({torch.get_num_threads()} torch threads)"
     headers = [
         "size",
@@ -287,19 +288,19 @@ def main(argv=None) -> int:
             r["similarity"],
             str(r["groups"]),
             r["engine"] if len(r["engine"]) < 24 else r["engine"][:21] + "...",
-            f"{B.fmt_ms(r['median_ms'])} ({B.fmt_ms(r['min_ms'])}-{B.fmt_ms(r['max_ms'])})",
+            f"{run_record.fmt_ms(r['median_ms'])} ({run_record.fmt_ms(r['min_ms'])}-{run_record.fmt_ms(r['max_ms'])})",
             f"{r['ms_per_iteration']:.3f}",
             f"{r['pairs_per_s']:.2f}",
             opt(r["host_ms_per_iteration"], ".3f"),
             opt(r["device_ms_per_iteration"], ".3f"),
-            B.fmt_ms(r["capture_ms_median"]),
+            run_record.fmt_ms(r["capture_ms_median"]),
             f"{sorted(r['mtre_final_mm'])[len(r['mtre_final_mm']) // 2]:.2f}",
         ]
         for r in rows
     ]
-    table = B.format_table(headers, table_rows)
+    table = run_record.format_table(headers, table_rows)
     goals = targets(rows, cuda)
-    goal_table = B.format_table(
+    goal_table = run_record.format_table(
         ["target", "measured", "goal", "verdict"], [[t["target"], t["measured"] or "-", t["goal"], t["verdict"]] for t in goals]
     )
     print(
@@ -309,14 +310,14 @@ def main(argv=None) -> int:
     print(table)
     print()
     print(goal_table)
-    out = args.json or str(B.REPO_ROOT / "runs" / f"register_speed_{device.type}.json")
-    path = B.write_run_record(
+    out = args.json or str(run_record.REPO_ROOT / "runs" / f"register_speed_{device.type}.json")
+    path = run_record.write_run_record(
         out, schema=SCHEMA, t_start=t_start, device=device, machine=machine, gpu=gpu, args=args, rows=rows,
         table=table + "\n\n" + goal_table,
     )
     record = json.loads(Path(path).read_text())
     record["targets"] = goals
-    B.write_json(path, record)
+    run_record.write_json(path, record)
     print(f"wrote {out}")
     return 0
 

@@ -34,7 +34,8 @@ if str(HERE) not in sys.path:
 if str(HERE.parent) not in sys.path:  # a fresh clone runs without `pip install -e .`
     sys.path.append(str(HERE.parent))
 
-import _common as B
+import _measure as measure
+import _record as run_record
 import torch
 
 from mvreg import config as C
@@ -143,9 +144,9 @@ def bench(
         torch.cuda.reset_peak_memory_stats(device)
     # a graph row warms up eagerly and captures inside its untimed steps
     untimed = warmup + (train_step.warmup_steps + 1 if graph else 0)
-    first_ms = B.run_warmup(step, device, untimed)
-    stats = B.time_repeats(step, device, steps)
-    piped = B.time_pipelined(step, device, calls=steps, repeats=repeats)
+    first_ms = measure.run_warmup(step, device, untimed)
+    stats = measure.time_repeats(step, device, steps)
+    piped = measure.time_pipelined(step, device, calls=steps, repeats=repeats)
     log = train_step.read_log()
     peak = _peak_memory(device)
     step_s = piped["median_ms"] / 1e3
@@ -187,14 +188,14 @@ def _peak_memory(device: torch.device) -> dict:
     it, Python and libraries included, the number to compare with a machine's RAM)."""
     if device.type == "cuda":
         return {"peak_device_bytes": torch.cuda.max_memory_allocated(device), "peak_rss_bytes": None}
-    hwm = B._proc_status_kb("VmHWM")
+    hwm = measure.proc_status_kb("VmHWM")
     return {"peak_device_bytes": None, "peak_rss_bytes": None if hwm is None else hwm * 1024}
 
 
 def _table(rows: list[dict]) -> str:
     headers = ["size", "loss", "variant", "ran", "step ms median (min-max)", "pipelined ms", "views/s",
                "renders/s", "400k DRRs", "peak memory"]
-    return B.format_table(
+    return run_record.format_table(
         headers,
         [
             [
@@ -207,7 +208,7 @@ def _table(rows: list[dict]) -> str:
                 f"{r['views_per_s']:.1f}",
                 f"{r['renders_per_s']:.1f}",
                 f"{r['paper_schedule_s'] / 60:.1f} min",
-                B.fmt_bytes(r["peak_device_bytes"] if r["peak_device_bytes"] is not None else r["peak_rss_bytes"])
+                run_record.fmt_bytes(r["peak_device_bytes"] if r["peak_device_bytes"] is not None else r["peak_rss_bytes"])
                 + (" (GPU)" if r["peak_device_bytes"] is not None else " (RSS)"),
             ]
             for r in rows
@@ -243,7 +244,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="pipelined runs of --steps back-to-back steps")
     p.add_argument("--json", default=None, help="JSON output (default runs/train_speed_<device>.json)")
     args = p.parse_args(argv)
-    device = B.resolve_device(args.device)
+    device = measure.resolve_device(args.device)
     cuda = device.type == "cuda"
     for name in ("warmup", "steps", "repeats"):
         if getattr(args, name) < (0 if name == "warmup" else 1):
@@ -260,10 +261,10 @@ def main(argv=None) -> int:
     sizes = [int(s) for s in (args.sizes or ("128,256" if cuda else "64")).split(",")]
     volume_size = args.volume_size or (256 if cuda else 64)
     t_start = time.perf_counter()
-    machine = B.machine_info()
-    gpu = B.gpu_info(device)
+    machine = run_record.machine_info()
+    gpu = run_record.gpu_info(device)
     where = gpu["name"] if gpu else f"{machine.get('cpu_model')} ({torch.get_num_threads()} torch threads)"
-    out = args.json or str(B.REPO_ROOT / "runs" / f"train_speed_{device.type}.json")
+    out = args.json or str(run_record.REPO_ROOT / "runs" / f"train_speed_{device.type}.json")
     rows: list[dict] = []
     scenes: dict = {}
     for size in sizes:
@@ -286,11 +287,11 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(f"{_table([row]).splitlines()[-1]}", flush=True)
                 # rewritten after every row: a run stopped at a deadline keeps the rows it finished
-                B.write_run_record(
+                run_record.write_run_record(
                     out, schema=SCHEMA, t_start=t_start, device=device, machine=machine, gpu=gpu, args=args,
                     rows=rows, table=_table(rows),
                 )
-                B.free_memory(device)
+                measure.free_memory(device)
     table = _table(rows)
     print(
         f"mvreg training throughput on {where}, phantom {volume_size}³, batch {args.batch_size} × "

@@ -25,6 +25,12 @@ def drr_speed():
     return _load("drr_speed")
 
 
+@pytest.fixture(scope="module")
+def renderers(drr_speed):
+    """The workload and renderer adapters, the very module drr_speed.py times with."""
+    return sys.modules["_renderers"]
+
+
 def test_drr_speed_tiny_cpu_run_writes_expected_rows(drr_speed, tmp_path):
     out = tmp_path / "bench.json"
     argv = [
@@ -98,11 +104,11 @@ def test_drr_speed_tiny_cpu_run_writes_expected_rows(drr_speed, tmp_path):
         assert all(c["diffdrr_status"] == "not run" and c["speedup"] is None for c in data["comparisons"])
 
 
-def test_pose_mapping_is_a_proper_rotation(drr_speed):
+def test_pose_mapping_is_a_proper_rotation(renderers):
     import numpy as np
 
-    E = drr_speed.diffdrr_poses(3, 510.0, 0, 5.0, 10.0)
-    T = drr_speed.warp_poses(E)
+    E = renderers.diffdrr_poses(3, 510.0, 0, 5.0, 10.0)
+    T = renderers.warp_poses(E)
     for t, e in zip(T, E):
         R = t[:3, :3]
         assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
@@ -301,7 +307,7 @@ def test_campaign_cpu_rehearsal_runs_every_step(tmp_path):
 
 
 @pytest.mark.parametrize("method", ["siddon", "trilinear"])
-def test_project_row_renders_the_module_image(drr_speed, method):
+def test_project_row_renders_the_module_image(drr_speed, renderers, method):
     """The project() row times the same rays, method and sampling as the module row."""
     import numpy as np
     import torch
@@ -310,10 +316,10 @@ def test_project_row_renders_the_module_image(drr_speed, method):
         ["--device", "cpu", "--synthetic", "--volume-shape", "24,20,16", "--volume-spacing", "8,8,8"]
     )
     drr_speed._finish_args(args)
-    wl = drr_speed.load_workload(args)
-    E = drr_speed.diffdrr_poses(2, args.sdr, 0, 5.0, 10.0)
+    wl = renderers.load_workload(args)
+    E = renderers.diffdrr_poses(2, args.sdr, 0, 5.0, 10.0)
     cfg = (wl, torch.device("cpu"), 12, 40.0, args.sdd, method, torch.float32, 2.0)
-    module, project = drr_speed.WarpRenderer(*cfg), drr_speed.ProjectRenderer(*cfg)
+    module, project = renderers.WarpRenderer(*cfg), renderers.ProjectRenderer(*cfg)
     with torch.no_grad():
         a = module.render(module.pose(E))
         b = project.render(project.pose(E))
