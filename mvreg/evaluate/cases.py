@@ -63,6 +63,12 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             if cfg.restarts
             else ""
         )
+        + (
+            f", global stage {cfg.global_candidates} x {cfg.global_rounds} rounds ({cfg.global_rot_deg:g}°, "
+            f"{cfg.global_trans_mm:g} mm, 1/{cfg.global_scale}, keep {cfg.global_keep})"
+            if cfg.global_candidates
+            else ""
+        )
         + (", bone contrast fitted" if cfg.fit_bone else "")
         + f", returns the {cfg.returned_iterate}"
     )

@@ -45,6 +45,18 @@ class RegisterConfig:
             the two channels and a constant, over the similarity's pixels), clamped to ``fit_bone_range``: the
             similarity then no longer depends on the bone contrast the DRRs assumed.
         fit_bone_range: ``(lo, hi)`` bounds of that factor, relative to ``bone_multiplier``.
+        global_candidates: the global stage before the local one (:mod:`mvreg.register.global_search`): ``K``
+            candidate poses per view and round (the start and ``K − 1`` seeded offsets), all scored in one batched
+            render by the similarity at the image size / ``global_scale``; 0 (the paper's): no global stage.
+        global_rounds: rounds of the search; each round after the first samples around the best so far at the
+            spread × ``global_shrink``.
+        global_keep: ``M`` tracks: the ``M`` best candidates of the first round are searched on and each refined
+            by the local stage (all ``M`` × groups in one batch); every view keeps the track of highest
+            full-resolution similarity after refinement.
+        global_rot_deg, global_trans_mm: the first round's spread, degrees and mm per twist component (the
+            regressor's error distribution).
+        global_shrink, global_scale, global_seed: the spread's factor per round, the downsampling factor of the
+            scoring render and the seed of the offsets.
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         max_move_mm: a view that did not fail is a ``"warning"`` when its pose moved the CT (the mean
             displacement of the corners of its central half) more than this from the initial pose (mm; 0: off).
@@ -88,6 +100,14 @@ class RegisterConfig:
     restart_seed: int = 0
     fit_bone: bool = False
     fit_bone_range: tuple[float, float] = (0.25, 4.0)
+    global_candidates: int = 0
+    global_rounds: int = 3
+    global_keep: int = 1
+    global_rot_deg: float = 5.0
+    global_trans_mm: float = 30.0
+    global_shrink: float = 0.5
+    global_scale: int = 4
+    global_seed: int = 0
     fail_drop: float = 0.0
     max_move_mm: float = 100.0
     min_field_fraction: float = 0.5
@@ -121,6 +141,23 @@ class RegisterConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.restarts and self.restart_rot_deg == 0 and self.restart_trans_mm == 0:
             raise ValueError("restarts with no perturbation would repeat the first run: give a restart noise")
+        for name in ("global_candidates", "global_rounds", "global_keep", "global_scale"):
+            v = getattr(self, name)
+            least = 0 if name == "global_candidates" else 1
+            if not (isinstance(v, int) and v >= least):
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
+        if self.global_candidates and self.global_keep > self.global_candidates:
+            raise ValueError(
+                f"global_keep ({self.global_keep}) cannot exceed global_candidates ({self.global_candidates})"
+            )
+        for name in ("global_rot_deg", "global_trans_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.global_candidates > 1 and self.global_rot_deg == 0 and self.global_trans_mm == 0:
+            raise ValueError("a global search with no spread would score the start only: give a global noise")
+        if not 0 < self.global_shrink <= 1:
+            raise ValueError(f"global_shrink must be in (0, 1], got {self.global_shrink}")
         lo, hi = (float(v) for v in self.fit_bone_range)
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1 <= hi):
             raise ValueError(
@@ -199,7 +236,8 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
 _PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
-    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone",
+    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
+    "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",
 )  # fmt: skip
 
 

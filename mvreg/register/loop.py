@@ -30,11 +30,17 @@ class RegistrationResult:
         iterations: per group, the iterations run (early stopping may end a group sooner).
         time_s: optimisation wall time (device synchronised), ``setup_s`` the preparation before it.
         trajectory: ``{"iteration": (T,), "scale": (T,), "similarity": (T, G, N), "pose_iteration": (P,),
-            "T_world_from_cam": (P, G, N, 4, 4), "lr_factor": (T, G)}`` tensors on the CPU; with restarts, the
+            "T_world_from_cam": (P, G, N, 4, 4), "lr_factor": (T, G)}`` tensors on the CPU; with restarts or global tracks, the
             first run's.
         restarts: ``None`` without restarts; else ``{"similarity": (R + 1, G, N), "T_world_from_cam":
             (R + 1, G, N, 4, 4), "chosen": (G, N)}``: every run's full-resolution similarity and pose (run 0 the
             first, from the given starts) and the run each returned pose comes from.
+        global_search: ``None`` without the global stage (``cfg.global_candidates = 0``); else ``{"score_initial":
+            (G, N), "score": (M, G, N), "T_world_from_cam": (M, G, N, 4, 4), "similarity": (M, G, N), "chosen":
+            (G, N), "candidates": int, "time_s": float}``: the low-resolution scores of the starts and of the ``M``
+            tracks' best candidates, those candidates' poses, the full-resolution similarity each track reached
+            after the local stage, the track each view kept, the candidates scored per view and the search's time
+            (s, included in ``time_s``).
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
         engine: what ran the iterations (``cfg.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
@@ -58,6 +64,7 @@ class RegistrationResult:
     setup_s: float
     trajectory: dict[str, torch.Tensor] = field(repr=False)
     restarts: dict[str, torch.Tensor] | None = field(default=None, repr=False)
+    global_search: dict[str, Any] | None = field(default=None, repr=False)
     bone_factor: torch.Tensor | None = None
     engine: str = "loop"
     engine_timing: dict | None = field(default=None, repr=False)
@@ -89,6 +96,16 @@ class RegistrationResult:
                 view["restarts"] = {
                     "chosen_run": int(self.restarts["chosen"][g, i]),
                     "similarity_per_run": self.restarts["similarity"][:, g, i].tolist(),
+                }
+        if self.global_search is not None:
+            gs = self.global_search
+            for i, view in enumerate(views):
+                view["global_search"] = {
+                    "score_initial": float(gs["score_initial"][g, i]),
+                    "score_per_track": gs["score"][:, g, i].tolist(),
+                    "similarity_per_track": gs["similarity"][:, g, i].tolist(),
+                    "chosen_track": int(gs["chosen"][g, i]),
+                    "candidates": int(gs["candidates"]),
                 }
         return {
             "status": next((s for s in ("failed", "warning") if s in self.status[g]), "ok"),

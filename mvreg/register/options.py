@@ -111,6 +111,39 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
     )
     g.add_argument("--restart-seed", type=int, default=d.restart_seed, help="random seed of the restarts")
     g.add_argument(
+        "--global-search",
+        dest="global_candidates",
+        type=int,
+        metavar="K",
+        help="a global stage before the local one: K candidate poses per view and round around the start (the "
+        "start and K-1 seeded offsets of --global-noise), all scored in one batched render at 1/--global-scale "
+        "of the image size by the similarity; the best start(s) go on to the local stage (paper: 0, off)",
+    )
+    g.add_argument(
+        "--global-noise",
+        metavar="DEG,MM",
+        help=f"spread of the global stage's first round per twist component: the coarse estimate's error "
+        f"(default {d.global_rot_deg:g},{d.global_trans_mm:g})",
+    )
+    g.add_argument(
+        "--global-rounds",
+        type=int,
+        help=f"rounds of the global stage, each after the first around the best so far at the spread x "
+        f"--global-shrink (default {d.global_rounds})",
+    )
+    g.add_argument(
+        "--global-keep",
+        type=int,
+        metavar="M",
+        help=f"the M best candidates of the first round are searched on and each refined by the local stage; each "
+        f"view keeps the one of highest similarity (default {d.global_keep})",
+    )
+    g.add_argument("--global-shrink", type=float, help=f"the spread's factor per round (default {d.global_shrink})")
+    g.add_argument(
+        "--global-scale", type=int, help=f"downsampling factor of the global stage's render (default {d.global_scale})"
+    )
+    g.add_argument("--global-seed", type=int, default=d.global_seed, help="seed of the global stage's offsets")
+    g.add_argument(
         "--max-move",
         type=float,
         default=d.max_move_mm,
@@ -153,6 +186,12 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         except ValueError:
             raise ValueError(f"--restart-noise must be DEG,MM, got {args.restart_noise!r}") from None
         given["restart_rot_deg"], given["restart_trans_mm"] = rot, trans
+    if getattr(args, "global_noise", None) is not None:
+        try:
+            rot, trans = (float(x) for x in str(args.global_noise).split(","))
+        except ValueError:
+            raise ValueError(f"--global-noise must be DEG,MM, got {args.global_noise!r}") from None
+        given["global_rot_deg"], given["global_trans_mm"] = rot, trans
     if args.return_iterate is not None:
         given["return_best"] = args.return_iterate == "best"
     for name in _PRESET_FIELDS:
@@ -170,6 +209,7 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         else args.bone_multiplier,
         trajectory_every=args.trajectory_every,
         restart_seed=getattr(args, "restart_seed", RegisterConfig.restart_seed),
+        global_seed=getattr(args, "global_seed", RegisterConfig.global_seed),
         max_move_mm=getattr(args, "max_move", RegisterConfig.max_move_mm),
         min_field_fraction=getattr(args, "min_field", RegisterConfig.min_field_fraction),
         engine=getattr(args, "engine", RegisterConfig.engine),

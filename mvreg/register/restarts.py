@@ -10,7 +10,8 @@ import torch
 
 from .checks import warn_implausible
 from .config import RegisterConfig
-from .loop import RegistrationResult, _judge, register_once
+from .global_search import _Scorer, global_search
+from .loop import RegistrationResult, _bone_labels, _judge, register_once
 from .poses import PoseModel
 
 
@@ -55,14 +56,52 @@ def register(
     ``N(0, restart_rot_deg²)`` / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one
     batch), and each view (each group, for tied models) keeps the run with the highest full-resolution
     similarity: the similarity alone decides, never the truth.
+
+    With ``cfg.global_candidates = K > 0`` a global stage comes first (:mod:`mvreg.register.global_search`): ``K``
+    candidate poses per view and round around the starts, scored in one batched low-resolution render; the local
+    stage then runs from the ``cfg.global_keep`` best (one batch), each view keeping the best by full-resolution
+    similarity (``result.global_search`` lists them). The restarts, if any, follow from that result.
     """
     cfg = RegisterConfig() if cfg is None else cfg
     kw = {"method": method, "progress": progress, "bone": bone}
-    first = register_once(volume, affine, detector, targets, model, cfg, **kw)
+    if cfg.global_candidates:
+        first = _global_then_local(volume, affine, detector, targets, model, cfg, kw)
+    else:
+        first = register_once(volume, affine, detector, targets, model, cfg, **kw)
     res = first if cfg.restarts == 0 else _restart(first, volume, affine, detector, targets, model, cfg, kw)
     warn_implausible(
         res.status, res.reasons, res.T_initial, res.T_world_from_cam, volume.shape, affine, detector, cfg
     )
+    return res
+
+
+def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
+    """The global stage (:func:`global_search`), then the local stage from each of its ``M`` tracks' starts (all
+    ``M · G`` groups in one batch), each view keeping the track of highest full-resolution similarity; the result
+    is reported against the given starts (``T_initial``, ``similarity_initial``)."""
+    G, N = model.shape
+    M = cfg.global_keep
+    found = global_search(volume, affine, detector, targets, model, cfg, method=kw["method"], bone=kw["bone"])
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0)
+    runs = register_once(volume, affine, detector, targets.repeat(M, 1, 1, 1, 1), found.model, once, **kw)
+    labels = _bone_labels(kw["bone"], volume) if cfg.fit_bone else None
+    full = _Scorer(volume, affine, detector, targets.reshape(G * N, *targets.shape[2:]).to(volume.device).float(),
+                   cfg, 1, kw["method"], labels)  # fmt: skip
+    T0 = model.initial_poses().double().cpu()
+    sim0 = full(T0.reshape(1, G * N, 4, 4)).view(G, N)
+    res = _best_of(
+        [(runs, M)], volume, affine, detector, targets, model, cfg, kw, T_initial=T0, sim0=sim0, record="global"
+    )
+    res.time_s += found.time_s
+    res.global_search = {
+        "score_initial": found.score_initial,
+        "score": found.score,
+        "T_world_from_cam": found.T_world_from_cam,
+        "chosen": res.global_search["chosen"],
+        "similarity": res.global_search["similarity"],
+        "candidates": found.candidates,
+        "time_s": found.time_s,
+    }
     return res
 
 
@@ -118,20 +157,33 @@ def choose_runs(similarity: torch.Tensor, valid: torch.Tensor, tied: bool = Fals
 
 def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
     """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
-    import warp_drr
-
     R = cfg.restarts
-    G, N = model.shape
-    once = dataclasses.replace(cfg, restarts=0)
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0)
     rest = register_once(
         volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once, **kw
     )  # fmt: skip
-    sims = torch.cat([first.similarity[None], rest.similarity.view(R, G, N)])
-    poses = torch.cat([first.T_world_from_cam[None].double(), rest.T_world_from_cam.view(R, G, N, 4, 4)])
-    last = torch.cat([first.similarity_last[None], rest.similarity_last.view(R, G, N)])
-    valid = torch.tensor(
-        [_pose_ok(first.reasons)] + [_pose_ok(rest.reasons[r * G : (r + 1) * G]) for r in range(R)]
-    )
+    res = _best_of(
+        [(first, 1), (rest, R)], volume, affine, detector, targets, model, cfg, kw,
+        T_initial=first.T_initial, sim0=first.similarity_initial, record="restarts",
+    )  # fmt: skip
+    res.global_search = first.global_search
+    return res
+
+
+def _best_of(parts, volume, affine, detector, targets, model, cfg, kw, *, T_initial, sim0, record):
+    """Each view's best run (each group's, for tied models) among ``parts``, a list of ``(result, runs)`` whose
+    results hold ``runs · G`` groups run-major; judged afresh at full resolution against ``sim0 (G, N)``, the
+    similarity at the starts ``T_initial (G, N, 4, 4)``. Every run is listed under ``record`` (``"restarts"`` or
+    ``"global"``: ``{"similarity": (R, G, N), "T_world_from_cam": (R, G, N, 4, 4), "chosen": (G, N)}``); the
+    trajectory is the first run's."""
+    import warp_drr
+
+    G, N = model.shape
+    R = sum(r for _, r in parts)
+    sims = torch.cat([p.similarity.view(r, G, N) for p, r in parts])
+    poses = torch.cat([p.T_world_from_cam.double().view(r, G, N, 4, 4) for p, r in parts])
+    last = torch.cat([p.similarity_last.view(r, G, N) for p, r in parts])
+    valid = torch.tensor([_pose_ok(p.reasons[k * G : (k + 1) * G]) for p, r in parts for k in range(r)])
     chosen = choose_runs(sims, valid, tied=model.center is None)
     pick = chosen[None, ..., None, None].expand(1, G, N, 4, 4)
     T_end = poses.gather(0, pick)[0]
@@ -140,28 +192,43 @@ def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> Regist
     with torch.no_grad():
         drr = warp_drr.DRR(volume, affine, detector, method=kw["method"], check=False)
         img_end = drr(T_end.reshape(G * N, 4, 4).to(volume.device).float()).view(G, N, H, W)
-    status, reasons = _judge(
-        T_end, sim_end, img_end, first.similarity_initial, detector, volume.shape, affine, cfg
-    )
-    its = torch.tensor(rest.iterations).view(R, G).sum(0)
+    status, reasons = _judge(T_end, sim_end, img_end, sim0, detector, volume.shape, affine, cfg)
+    its = sum(torch.tensor(p.iterations).view(r, G).sum(0) for p, r in parts)
+    bones = [p.bone_factor for p, _ in parts]
+    bone_factor = None
+    if all(b is not None for b in bones):
+        bone_factor = torch.cat([b.view(r, G, N) for b, (_, r) in zip(bones, parts)]).gather(0, chosen[None])[0]
+    first = parts[0][0]
+    traj = first.trajectory
+    if first.T_world_from_cam.shape[0] != G:  # the first run of a batch of runs: its first G groups
+        traj = {
+            **traj,
+            "similarity": traj["similarity"][:, :G],
+            "lr_factor": traj["lr_factor"][:, :G],
+            "T_world_from_cam": traj["T_world_from_cam"][:, :G],
+        }
+    engines = list(dict.fromkeys(p.engine for p, _ in parts))
+    timing = None
+    for p, _ in parts:
+        timing = _add_timing(timing, p.engine_timing)
+    runs = {"similarity": sims, "T_world_from_cam": poses, "chosen": chosen}
     return RegistrationResult(
         T_world_from_cam=T_end,
-        T_initial=first.T_initial,
-        similarity_initial=first.similarity_initial,
+        T_initial=T_initial,
+        similarity_initial=sim0,
         similarity=sim_end,
         similarity_last=last.gather(0, chosen[None])[0],
         status=status,
         reasons=reasons,
-        iterations=[int(a) + int(b) for a, b in zip(first.iterations, its)],
-        time_s=first.time_s + rest.time_s,
-        setup_s=first.setup_s + rest.setup_s,
-        trajectory=first.trajectory,
-        restarts={"similarity": sims, "T_world_from_cam": poses, "chosen": chosen},
-        bone_factor=None
-        if first.bone_factor is None
-        else torch.cat([first.bone_factor[None], rest.bone_factor.view(R, G, N)]).gather(0, chosen[None])[0],
-        engine=first.engine if first.engine == rest.engine else f"{first.engine}; restarts: {rest.engine}",
-        engine_timing=_add_timing(first.engine_timing, rest.engine_timing),
+        iterations=[int(n) for n in its],
+        time_s=sum(p.time_s for p, _ in parts),
+        setup_s=sum(p.setup_s for p, _ in parts),
+        trajectory=traj,
+        restarts=runs if record == "restarts" else first.restarts,
+        global_search=runs if record == "global" else None,
+        bone_factor=bone_factor,
+        engine=engines[0] if len(engines) == 1 else f"{engines[0]}; restarts: {engines[1]}",
+        engine_timing=timing,
     )
 
 

@@ -1,0 +1,234 @@
+"""The global stage before the local optimisation: a seeded search over pose offsets around the starting poses,
+every candidate scored in one batched low-resolution render by the similarity the local stage ascends.
+
+The local stage (Adam on the similarity, :mod:`.loop`) converges only from starts inside the basin of the true
+pose; a regressor's estimate may lie outside it. The search samples candidate offsets ``δ`` in the same tangent
+coordinates the local stage uses (rotation about the CT centre in the camera's axes, rad; translation along them,
+mm), ``T = C · Exp(δ) · C⁻¹ · T_start`` for independent views and ``x = x_start + δ`` for a group's shared twist
+(:class:`~mvreg.register.poses.PoseModel`), in rounds:
+
+- round 0: the start itself and ``K − 1`` offsets ``δ = σ ⊙ Φ⁻¹(u)``, ``u`` a scrambled Sobol set of the seed
+  (``σ`` = ``global_rot_deg`` / ``global_trans_mm`` per component: the spread of the regressor's error); the
+  ``M = global_keep`` best-scoring candidates of each view (of each group, tied) become ``M`` tracks;
+- rounds 1 … ``global_rounds − 1``: around each track's best so far, the track itself and ``K − 1`` new offsets
+  at the spread × ``global_shrink`` per round (elitist: a track's score never falls).
+
+Every view of every group shares one set of offsets per round, so a group searched in a batch ends exactly as it
+would alone, and the whole search is deterministic under ``global_seed``. The scores are the local stage's
+similarity (``cfg.similarity`` with the patch window scaled, the ``border`` mask and, with ``fit_bone``, the
+fitted bone factor) at the image size divided by ``global_scale``; the truth is never used.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .. import se3
+from ..preprocess import border_mask, check_image, resize, resize_detector
+from .config import RegisterConfig
+from .poses import PoseModel
+from .similarity import bone_fit, similarity_target
+
+
+@dataclass
+class GlobalSearchResult:
+    """What :func:`global_search` found for ``G`` groups of ``N`` views and ``M = cfg.global_keep`` tracks.
+
+    Attributes:
+        model: a :class:`PoseModel` of ``M · G`` groups (track-major: group ``m · G + g``), the ``M`` tracks'
+            best candidates as starts for the local stage, parametrised like the input model.
+        T_world_from_cam: ``(M, G, N, 4, 4)`` float64, those starts' poses (mm).
+        score: ``(M, G, N)`` their low-resolution scores (per group, the mean over its views, repeated, for tied
+            models), best track first.
+        score_initial: ``(G, N)`` the low-resolution score of the given starts.
+        candidates: poses scored per view (every round, every track).
+        time_s: wall time of the search (s).
+    """
+
+    model: PoseModel
+    T_world_from_cam: torch.Tensor
+    score: torch.Tensor
+    score_initial: torch.Tensor
+    candidates: int
+    time_s: float
+
+
+def candidate_offsets(k: int, rot_deg: float, trans_mm: float, seed: int, rounds: int = 1) -> list[torch.Tensor]:
+    """The search's offsets: per round a ``(k, 6)`` float64 tensor, row 0 zero (the round's centre) and ``k − 1``
+    rows ``σ ⊙ Φ⁻¹(u)`` of a scrambled Sobol sequence ``u`` seeded by ``seed``, unscaled by the rounds' shrink
+    (rotation rad, translation mm; ``σ = (rot_deg in rad,) × 3 + (trans_mm,) × 3``)."""
+    if k < 1:
+        raise ValueError(f"the global search needs at least 1 candidate per round, got {k}")
+    sobol = torch.quasirandom.SobolEngine(6, scramble=True, seed=int(seed))
+    sigma = torch.tensor([math.radians(rot_deg)] * 3 + [float(trans_mm)] * 3, dtype=torch.float64)
+    out = []
+    for _ in range(rounds):
+        u = sobol.draw(k - 1, dtype=torch.float64).clamp(1e-6, 1 - 1e-6)
+        out.append(torch.cat([torch.zeros(1, 6, dtype=torch.float64), torch.special.ndtri(u) * sigma]))
+    return out
+
+
+class _Scorer:
+    """The similarity of candidate poses at one resolution: ``score(T (C, G·N, 4, 4)) → (C, G·N)``, all ``C · G ·
+    N`` DRRs in one render, candidate ``c`` of view ``j`` against target ``j``."""
+
+    def __init__(self, volume, affine, detector, targets, cfg: RegisterConfig, factor: int, method: str, labels):
+        import warp_drr
+
+        self.GN, _, H, W = targets.shape
+        h, w = (H, W) if factor == 1 else (max(2, round(H / factor)), max(2, round(W / factor)))
+        det = detector if factor == 1 else resize_detector(detector, h, w)
+        self.targets = targets if factor == 1 else resize(targets, (h, w))
+        self.patch = max(3, min(round(cfg.patch_size / factor), h, w))
+        self.mask = border_mask(h, w, cfg.border, volume.device) if cfg.border > 0 else None
+        label_kw = {} if labels is None else {"labels": labels, "channels": (0, 1)}
+        self.drr = warp_drr.DRR(volume, affine, det, method=method, check=False, **label_kw)
+        self.cfg = cfg
+        self.fit = labels is not None
+        self._sims: dict[int, object] = {}
+
+    def _similarity(self, copies: int):
+        if copies not in self._sims:  # one prepared target set per candidate count (at most two per search)
+            tgt = self.targets.repeat(copies, 1, 1, 1)
+            base = similarity_target(tgt, self.cfg.similarity, self.patch, self.cfg.patch_weight, self.mask)
+            if self.fit:
+                combine = bone_fit(tgt, self.mask, self.cfg.fit_bone_range)
+                self._sims[copies] = lambda ch, base=base, combine=combine: base(combine(ch)[0])
+            else:
+                self._sims[copies] = base
+        return self._sims[copies]
+
+    @torch.no_grad()
+    def __call__(self, T: torch.Tensor) -> torch.Tensor:
+        C = T.shape[0]
+        img = self.drr(T.reshape(C * self.GN, 4, 4).to(self.targets.device).float())
+        return self._similarity(C)(img).view(C, self.GN).double().cpu()
+
+
+def global_search(
+    volume: torch.Tensor,
+    affine: torch.Tensor,
+    detector,
+    targets: torch.Tensor,
+    model: PoseModel,
+    cfg: RegisterConfig,
+    *,
+    method: str = "siddon",
+    bone: torch.Tensor | None = None,
+) -> GlobalSearchResult:
+    """Search around ``model``'s starts for better ones (module docstring); ``cfg.global_candidates`` must be ≥ 1.
+
+    Args:
+        volume: ``(X, Y, Z)`` what the DRRs integrate, on the device the search runs on.
+        affine: ``(4, 4)`` voxel → world (mm).
+        detector: the ``warp_drr.Detector`` of the target images.
+        targets: ``(G, N, 1, H, W)`` X-rays in the line-integral domain.
+        model: the starts: an independent :class:`PoseModel` (one twist per view, searched per view) or a tied one
+            (one shared twist per group, searched per group by the mean score of its views).
+        cfg: the registration's settings; the search reads ``global_*``, ``similarity``, ``patch_size``,
+            ``patch_weight``, ``border``, ``fit_bone`` and ``fit_bone_range``.
+        method: renderer, ``"siddon"`` or ``"trilinear"``.
+        bone: ``(X, Y, Z)`` bool bone voxels, needed with ``cfg.fit_bone``.
+
+    Returns:
+        :class:`GlobalSearchResult`.
+    """
+    from .loop import _bone_labels
+
+    t0 = time.perf_counter()
+    K, M, rounds = cfg.global_candidates, cfg.global_keep, cfg.global_rounds
+    if K < 1:
+        raise ValueError("global_search needs cfg.global_candidates >= 1")
+    if targets.ndim != 5 or targets.shape[2] != 1:
+        raise ValueError(f"targets must be (G, N, 1, H, W), got {tuple(targets.shape)}")
+    G, N, _, H, W = targets.shape
+    if model.shape != (G, N):
+        raise ValueError(f"the pose model has {model.shape} groups x views, the targets {(G, N)}")
+    if (H, W) != (detector.height, detector.width):
+        raise ValueError(f"the images are {H}x{W} pixels but their detector is {detector.height}x{detector.width}")
+    if M > K:
+        raise ValueError(f"global_keep ({M}) cannot exceed global_candidates ({K})")
+    flat = check_image(targets.to(volume.device).float(), "X-ray").reshape(G * N, 1, H, W)
+    labels = _bone_labels(bone, volume) if cfg.fit_bone else None
+    score_fn = _Scorer(volume, affine, detector, flat, cfg, cfg.global_scale, method, labels)
+    offsets = candidate_offsets(K, cfg.global_rot_deg, cfg.global_trans_mm, cfg.global_seed, rounds)
+    tied = model.center is None
+
+    if tied:
+        A, B, d = (t.double().cpu() for t in (model.A, model.B, model.offsets))
+        x_start = model.x0.double().cpu()  # (G, 1, 6)
+
+        def poses_of(x):  # (C, G, 1, 6) → (C, G, N, 4, 4)
+            C = x.shape[0]
+            return (A[None] @ se3.se3_exp(x.expand(C, G, N, 6) + d[None]) @ B[None]).reshape(C, G, N, 4, 4)
+
+        def candidates(centre, delta):  # centre (T, G, 1, 6), delta (k, 6) → (T, k, G, 1, 6)
+            return centre[:, None] + delta[None, :, None, None]
+
+        def score_of(T):  # (C, G, N, 4, 4) → (C, G, N): a group's mean score, per view
+            s = score_fn(T.reshape(T.shape[0], G * N, 4, 4)).view(-1, G, N)
+            return s.mean(2, keepdim=True).expand(-1, G, N)
+
+        centre = x_start[None]  # (1, G, 1, 6)
+    else:
+        c = model.center.double().cpu()
+
+        def poses_of(T):
+            return T
+
+        def candidates(centre, delta):  # centre (T, G, N, 4, 4) → (T, k, G, N, 4, 4)
+            frame = se3.make_transform(centre[..., :3, :3], c.expand(*centre.shape[:-2], 3))
+            local = se3.inverse(frame) @ centre
+            return frame[:, None] @ se3.se3_exp(delta)[None, :, None, None] @ local[:, None]
+
+        def score_of(T):
+            return score_fn(T.reshape(T.shape[0], G * N, 4, 4)).view(-1, G, N)
+
+        centre = model.initial_poses().double().cpu()[None]  # (1, G, N, 4, 4)
+
+    def pick(values, index):  # values (C, G, K', ...) indexed by (M', G, N) along dim 0, per view
+        if tied:  # one shared twist per group: every view of a group picks the same candidate
+            return values.gather(0, index[:, :, :1, None].expand(-1, -1, -1, 6))
+        return values.gather(0, index[..., None, None].expand(-1, -1, -1, 4, 4))
+
+    counted = 0
+    best_score = None
+    for r, delta in enumerate(offsets):
+        delta = delta * cfg.global_shrink**r
+        cand = candidates(centre, delta)  # (tracks, K, G, ·, ·)
+        tracks = cand.shape[0]
+        flat_cand = cand.reshape(tracks * K, *cand.shape[2:])
+        s = score_of(poses_of(flat_cand)).view(tracks, K, G, N)
+        counted += tracks * K
+        if r == 0:
+            score_initial = s[0, 0].clone()
+            top = s[0].nan_to_num(-math.inf).topk(M, dim=0)  # (M, G, N): the M best of round 0 per view
+            best_score = top.values
+            centre = pick(cand[0], top.indices)
+        else:
+            order = s.nan_to_num(-math.inf).argmax(1)  # (M, G, N): each track's best (index 0: itself)
+            best_score = s.gather(1, order[:, None]).squeeze(1)
+            centre = torch.stack([pick(cand[m], order[m : m + 1])[0] for m in range(tracks)])
+    # best track first (the tracks of round 0 came out of topk ordered; later rounds may reorder them)
+    order = torch.sort(best_score, dim=0, descending=True, stable=True).indices
+    best_score = best_score.gather(0, order)
+    centre = torch.stack([pick(centre, order[m : m + 1])[0] for m in range(M)])
+    T_best = poses_of(centre).reshape(M, G, N, 4, 4)
+    if tied:
+        starts = PoseModel(
+            A=A.repeat(M, 1, 1, 1), B=B.repeat(M, 1, 1, 1), offsets=d.repeat(M, 1, 1), x0=centre.reshape(M * G, 1, 6)
+        )
+    else:
+        starts = PoseModel.independent(T_best.reshape(M * G, N, 4, 4), c)
+    return GlobalSearchResult(
+        model=starts,
+        T_world_from_cam=T_best,
+        score=best_score,
+        score_initial=score_initial,
+        candidates=counted,
+        time_s=time.perf_counter() - t0,
+    )

@@ -1,0 +1,153 @@
+"""The global stage before fine registration (mvreg.register.global_search): recovery from outside the local
+stage's capture range, determinism, batched scores against single renders, tied groups, options."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from mvreg import metrics as M
+from mvreg import register as R
+from mvreg.register.global_search import _Scorer, candidate_offsets, global_search
+
+from .test_register import _clean_problem
+
+# The local stage: multiscale NCC (5 px windows at 32²), StepLR, the best iterate, 60 iterations.
+LOCAL = dict(iterations=60, similarity="mncc", patch_size=5, lr_rot=3e-3, lr_trans=3.0, schedule="step",
+             return_best=True)  # fmt: skip
+GLOBAL = dict(global_candidates=32, global_keep=3, global_rounds=3, global_rot_deg=8.0, global_trans_mm=40.0,
+              global_scale=2)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def far():
+    """One pair of clean 32² targets, both views started 60 mm off along the camera's column axis."""
+    scene, vol, _eps, T, targets = _clean_problem(1, 1)
+    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    offset = torch.tensor([0.0, 0.0, 0.0, 60.0, 0.0, 0.0], dtype=torch.float64)
+    T0 = R.PoseModel.independent(T, center).poses(offset.expand(1, 2, 6))
+    return scene, vol, T, targets, T0, center
+
+
+def _mtre(scene, T, T_hat):
+    return M.pose_errors(T.reshape(-1, 4, 4), T_hat.reshape(-1, 4, 4), scene.points.cpu(), scene.detector)[
+        "mtre_3d_mm"
+    ]
+
+
+def test_global_stage_recovers_a_start_the_local_stage_alone_cannot(far):
+    scene, vol, T, targets, T0, center = far
+    assert (_mtre(scene, T, T0) > 59).all()
+    local = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center),
+                       R.RegisterConfig(**LOCAL))  # fmt: skip
+    alone = _mtre(scene, T, local.T_world_from_cam)
+    assert alone.max() > 5.0, alone  # a local optimum: outside the local stage's capture range
+    cfg = R.RegisterConfig(**LOCAL, **GLOBAL)
+    res = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
+    both = _mtre(scene, T, res.T_world_from_cam)
+    assert both.max() < 1.5, both
+    assert res.status == [["ok", "ok"]]
+    # reported against the given starts, with every track and the one each view kept
+    torch.testing.assert_close(res.T_initial, T0)
+    gs = res.global_search
+    assert gs["score"].shape == (3, 1, 2) and gs["T_world_from_cam"].shape == (3, 1, 2, 4, 4)
+    assert (gs["score"][0] >= gs["score_initial"]).all() and (gs["score"][:-1] >= gs["score"][1:]).all()
+    torch.testing.assert_close(gs["chosen"], gs["similarity"].argmax(0))
+    torch.testing.assert_close(res.similarity, gs["similarity"].amax(0))
+    assert gs["candidates"] == 32 + 2 * 3 * 32
+    assert res.iterations == [3 * 60] and res.time_s > gs["time_s"] > 0
+    doc = res.group_json(0)
+    assert doc["views"][1]["global_search"]["chosen_track"] == int(gs["chosen"][0, 1])
+    json.dumps(doc)
+
+
+def test_global_search_is_deterministic_under_its_seed_and_batch_invariant(far):
+    scene, vol, T, targets, T0, center = far
+    cfg = R.RegisterConfig(**LOCAL, **{**GLOBAL, "global_candidates": 16, "global_rounds": 2})
+    args = (vol, scene.affine, scene.detector)
+    one = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    again = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    torch.testing.assert_close(one.T_world_from_cam, again.T_world_from_cam, atol=0, rtol=0)
+    torch.testing.assert_close(one.score, again.score, atol=0, rtol=0)
+    other = global_search(*args, targets, R.PoseModel.independent(T0, center), dataclasses.replace(cfg, global_seed=1))
+    assert not torch.equal(other.T_world_from_cam, one.T_world_from_cam)
+    # a group searched beside another ends as it does alone (the offsets are shared by every group)
+    T2 = torch.cat([T0, T0.flip(1)])
+    pair = global_search(*args, torch.cat([targets, targets.flip(1)]), R.PoseModel.independent(T2, center), cfg)
+    torch.testing.assert_close(pair.T_world_from_cam[:, :1], one.T_world_from_cam, atol=1e-9, rtol=0)
+    torch.testing.assert_close(pair.score[:, :1], one.score, atol=1e-6, rtol=0)
+    # the offsets: zero first, then the seeded Sobol set at the asked spread, a new set per round
+    a, b = candidate_offsets(256, 5.0, 30.0, seed=3, rounds=2)
+    assert a.shape == (256, 6) and a[0].abs().max() == 0 and not torch.equal(a[1:], b[1:])
+    assert torch.allclose(a[1:, 3:].std(0), torch.full((3,), 30.0, dtype=torch.float64), rtol=0.15)
+    assert torch.allclose(a[1:, :3].std(0), torch.full((3,), 5.0 * torch.pi / 180, dtype=torch.float64), rtol=0.15)
+    torch.testing.assert_close(candidate_offsets(256, 5.0, 30.0, seed=3, rounds=2)[1], b, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("fit_bone", [False, True])
+def test_batched_candidate_scores_equal_single_renders(far, fit_bone):
+    import warp_drr
+
+    from mvreg.preprocess import border_mask, resize, resize_detector
+
+    scene, vol, _T, targets, T0, center = far
+    cfg = R.RegisterConfig(similarity="mncc", patch_size=5, border=0.1, fit_bone=fit_bone)
+    offs = candidate_offsets(5, 6.0, 30.0, seed=0)[0]
+    cands = R.PoseModel.independent(T0.expand(5, 2, 4, 4), center).poses(offs[:, None].expand(5, 2, 6))  # (5, 2)
+    flat = targets.reshape(2, 1, 32, 32)
+    bone = R.registration_bone(scene) if fit_bone else None
+    labels = bone.to(torch.uint8) if fit_bone else None
+    batched = _Scorer(vol, scene.affine, scene.detector, flat, cfg, 2, "siddon", labels)(cands)  # (5, 2)
+    det = resize_detector(scene.detector, 16, 16)
+    kw = {"labels": labels, "channels": (0, 1)} if fit_bone else {}
+    drr = warp_drr.DRR(vol, scene.affine, det, method="siddon", check=False, **kw)
+    mask = border_mask(16, 16, 0.1)
+    for c in range(5):
+        for j in range(2):
+            tgt = resize(flat[j : j + 1], (16, 16))
+            with torch.no_grad():
+                img = drr(cands[c, j : j + 1].float())
+                if fit_bone:
+                    img = R.bone_fit(tgt, mask)(img)[0]
+                want = R.similarity_target(tgt, "mncc", 3, 0.5, mask)(img)
+            torch.testing.assert_close(batched[c, j], want[0].double(), atol=1e-5, rtol=0)
+
+
+def test_global_search_of_a_tied_group_moves_its_views_together():
+    scene, vol, eps, _T, targets = _clean_problem(1, 3)
+    d = eps - eps[:, :1]
+    eps_hat = eps + torch.tensor([0.05, -0.04, 0.03, 25.0, -20.0, 15.0], dtype=torch.float64)
+    A, B = scene.T_world_from_iso, scene.view_references(2)
+    pm = R.PoseModel.tied_from_twists(eps_hat, A, B, d)
+    cfg = R.RegisterConfig(global_candidates=12, global_keep=2, global_rounds=2, global_scale=2)
+    found = global_search(vol, scene.affine, scene.detector, targets, pm, cfg)
+    assert found.model.tied and found.model.shape == (2, 2)
+    # a group's score is its views' mean; the views stay tied through the known twists
+    assert torch.equal(found.score[..., 0], found.score[..., 1])
+    back = R.PoseModel.tied_from_poses(found.T_world_from_cam.reshape(2, 2, 4, 4), A, B, d.repeat(2, 1, 1))
+    torch.testing.assert_close(back.poses(back.x0), found.T_world_from_cam.reshape(2, 2, 4, 4), atol=1e-6, rtol=0)
+    res = R.register(vol, scene.affine, scene.detector, targets, pm,
+                     dataclasses.replace(cfg, iterations=10, mode="joint"))  # fmt: skip
+    assert res.global_search["chosen"][0, 0] == res.global_search["chosen"][0, 1]
+
+
+def test_global_options_and_config_errors():
+    p = R.build_parser()
+    args = p.parse_args(["--init-poses", "x.json", "--global-search", "16", "--global-noise", "4,20",
+                         "--global-keep", "2", "--global-rounds", "4", "--global-scale", "2", "--global-seed", "7"])  # fmt: skip
+    cfg = R.register_config_from_args(args)
+    assert (cfg.global_candidates, cfg.global_rot_deg, cfg.global_trans_mm) == (16, 4.0, 20.0)
+    assert (cfg.global_keep, cfg.global_rounds, cfg.global_scale, cfg.global_seed) == (2, 4, 2, 7)
+    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).global_candidates == 0
+    assert R.register_preset("paper").global_candidates == 0
+    with pytest.raises(ValueError, match="global-noise"):
+        R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--global-noise", "3"]))
+    with pytest.raises(ValueError, match="global_keep"):
+        R.RegisterConfig(global_candidates=4, global_keep=5)
+    with pytest.raises(ValueError, match="global_candidates"):
+        R.RegisterConfig(global_candidates=-1)
+    with pytest.raises(ValueError, match="no spread"):
+        R.RegisterConfig(global_candidates=8, global_rot_deg=0.0, global_trans_mm=0.0)
+    with pytest.raises(ValueError, match="global_shrink"):
+        R.RegisterConfig(global_shrink=0.0)
