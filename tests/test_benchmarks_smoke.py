@@ -329,3 +329,36 @@ def test_drr_speed_times_each_pose_backward(drr_speed, tmp_path):
     assert sorted((r["mode"], r["pose_backward"]) for r in rows) == [
         ("forward", None), ("forward+backward", "auto"), ("forward+backward", "traverse")]
     assert all(r["status"] == "ok" for r in rows)
+
+
+def test_pipeline_tiny_cpu_run_trains_predicts_refines_and_reports(tmp_path):
+    pipeline = _load("pipeline")
+    out = tmp_path / "pipe"
+    argv = ["--device", "cpu", "--pairs", "1", "--train-steps", "2", "--train-size", "32", "--train-phantom", "32",
+            "--train-batch", "2", "--out", str(out), "--preset", "robust",
+            "--", "--iterations", "6", "--scales", "2,1", "--restarts", "0", "--global-search", "4",
+            "--global-rounds", "1", "--global-scale", "2", "--patch-size", "5"]  # fmt: skip
+    got = pipeline.main(argv)
+    data = json.loads((out / "pipeline.json").read_text())
+    assert data["schema"] == "pipeline/1" and data["device"] == "cpu"
+    assert data["config"]["trained"]["steps"] == 2 and (out / "train" / "model.pt").is_file()
+    assert data["config"]["extra"][:2] == ["--iterations", "6"] and "global stage 4 x 1" in got["registration"]
+    assert [r["stage"] for r in data["rows"]] == ["coarse", "fine"]
+    for r in data["rows"]:
+        assert r["n"] == 2 and r["pairs"] == 1
+        assert r["median"] >= 0 and r["p90"] >= r["median"] and r["mean"] > 0
+        assert 0 <= r["under_1mm_pct"] <= 100 and 0 <= r["over_10mm_pct"] <= 100
+        assert r["wall_per_pair_s"] > 0
+    assert got["wall_per_pair_s"] == pytest.approx(sum(r["wall_per_pair_s"] for r in data["rows"]))
+    assert "DiffDRR" in data["table"] and "trained here" in data["table"]
+    # the per-view numbers come from mvreg.evaluate's results, whose fine rows carry the same distribution
+    views = json.loads((out / "evaluate" / "results.json").read_text())["views"]
+    fine = sorted(v["mtre_3d_mm"] for v in views if v["stage"] == "fine")
+    assert data["rows"][1]["median"] == pytest.approx(sum(fine) / 2)
+
+
+def test_pipeline_distribution_statistics():
+    d = _load("pipeline").distribution([0.5, 2.0, 20.0, 0.2])
+    assert d["n"] == 4 and d["median"] == pytest.approx(1.25) and d["mean"] == pytest.approx(5.675)
+    assert d["under_1mm_pct"] == 50 and d["over_10mm_pct"] == 25
+    assert d["p90"] == pytest.approx(14.6)  # linear between the order statistics

@@ -152,6 +152,7 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
     for name, ckpt in case.methods.items():
         gen = torch.Generator().manual_seed(args.seed + 7)
         eps_hat = None
+        t_coarse = time.perf_counter()
         if ckpt is None:
             center = _volume_box(tuple(case.scene.hu.shape), case.scene.affine)[0]
             rot, trans = args.init_noise
@@ -167,6 +168,9 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
             eps_hat = eps_hat.reshape(P, 2, 6)
             T0 = case.scene.poses(eps_hat.to(case.scene.device)).cpu().double()
             stage0 = "coarse"
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        coarse_s = time.perf_counter() - t_coarse if ckpt is not None else 0.0
         cfg_m = method_register_config(name, reg_cfg)
         t0 = time.perf_counter()
         if progress is not None:
@@ -189,7 +193,13 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
                     "counted": bool(case.counted[p, i]),
                 }
                 records.append(
-                    {**base, "stage": stage0, **{k: v[j] for k, v in before.items()}, "status": "ok"}
+                    {
+                        **base,
+                        "stage": stage0,
+                        **{k: v[j] for k, v in before.items()},
+                        "status": "ok",
+                        "wall_per_pair_s": coarse_s / P,  # the regressor's (checkpoint load included)
+                    }
                 )
                 records.append(
                     {
@@ -201,6 +211,7 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
+                        "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                     }
                 )
