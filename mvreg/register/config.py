@@ -208,7 +208,10 @@ class RegisterConfig:
 #: (docs/results.md): multiscale NCC, coarse-to-fine (4, 2, 1), StepLR, a quarter of the paper's learning rates
 #: (the larger ones threw outlier views off), the best-similarity iterate, the bone contrast fitted per view and
 #: three restarts (5°, 25 mm); on 50 views at 128² (H100) median 0.77 mm, 56 % under 1 mm, against the paper's
-#: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal.
+#: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal. ``global``: ``robust``'s local stage without its restarts,
+#: after a global stage of 64 candidates × 3 rounds (4°, 30 mm, scored at half the image size): on 12 views at 64²
+#: (2-core CPU) views over 10 mm 17 % against ``robust``'s 25 %, worst view 54 against 336 mm, a median of 1.94
+#: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md).
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {
@@ -229,6 +232,20 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "restarts": 3,
         "restart_rot_deg": 5.0,
         "restart_trans_mm": 25.0,
+    },
+    "global": {
+        "similarity": "mncc",
+        "scales": (4, 2, 1),
+        "schedule": "step",
+        "lr_rot": 1.75e-3,
+        "lr_trans": 1.75,
+        "return_best": True,
+        "fit_bone": True,
+        "global_candidates": 64,
+        "global_keep": 1,
+        "global_rot_deg": 4.0,
+        "global_trans_mm": 30.0,
+        "global_scale": 2,
     },
 }
 

@@ -18,8 +18,8 @@ def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False
         choices=tuple(REGISTER_PRESETS),
         default="paper",
         help="paper: the paper's refinement (reproducible default); diffpose: DiffPose's (mncc, StepLR, "
-        "7.5e-3 / 7.5); robust: measured best on X-rays whose physics differ from the DRRs'. Options below "
-        "override single settings",
+        "7.5e-3 / 7.5); robust: measured best on X-rays whose physics differ from the DRRs'; global: robust's local stage after "
+        "a global search (--global-search 64) instead of restarts. Options below override single settings",
     )
     g.add_argument(
         "--iterations", type=int, help=f"optimisation steps (over all scales; paper: {d.iterations})"
