@@ -45,6 +45,18 @@ class RegisterConfig:
             the two channels and a constant, over the similarity's pixels), clamped to ``fit_bone_range``: the
             similarity then no longer depends on the bone contrast the DRRs assumed.
         fit_bone_range: ``(lo, hi)`` bounds of that factor, relative to ``bone_multiplier``.
+        global_candidates: the global stage before the local one (:mod:`mvreg.register.global_search`): ``K``
+            candidate poses per view and round (the start and ``K − 1`` seeded offsets), all scored in one batched
+            render by the similarity at the image size / ``global_scale``; 0 (the paper's): no global stage.
+        global_rounds: rounds of the search; each round after the first samples around the best so far at the
+            spread × ``global_shrink``.
+        global_keep: ``M`` tracks: the ``M`` best candidates of the first round are searched on and each refined
+            by the local stage (all ``M`` × groups in one batch); every view keeps the track of highest
+            full-resolution similarity after refinement.
+        global_rot_deg, global_trans_mm: the first round's spread, degrees and mm per twist component (the
+            regressor's error distribution).
+        global_shrink, global_scale, global_seed: the spread's factor per round, the downsampling factor of the
+            scoring render and the seed of the offsets.
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         max_move_mm: a view that did not fail is a ``"warning"`` when its pose moved the CT (the mean
             displacement of the corners of its central half) more than this from the initial pose (mm; 0: off).
@@ -88,6 +100,14 @@ class RegisterConfig:
     restart_seed: int = 0
     fit_bone: bool = False
     fit_bone_range: tuple[float, float] = (0.25, 4.0)
+    global_candidates: int = 0
+    global_rounds: int = 3
+    global_keep: int = 1
+    global_rot_deg: float = 5.0
+    global_trans_mm: float = 30.0
+    global_shrink: float = 0.5
+    global_scale: int = 4
+    global_seed: int = 0
     fail_drop: float = 0.0
     max_move_mm: float = 100.0
     min_field_fraction: float = 0.5
@@ -121,6 +141,23 @@ class RegisterConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.restarts and self.restart_rot_deg == 0 and self.restart_trans_mm == 0:
             raise ValueError("restarts with no perturbation would repeat the first run: give a restart noise")
+        for name in ("global_candidates", "global_rounds", "global_keep", "global_scale"):
+            v = getattr(self, name)
+            least = 0 if name == "global_candidates" else 1
+            if not (isinstance(v, int) and v >= least):
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
+        if self.global_candidates and self.global_keep > self.global_candidates:
+            raise ValueError(
+                f"global_keep ({self.global_keep}) cannot exceed global_candidates ({self.global_candidates})"
+            )
+        for name in ("global_rot_deg", "global_trans_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.global_candidates > 1 and self.global_rot_deg == 0 and self.global_trans_mm == 0:
+            raise ValueError("a global search with no spread would score the start only: give a global noise")
+        if not 0 < self.global_shrink <= 1:
+            raise ValueError(f"global_shrink must be in (0, 1], got {self.global_shrink}")
         lo, hi = (float(v) for v in self.fit_bone_range)
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1 <= hi):
             raise ValueError(
@@ -171,7 +208,10 @@ class RegisterConfig:
 #: (docs/results.md): multiscale NCC, coarse-to-fine (4, 2, 1), StepLR, a quarter of the paper's learning rates
 #: (the larger ones threw outlier views off), the best-similarity iterate, the bone contrast fitted per view and
 #: three restarts (5°, 25 mm); on 50 views at 128² (H100) median 0.77 mm, 56 % under 1 mm, against the paper's
-#: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal.
+#: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal. ``global``: ``robust``'s local stage without its restarts,
+#: after a global stage of 64 candidates × 3 rounds (4°, 30 mm, scored at half the image size): on 12 views at 64²
+#: (2-core CPU) views over 10 mm 17 % against ``robust``'s 25 %, worst view 54 against 336 mm, a median of 1.94
+#: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md).
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {
@@ -193,13 +233,28 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "restart_rot_deg": 5.0,
         "restart_trans_mm": 25.0,
     },
+    "global": {
+        "similarity": "mncc",
+        "scales": (4, 2, 1),
+        "schedule": "step",
+        "lr_rot": 1.75e-3,
+        "lr_trans": 1.75,
+        "return_best": True,
+        "fit_bone": True,
+        "global_candidates": 64,
+        "global_keep": 1,
+        "global_rot_deg": 4.0,
+        "global_trans_mm": 30.0,
+        "global_scale": 2,
+    },
 }
 
 
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
 _PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
-    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone",
+    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
+    "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",
 )  # fmt: skip
 
 
