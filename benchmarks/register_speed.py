@@ -48,7 +48,7 @@ import torch
 
 from mvreg import config as C
 from mvreg import metrics as M
-from mvreg.register import PoseModel, RegisterConfig, _volume_box, register, registration_volume
+from mvreg.register import PoseModel, RegisterConfig, register, registration_volume
 from mvreg.sampling import sample_twists
 from mvreg.scene import build_scene_from_config
 
@@ -93,16 +93,10 @@ def bench(
     with torch.no_grad():
         drr = warp_drr.DRR(volume, scene.affine, scene.detector, method=method, check=False)
         targets = drr(T.reshape(-1, 4, 4).to(device).float()).reshape(groups, views, 1, size, size)
-    center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
     noise = torch.randn(groups, views, 6, generator=gen, dtype=torch.float64)
     noise = noise * torch.tensor([math.radians(2.0)] * 3 + [10.0] * 3, dtype=torch.float64)
-    T0 = PoseModel.independent(T, center).poses(noise)
-    if mode == "joint":
-        d = eps - eps[:, :1]
-        refs = scene.view_references(views).cpu()
-        model = PoseModel.tied_from_poses(T0, scene.T_world_from_iso.cpu(), refs, d)
-    else:
-        model = PoseModel.independent(T0, center)
+    T0 = PoseModel.for_scene(scene, T).poses(noise)  # the truth moved about the CT centre
+    model = PoseModel.for_scene(scene, T0, mode=mode, twists=eps if mode == "joint" else None)
 
     def run():
         return register(volume, scene.affine, scene.detector, targets, model, reg_cfg, method=method)

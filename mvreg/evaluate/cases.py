@@ -9,10 +9,10 @@ from typing import Any
 import torch
 
 from ..io.checkpoints import load_regressor
+from ..sampling import volume_center
 from ..register import (
     PoseModel,
     RegisterConfig,
-    _volume_box,
     predict_twists,
     register,
     register_preset,
@@ -98,29 +98,18 @@ def _fine(
     iterations per pair, the engine of each call)."""
     scene = case.scene
     P = T0.shape[0]
-    center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
-    A = scene.T_world_from_iso.cpu()
-    refs = scene.view_references(2).cpu()
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.fit_bone else None
     outs, status, sims, times, iters, engines = [], [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
-        if reg_cfg.mode == "independent":
-            pm = PoseModel.independent(T0[sl], center)
-        else:
-            d = None
-            if not case.fixed:
-                if case.eps_true is None:
-                    raise ValueError(
-                        "--mode joint needs known twists between the views (simulated temporal pairs)"
-                    )
-                d = case.eps_true[sl] - case.eps_true[sl][:, :1]
-            pm = (
-                PoseModel.tied_from_twists(eps_hat[sl], A, refs, d)
-                if eps_hat is not None
-                else PoseModel.tied_from_poses(T0[sl], A, refs, d)
-            )
+        twists = None
+        if reg_cfg.mode == "joint" and not case.fixed:
+            if case.eps_true is None:
+                raise ValueError("--mode joint needs known twists between the views (simulated temporal pairs)")
+            twists = case.eps_true[sl]
+        pm = PoseModel.for_scene(scene, T0[sl], mode=reg_cfg.mode, fixed=case.fixed, twists=twists,
+                                 eps_hat=None if eps_hat is None else eps_hat[sl])
         if progress is not None:
             progress.label = f"pairs {sl.start + 1}-{sl.stop} of {P}"
         res = register(
@@ -154,7 +143,7 @@ def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=Non
         eps_hat = None
         t_coarse = time.perf_counter()
         if ckpt is None:
-            center = _volume_box(tuple(case.scene.hu.shape), case.scene.affine)[0]
+            center = volume_center(tuple(case.scene.hu.shape), case.scene.affine)
             rot, trans = args.init_noise
             T0 = perturb_poses(case.T_true, center, rot, trans, gen)
             stage0 = "initial"

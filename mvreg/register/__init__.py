@@ -44,7 +44,6 @@ from .config import REGISTER_PRESETS, RESULT_FORMAT, RegisterConfig, register_pr
 from .loop import (  # noqa: F401
     RegistrationResult,
     _pose_problems,
-    _volume_box,
     registration_bone,
     registration_volume,
 )

@@ -23,7 +23,8 @@ from ..io.checkpoints import load_checkpoint, load_regressor
 from ..io.files import detector_dict, detector_from_dict, read_json, read_poses, read_twists
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
-from .loop import _volume_box, registration_bone, registration_volume
+from ..sampling import volume_center
+from .loop import registration_bone, registration_volume
 from .options import _add_register_options, apply_structure_options, register_config_from_args
 from .poses import PoseModel
 from .pairs import pair_args, pair_folders
@@ -280,7 +281,7 @@ def _poses_from_dicom(args, scene) -> torch.Tensor:
         except (ValueError, AssertionError):
             raise ValueError(f"--isocenter must be X,Y,Z (world mm), got {args.isocenter!r}") from None
     else:
-        iso = _volume_box(tuple(scene.hu.shape), scene.affine)[0].double().cpu()
+        iso = volume_center(tuple(scene.hu.shape), scene.affine)
     poses = []
     for f in args.images:
         g = carm_from_dicom(f)
@@ -400,30 +401,15 @@ def _prepare(args, scene, ckpt, device, reg_cfg, cfg) -> argparse.Namespace:
     if init_dicom:
         T0 = _poses_from_dicom(args, scene)
         eps_hat = None
-    center = _volume_box(tuple(scene.hu.shape), scene.affine)[0]
-    A = scene.T_world_from_iso.cpu()
-    if reg_cfg.mode == "independent":
-        pm = PoseModel.independent(T0[None], center)
-    elif fixed:
-        refs = scene.view_references(N).cpu()
-        pm = (
-            PoseModel.tied_from_twists(eps_hat[None], A, refs)
-            if eps_hat is not None
-            else PoseModel.tied_from_poses(T0[None], A, refs)
-        )
-    else:
+    twists = None
+    if reg_cfg.mode == "joint" and not fixed:
         if args.twists is None:
             raise ValueError(
                 "--mode joint for temporal views needs their known twists (--twists JSON), or --fixed-views"
             )
-        tw = read_twists(args.twists, N)
-        d = (tw - tw[:1])[None]
-        refs = scene.view_references(N).cpu()
-        pm = (
-            PoseModel.tied_from_twists(eps_hat[None], A, refs, d)
-            if eps_hat is not None
-            else PoseModel.tied_from_poses(T0[None], A, refs, d)
-        )
+        twists = read_twists(args.twists, N)[None]
+    pm = PoseModel.for_scene(scene, T0[None], mode=reg_cfg.mode, fixed=fixed, twists=twists,
+                             eps_hat=None if eps_hat is None else eps_hat[None])
     return argparse.Namespace(
         images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm, fixed=fixed
     )

@@ -129,13 +129,6 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _volume_box(shape, affine: torch.Tensor):
-    """Centre (3,) and the world → index map of a volume, for the 'left the volume' checks."""
-    affine = torch.as_tensor(affine, dtype=torch.float64).cpu()
-    idx = torch.tensor([(n - 1) / 2 for n in shape] + [1.0], dtype=torch.float64)
-    return (affine @ idx)[:3], torch.linalg.inv(affine)
-
-
 def _pose_problems(
     T: torch.Tensor, image: torch.Tensor, detector, K: torch.Tensor, shape, affine
 ) -> list[str]:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import se3
+from ..sampling import volume_center
 
 
 @dataclass
@@ -86,6 +87,43 @@ class PoseModel:
         B = torch.as_tensor(B, dtype=torch.float64, device=eps_hat.device).expand(G, N, 4, 4)
         d = torch.zeros_like(eps_hat) if offsets is None else offsets.double()
         return cls(A=A.clone(), B=B.clone(), offsets=d.clone(), x0=(eps_hat - d).mean(1, keepdim=True))
+
+    @classmethod
+    def for_scene(cls, scene, T0, *, mode: str = "independent", fixed: bool = False, eps_hat=None,
+                  twists=None) -> PoseModel:
+        """The pose model that registers ``scene``'s views: the one choice the command line, evaluation, the
+        benchmarks and the Python API share.
+
+        Args:
+            scene: a :class:`mvreg.scene.Scene` (its CT's shape and affine, ``T_world_from_iso``, the views'
+                reference frames).
+            T0: ``(G, N, 4, 4)`` initial ``T_world_from_cam`` (mm).
+            mode: ``"independent"`` (one twist per view, rotating about the CT centre) or ``"joint"`` (one twist
+                per group: the views tied by their known relation).
+            fixed: the views are the fixed PA + LAT rig (a joint model then needs nothing more).
+            eps_hat: ``(G, N, 6)`` the regressor's twists (ω rad, v mm) or None; a joint model starts from their
+                mean over the views when given, else from ``T0``.
+            twists: ``(G, N, 6)`` the known twists of temporal views (joint, not fixed): the offsets are
+                ``d_i = twists_i − twists_0``.
+        """
+        T0 = torch.as_tensor(T0, dtype=torch.float64)
+        if mode == "independent":
+            return cls.independent(T0, volume_center(tuple(scene.hu.shape), scene.affine))
+        if mode != "joint":
+            raise ValueError(f"mode must be 'independent' or 'joint', got {mode!r}")
+        N = T0.shape[1]
+        A = scene.T_world_from_iso.cpu()
+        refs = scene.view_references(N).cpu()
+        d = None
+        if not fixed:
+            if twists is None:
+                raise ValueError("a joint model of temporal views needs their known twists (fixed PA + LAT views "
+                                 "need none)")
+            twists = torch.as_tensor(twists, dtype=torch.float64)
+            d = twists - twists[:, :1]
+        if eps_hat is not None:
+            return cls.tied_from_twists(eps_hat, A, refs, d)
+        return cls.tied_from_poses(T0, A, refs, d)
 
     @classmethod
     def batch(cls, models) -> PoseModel:

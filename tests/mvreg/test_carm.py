@@ -10,6 +10,7 @@ import torch
 
 from mvreg import carm
 from mvreg import register as R
+from mvreg.sampling import volume_center
 from tests._extras import require
 
 ISO_RAS = torch.tensor([10.0, -20.0, 30.0], dtype=torch.float64)
@@ -81,7 +82,7 @@ def test_register_from_dicom_tags(tmp_path):
         phantom_seed=0, detector_size=32, sdd=1020.0, detector_extent_mm=278.6, sod=760.0, intensity="mu",
         method="siddon", device=torch.device("cpu"),
     )  # fmt: skip
-    iso = R._volume_box(tuple(scene.hu.shape), scene.affine)[0]
+    iso = volume_center(tuple(scene.hu.shape), scene.affine)
     angles = [(20.0, -10.0), (-70.0, 5.0)]
     T_tags = torch.stack([carm.pose_from_carm(a, b, 760.0, iso) for a, b in angles])
     # the X-rays were taken 1 degree / 4 mm away from what the tags say

@@ -8,7 +8,7 @@ import torch
 
 from mvreg import evaluate as E
 from mvreg import se3
-from mvreg.register import _volume_box
+from mvreg.sampling import volume_center
 
 
 def test_aggregate_and_tables_by_hand():
@@ -67,7 +67,7 @@ def test_sampled_pairs_and_simulated_images():
     noisy = E.simulate_images(scene, T, Degradation(), generator=torch.Generator().manual_seed(0))
     assert noisy.shape == (3, 2, 1, 24, 24) and torch.isfinite(noisy).all()
     # perturbation about the centre with the requested spread
-    center = _volume_box(scene.hu.shape, scene.affine)[0]
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
     many = T[:1, :1].expand(400, 1, 4, 4)
     P = E.perturb_poses(many, center, 2.0, 10.0, torch.Generator().manual_seed(1))
     ang = se3.geodesic_rotation(many, P).flatten() * 180 / math.pi

@@ -10,6 +10,7 @@ import torch
 from mvreg import metrics as M
 from mvreg import register as R
 from mvreg.register.global_search import _Scorer, candidate_offsets, global_search
+from mvreg.sampling import volume_center
 
 from .test_register import _clean_problem
 
@@ -24,7 +25,7 @@ GLOBAL = dict(global_candidates=32, global_keep=3, global_rounds=3, global_rot_d
 def far():
     """One pair of clean 32² targets, both views started 60 mm off along the camera's column axis."""
     scene, vol, _eps, T, targets = _clean_problem(1, 1)
-    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
     offset = torch.tensor([0.0, 0.0, 0.0, 60.0, 0.0, 0.0], dtype=torch.float64)
     T0 = R.PoseModel.independent(T, center).poses(offset.expand(1, 2, 6))
     return scene, vol, T, targets, T0, center

@@ -12,7 +12,7 @@ from mvreg import metrics as M
 from mvreg import register as R
 from mvreg import se3
 from mvreg.losses import ncc
-from mvreg.sampling import PoseDistribution, sample_twists
+from mvreg.sampling import PoseDistribution, sample_twists, volume_center
 from mvreg.scene import build_scene
 
 
@@ -54,7 +54,7 @@ def problem():
     """Two pairs of clean targets at known poses (32² DRRs of a 32³ phantom) and perturbed starts."""
     scene, vol, eps, T, targets = _clean_problem(2, 1)
     noise = torch.tensor([0.02, -0.03, 0.02, 6.0, -5.0, 8.0], dtype=torch.float64)
-    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
     T0 = R.PoseModel.independent(T, center).poses(noise.expand(2, 2, 6))
     return scene, vol, eps, T, targets, T0, center
 
@@ -172,7 +172,7 @@ def test_exp_step_and_the_analytic_tangent_gradient():
 @pytest.mark.parametrize("sim, schedule", [("ncc", "step"), ("mncc", "none")])
 def test_register_recovers_known_poses(problem, sim, schedule):
     scene, vol, _eps, T, targets, T0, _ = problem
-    pm = R.PoseModel.independent(T0, R._volume_box(scene.hu.shape, scene.affine)[0])
+    pm = R.PoseModel.independent(T0, volume_center(tuple(scene.hu.shape), scene.affine))
     # At a constant learning rate Adam ends in a limit cycle of a few mm around the optimum, and which point of
     # it the last iterate lands on follows the last bits of the float64 pose algebra (MKL's CPU-specific code
     # paths): the best-similarity iterate is the well-posed answer there, the last one after a decaying schedule.
@@ -320,7 +320,7 @@ def _simulate(out, size, vox, seed=2):
     truth = json.loads((out / "truth.json").read_text())
     T = torch.tensor(truth["T_world_from_cam"], dtype=torch.float64)
     scene = _scene(size, vox)
-    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
     T0 = R.PoseModel.independent(T[None], center).poses(
         torch.tensor([0.02, -0.02, 0.01, 5.0, -6.0, 4.0], dtype=torch.float64).expand(1, 2, 6)
     )[0]
@@ -744,6 +744,29 @@ def test_restarts_of_a_tied_model_choose_per_group():
     torch.testing.assert_close(back.poses(back.x0), res.T_world_from_cam, atol=1e-6, rtol=0)
 
 
+def test_pose_model_for_a_scene_is_the_one_choice_of_every_caller():
+    """PoseModel.for_scene: independent views rotate about the CT centre; joint views are tied through the
+    scene's reference frames, by the known twists of temporal views or by nothing more for the fixed rig."""
+    scene, _vol, eps, T, _targets = _clean_problem(2, 5)
+    ind = R.PoseModel.for_scene(scene, T)
+    ref = R.PoseModel.independent(T, volume_center(tuple(scene.hu.shape), scene.affine))
+    for k in ("A", "B", "offsets", "x0", "center"):
+        torch.testing.assert_close(getattr(ind, k), getattr(ref, k), atol=0, rtol=0)
+    A, refs, d = scene.T_world_from_iso, scene.view_references(2), eps - eps[:, :1]
+    joint = R.PoseModel.for_scene(scene, T, mode="joint", twists=eps)
+    ref = R.PoseModel.tied_from_poses(T, A, refs, d)
+    torch.testing.assert_close(joint.x0, ref.x0, atol=0, rtol=0)
+    torch.testing.assert_close(joint.initial_poses(), T, atol=1e-9, rtol=0)  # the truth's twists tie the truth
+    from_twists = R.PoseModel.for_scene(scene, T, mode="joint", twists=eps, eps_hat=eps)
+    torch.testing.assert_close(from_twists.x0, eps[:, :1], atol=1e-12, rtol=0)
+    rig = R.PoseModel.for_scene(scene, T, mode="joint", fixed=True)
+    assert rig.tied and torch.equal(rig.offsets, torch.zeros_like(rig.offsets))
+    with pytest.raises(ValueError, match="known twists"):
+        R.PoseModel.for_scene(scene, T, mode="joint")
+    with pytest.raises(ValueError, match="'independent' or 'joint'"):
+        R.PoseModel.for_scene(scene, T, mode="tied")
+
+
 def test_restart_options():
     p = R.build_parser()
     cfg = R.register_config_from_args(
@@ -800,7 +823,7 @@ def test_fit_bone_removes_the_bias_of_a_wrong_bone_contrast():
         scene.drr.set_volume(intensity_volume(scene.hu, "mu", 1.5), check=False)
         targets = scene.drr(T.reshape(-1, 4, 4).float()).reshape(2, 2, 1, 32, 32)
     vol = intensity_volume(scene.hu, "mu", 1.0)
-    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
     noise = torch.tensor([0.01, -0.01, 0.01, 3.0, -3.0, 4.0], dtype=torch.float64)
     pm = R.PoseModel.independent(T, center)
     T0 = pm.poses(noise.expand(2, 2, 6))

@@ -9,6 +9,7 @@ import torch
 
 from mvreg import register as R
 from mvreg.register import graph as RG
+from mvreg.sampling import volume_center
 from tests.mvreg.test_register import _clean_problem, _simulate
 
 NOISE = torch.tensor([0.02, -0.03, 0.02, 6.0, -5.0, 8.0], dtype=torch.float64)
@@ -18,7 +19,7 @@ NOISE = torch.tensor([0.02, -0.03, 0.02, 6.0, -5.0, 8.0], dtype=torch.float64)
 def pairs():
     """Three pairs of clean 32² targets at known poses, and starts ~2° / 10 mm away."""
     scene, vol, eps, T, targets = _clean_problem(3, 4)
-    center = R._volume_box(scene.hu.shape, scene.affine)[0]
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
     noise = NOISE * torch.tensor([1.0, -0.5, 0.8])[:, None, None]  # another start per pair
     T0 = R.PoseModel.independent(T, center).poses(noise.expand(3, 2, 6).contiguous())
     return scene, vol, eps, T, targets, T0, center
