@@ -28,7 +28,7 @@ stages, measured), :mod:`.tables` (metrics, summaries, tables) and the command l
 only when asked for.
 """
 
-from ..register import register_preset
+from .._lazy import lazy_attributes
 from .cases import ABLATION_METHOD, DIFFPOSE_METHOD, method_register_config, registration_label
 from .data import DIFFDRR_MU_SCALE, deepfluoro_pairs, perturb_poses, sample_pairs, simulate_images
 from .tables import METRICS, aggregate, markdown_tables, view_metrics
@@ -45,20 +45,11 @@ __all__ = [
     "markdown_tables",
     "method_register_config",
     "perturb_poses",
-    "register_preset",
     "registration_label",
     "sample_pairs",
     "simulate_images",
     "view_metrics",
 ]
 
-_CLI = ("RESULTS_FORMAT", "_figures", "build_parser", "main", "run")
-
-
-def __getattr__(name):
-    # The command line (argparse) loads on first use: the engine imports and runs without it.
-    if name in _CLI:
-        from . import cli
-
-        return getattr(cli, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# The command line (argparse) loads on first use: the engine imports and runs without it.
+__getattr__ = lazy_attributes(__name__, {name: "cli" for name in ("RESULTS_FORMAT", "build_parser", "main", "run")})

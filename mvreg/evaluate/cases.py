@@ -75,7 +75,7 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
 
 
 @dataclass
-class _Case:
+class Case:
     """One CT: its scene, the evaluation pairs and the methods to compare."""
 
     label: str
@@ -91,7 +91,7 @@ class _Case:
 
 
 def _fine(
-    case: _Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
+    case: Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
 ):
     """Fine registration of every pair of a case, ``batch`` pairs per call (each pair's result the one it gets
     alone); returns (T (P, 2, 4, 4), status (P, 2), similarity (P, 2, 2): initial / final, seconds per call,
@@ -134,7 +134,7 @@ def _fine(
     return torch.cat(outs), status, torch.cat(sims), times, iters, engines
 
 
-def _evaluate_case(case: _Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
+def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
     records = []
     P = case.T_true.shape[0]
     pts = case.scene.points.cpu()

@@ -25,12 +25,12 @@ from ..register import (
     check_ct,
     check_geometry,
 )
-from ..register.options import _add_register_options, apply_structure_options, register_config_from_args
+from ..register.options import add_register_options, apply_structure_options, register_config_from_args
 from .cases import (
     ABLATION_METHOD,
     DIFFPOSE_METHOD,
-    _Case,
-    _evaluate_case,
+    Case,
+    evaluate_case,
     method_register_config,
     registration_label,
 )
@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--sim-bone", type=float, default=1.0, help="bone multiplier of the simulated X-rays")
     s.add_argument("--oversample", type=int, default=1, help="render at k x the resolution and average down")
-    _add_register_options(p, simulated=True)
+    add_register_options(p, simulated=True)
     o = p.add_argument_group("output")
     o.add_argument("--out", default="runs/evaluate", metavar="DIR", help="results.json and tables.md go here")
     o.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together in one batch")
@@ -189,7 +189,7 @@ def _degradation(args) -> Degradation:
     )
 
 
-def _cases(args, device) -> list[_Case]:
+def _cases(args, device) -> list[Case]:
     """Build one case per CT from the checkpoints (or the phantom / DeepFluoro specimens for --init-noise)."""
     from .. import config as C
     from ..scene import build_scene_from_config
@@ -293,7 +293,7 @@ def _cases(args, device) -> list[_Case]:
                     check_geometry(
                         detector_from_dict(ck["reference"]["detector"]), det, what="the preprocessed X-rays"
                     )
-            cases.append(_Case(label, scene, det, images, T, None, counted, names, methods, False))
+            cases.append(Case(label, scene, det, images, T, None, counted, names, methods, False))
             continue
         gen = torch.Generator().manual_seed(args.seed + 1000 * idx)
         eps, T = sample_pairs(scene, cfg.sampling, args.pairs, gen)
@@ -308,7 +308,7 @@ def _cases(args, device) -> list[_Case]:
         )
         names = [[f"{label}/pair{p:03d}/view{i}" for i in range(2)] for p in range(args.pairs)]
         counted = torch.ones(args.pairs, 2, dtype=torch.bool)
-        cases.append(_Case(label, scene, scene.detector, images, T, eps, counted, names, methods, fixed))
+        cases.append(Case(label, scene, scene.detector, images, T, eps, counted, names, methods, fixed))
     return cases
 
 
@@ -395,7 +395,7 @@ def run(args) -> dict[str, Any]:
     records = []
     progress = Progress("mvreg.evaluate", getattr(args, "progress", "auto"))
     for case in cases:
-        records += _evaluate_case(case, reg_cfg, args, device, case.scene.drr.method, progress)
+        records += evaluate_case(case, reg_cfg, args, device, case.scene.drr.method, progress)
     summary = aggregate(records)
     labels = {c.label: f"{c.label} ({c.scene.source})" for c in cases}
     fixed = any(c.fixed for c in cases)

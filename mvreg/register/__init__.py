@@ -36,18 +36,11 @@ restarts), :mod:`.coarse` (the regressor stage and its checks) and the
 command line (:mod:`.options`, :mod:`.cli`), which loads only when asked for.
 """
 
-from ..io.checkpoints import load_checkpoint, load_regressor
+from .._lazy import lazy_attributes
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import REGISTER_PRESETS, RESULT_FORMAT, RegisterConfig, register_preset
-
-# Internals the tests and benchmarks reach for, kept at the path they had when registration was one module.
-from .loop import (  # noqa: F401
-    RegistrationResult,
-    _pose_problems,
-    registration_bone,
-    registration_volume,
-)
-from .optim import _LocalSteps, _TiedSteps, adam_update, exp_step  # noqa: F401
+from .loop import RegistrationResult, registration_bone, registration_volume
+from .optim import adam_update, exp_step
 from .poses import PoseModel
 from .restarts import register
 from .similarity import bone_fit, similarity_target, view_weights
@@ -64,8 +57,6 @@ __all__ = [
     "check_ct",
     "check_geometry",
     "exp_step",
-    "load_checkpoint",
-    "load_regressor",
     "main",
     "predict_twists",
     "register",
@@ -76,21 +67,15 @@ __all__ = [
     "view_weights",
 ]
 
-_CLI = {
-    "_add_register_options": "options",
-    "register_config_from_args": "options",
-    "build_parser": "cli",
-    "main": "cli",
-    "read_poses": "cli",
-    "run": "cli",
-    "simulation_physics": "cli",
-}
-
-
-def __getattr__(name):
-    # The command line (argparse) loads on first use: the engine imports and runs without it.
-    if name in _CLI:
-        import importlib
-
-        return getattr(importlib.import_module(f"{__name__}.{_CLI[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# The command line (argparse) loads on first use: the engine imports and runs without it.
+__getattr__ = lazy_attributes(
+    __name__,
+    {
+        "register_config_from_args": "options",
+        "build_parser": "cli",
+        "main": "cli",
+        "read_poses": "cli",
+        "run": "cli",
+        "simulation_physics": "cli",
+    },
+)

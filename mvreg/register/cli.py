@@ -25,7 +25,7 @@ from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from ..sampling import volume_center
 from .loop import registration_bone, registration_volume
-from .options import _add_register_options, apply_structure_options, register_config_from_args
+from .options import add_register_options, apply_structure_options, register_config_from_args
 from .poses import PoseModel
 from .pairs import pair_args, pair_folders
 from .restarts import register
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="known per-view twists of temporal views ('twists' of mvreg.simulate's truth): oracle twists, "
         "which real pairs do not have",
     )
-    _add_register_options(p)
+    add_register_options(p)
     out = p.add_argument_group("output")
     out.add_argument(
         "--true-poses", metavar="JSON", help="true poses: report errors (3D mTRE, mean projection distance, DiffPose evaluator, rotation ...)"

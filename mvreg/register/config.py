@@ -251,7 +251,7 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
 
 
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
-_PRESET_FIELDS = (
+PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
     "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
     "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",

@@ -72,7 +72,7 @@ def candidate_offsets(k: int, rot_deg: float, trans_mm: float, seed: int, rounds
     return out
 
 
-class _Scorer:
+class CandidateScorer:
     """The similarity of candidate poses at one resolution: ``score(T (C, G·N, 4, 4)) → (C, G·N)``, all ``C · G ·
     N`` DRRs in one render, candidate ``c`` of view ``j`` against target ``j``."""
 
@@ -137,7 +137,7 @@ def global_search(
     Returns:
         :class:`GlobalSearchResult`.
     """
-    from .loop import _bone_labels
+    from .loop import bone_labels
 
     t0 = time.perf_counter()
     K, M, rounds = cfg.global_candidates, cfg.global_keep, cfg.global_rounds
@@ -153,8 +153,8 @@ def global_search(
     if M > K:
         raise ValueError(f"global_keep ({M}) cannot exceed global_candidates ({K})")
     flat = check_image(targets.to(volume.device).float(), "X-ray").reshape(G * N, 1, H, W)
-    labels = _bone_labels(bone, volume) if cfg.fit_bone else None
-    score_fn = _Scorer(volume, affine, detector, flat, cfg, cfg.global_scale, method, labels)
+    labels = bone_labels(bone, volume) if cfg.fit_bone else None
+    score_fn = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_scale, method, labels)
     offsets = candidate_offsets(K, cfg.global_rot_deg, cfg.global_trans_mm, cfg.global_seed, rounds)
     tied = model.center is None
 

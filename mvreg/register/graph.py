@@ -1,5 +1,5 @@
 """One scale of the optimisation as a static-state program: every quantity an iteration reads or writes lives
-in a tensor allocated once, and one call of :meth:`_StaticLevel.step` performs a whole iteration (the renders of
+in a tensor allocated once, and one call of :meth:`StaticLevel.step` performs a whole iteration (the renders of
 every view of every group, the similarity, its gradient, the tangent-space step, Adam, the schedule, the
 best-iterate bookkeeping, the divergence check and the trajectory record) without reading anything back to the
 host. That makes the iteration capturable as a CUDA graph (``engine="graph"``): the host then launches one graph
@@ -20,7 +20,7 @@ from .similarity import view_weights
 log = logging.getLogger("mvreg.register")
 
 ENGINES = ("auto", "loop", "static", "graph")
-_TIMED_CALLS = 32  # iterations whose host time is taken one by one (see _StaticLevel.run)
+_TIMED_CALLS = 32  # iterations whose host time is taken one by one (see StaticLevel.run)
 
 
 def resolve_engine(engine: str, device: torch.device) -> str:
@@ -34,11 +34,11 @@ def resolve_engine(engine: str, device: torch.device) -> str:
     return engine
 
 
-class _StaticLevel:
+class StaticLevel:
     """The iterations of one scale on static tensors (module docstring).
 
     Args:
-        steps: the ``_LocalSteps`` / ``_TiedSteps`` whose ``state`` ``(G, rows, ...)`` the scale starts from.
+        steps: the ``LocalSteps`` / ``TiedSteps`` whose ``state`` ``(G, rows, ...)`` the scale starts from.
         similarity: ``T (G, N, 4, 4) float32 → (G, N)`` the differentiable similarity of every view at this scale.
         cfg: the :class:`RegisterConfig`.
         lr: ``(6,)`` float64 learning rates (rad, mm).

@@ -11,8 +11,8 @@ import torch
 
 from ..preprocess import border_mask, check_image, resize, resize_detector
 from .config import RegisterConfig
-from .graph import _StaticLevel, resolve_engine
-from .optim import _LocalSteps, _TiedSteps, adam_update
+from .graph import StaticLevel, resolve_engine
+from .optim import LocalSteps, TiedSteps, adam_update
 from .similarity import bone_fit, similarity_target, view_weights
 
 
@@ -129,7 +129,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _pose_problems(
+def pose_problems(
     T: torch.Tensor, image: torch.Tensor, detector, K: torch.Tensor, shape, affine
 ) -> list[str]:
     """Why a view's pose left the volume (an empty list if it did not): ``T (4, 4)``, its DRR ``(H, W)``.
@@ -174,7 +174,7 @@ def _pose_problems(
     return problems
 
 
-def _judge(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> tuple[list, list]:
+def judge_views(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> tuple[list, list]:
     """Per view ``"ok"`` / ``"failed"`` and the reasons: poses ``(G, N, 4, 4)``, full-resolution similarities
     ``(G, N)`` at the end and at the start, DRRs ``(G, N, H, W)`` at the end."""
     status, reasons = [], []
@@ -182,7 +182,7 @@ def _judge(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> tuple
     for g in range(G):
         row_s, row_r = [], []
         for i in range(N):
-            problems = _pose_problems(T_end[g, i], img_end[g, i], detector, detector.K, tuple(shape), affine)
+            problems = pose_problems(T_end[g, i], img_end[g, i], detector, detector.K, tuple(shape), affine)
             if not problems and float(sim_end[g, i]) < float(sim0[g, i]) - cfg.fail_drop:
                 problems.append(
                     f"the similarity fell from {float(sim0[g, i]):.4f} to {float(sim_end[g, i]):.4f}"
@@ -215,14 +215,14 @@ def register_once(
     targets = check_image(targets.to(device).float(), "X-ray").reshape(G * N, 1, H, W)
     T_init = model.initial_poses()
     if model.center is not None:
-        steps = _LocalSteps(T_init, model.center, device)
+        steps = LocalSteps(T_init, model.center, device)
     else:
-        steps = _TiedSteps(model, device)
+        steps = TiedSteps(model, device)
     lr = torch.tensor([cfg.lr_rot] * 3 + [cfg.lr_trans] * 3, device=device, dtype=torch.float64)
     fitted = {}  # the bone factors of the last similarity evaluated (--fit-bone)
     label_kw = {}
     if cfg.fit_bone:
-        label_kw = {"labels": _bone_labels(bone, volume), "channels": (0, 1)}
+        label_kw = {"labels": bone_labels(bone, volume), "channels": (0, 1)}
 
     def make_drr(det):
         return warp_drr.DRR(volume, affine, det, method=method, check=False, **label_kw)
@@ -277,7 +277,7 @@ def register_once(
     timing = {"capture_s": 0.0, "launch_s": 0.0, "call_s": 0.0, "device_s": None, "iterations_launched": 0}
     for level, (drr, sim_fn, n_it, factor) in enumerate(levels):
         if engine != "loop":
-            prog = _StaticLevel(
+            prog = StaticLevel(
                 steps, lambda T, d=drr, f=sim_fn: similarity(d, f, T)[0], cfg, lr, n_it, G, N, active, done_its
             )
             ran.append(prog.run(engine))
@@ -324,7 +324,7 @@ def register_once(
         sim_last = sims[-1] if sims else sim0
         sim_end, img_end = similarity(full_drr, sim_full, T_end.to(device).float())
     bone_factor = fitted["factor"].view(G, N).double().cpu() if cfg.fit_bone else None
-    status, reasons = _judge(
+    status, reasons = judge_views(
         # (with --fit-bone the channels add up to the plain render, which the 'left the volume' checks look at)
         T_end, sim_end, img_end.sum(1).view(G, N, H, W), sim0, detector, volume.shape, affine, cfg
     )
@@ -436,7 +436,7 @@ def _host_level(
     return active, done_its, best_score, best_state, global_it
 
 
-def _bone_labels(bone, volume) -> torch.Tensor:
+def bone_labels(bone, volume) -> torch.Tensor:
     """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``--fit-bone``, checked against the volume."""
     if bone is None:
         raise ValueError("fit_bone needs the bone voxels: pass bone= (e.g. registration_bone(scene))")

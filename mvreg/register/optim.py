@@ -74,7 +74,7 @@ def exp_step(xi: torch.Tensor) -> torch.Tensor:
     return out
 
 
-class _LocalSteps:
+class LocalSteps:
     """Independent views, optimised in the tangent space at the current pose (a retraction on SE(3)):
     ``T ← C · Exp(δ) · C⁻¹ · T`` with ``C = [R_T, c]`` (the camera's axes at the rotation centre ``c``), so ``δ``'s
     rotation turns the camera about ``c`` (rad about its column / row / depth axes) and its translation moves it
@@ -127,7 +127,7 @@ class _LocalSteps:
         return state
 
 
-class _TiedSteps:
+class TiedSteps:
     """A general :class:`PoseModel` (e.g. views tied through known twists), differentiated by autograd through
     ``A · Exp(x + d) · B``; Adam acts on ``x`` directly."""
 

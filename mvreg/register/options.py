@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import argparse
 
-from .config import _PRESET_FIELDS, REGISTER_PRESETS, RegisterConfig, register_preset
+from .config import PRESET_FIELDS, REGISTER_PRESETS, RegisterConfig, register_preset
 
 
-def _add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False) -> None:
+def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False) -> None:
     """The :class:`RegisterConfig` options (shared with ``mvreg.evaluate``; ``simulated=True`` leaves the DRR
     intensity and bone multiplier unset, for the caller to match them to its simulation)."""
     d = RegisterConfig()
@@ -194,7 +194,7 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         given["global_rot_deg"], given["global_trans_mm"] = rot, trans
     if args.return_iterate is not None:
         given["return_best"] = args.return_iterate == "best"
-    for name in _PRESET_FIELDS:
+    for name in PRESET_FIELDS:
         if name not in given and getattr(args, name, None) is not None:
             given[name] = getattr(args, name)
     return register_preset(

@@ -10,8 +10,8 @@ import torch
 
 from .checks import warn_implausible
 from .config import RegisterConfig
-from .global_search import _Scorer, global_search
-from .loop import RegistrationResult, _bone_labels, _judge, register_once
+from .global_search import CandidateScorer, global_search
+from .loop import RegistrationResult, bone_labels, judge_views, register_once
 from .poses import PoseModel
 
 
@@ -36,7 +36,7 @@ def register(
         detector: the ``warp_drr.Detector`` of every target image (all views share it).
         targets: ``(G, N, 1, H, W)`` fixed X-rays in the line-integral domain (any scale: NCC is affine-invariant).
         model: the :class:`PoseModel` (initial poses and parametrisation). An independent model
-            (:meth:`PoseModel.independent`) is optimised by the analytic tangent-space step (``_LocalSteps``);
+            (:meth:`PoseModel.independent`) is optimised by the analytic tangent-space step (``LocalSteps``);
             tied models by autograd.
         cfg: :class:`RegisterConfig` (default: the paper's).
         method: renderer, ``"siddon"`` or ``"trilinear"``.
@@ -84,8 +84,8 @@ def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> Reg
     found = global_search(volume, affine, detector, targets, model, cfg, method=kw["method"], bone=kw["bone"])
     once = dataclasses.replace(cfg, restarts=0, global_candidates=0)
     runs = register_once(volume, affine, detector, targets.repeat(M, 1, 1, 1, 1), found.model, once, **kw)
-    labels = _bone_labels(kw["bone"], volume) if cfg.fit_bone else None
-    full = _Scorer(volume, affine, detector, targets.reshape(G * N, *targets.shape[2:]).to(volume.device).float(),
+    labels = bone_labels(kw["bone"], volume) if cfg.fit_bone else None
+    full = CandidateScorer(volume, affine, detector, targets.reshape(G * N, *targets.shape[2:]).to(volume.device).float(),
                    cfg, 1, kw["method"], labels)  # fmt: skip
     T0 = model.initial_poses().double().cpu()
     sim0 = full(T0.reshape(1, G * N, 4, 4)).view(G, N)
@@ -192,7 +192,7 @@ def _best_of(parts, volume, affine, detector, targets, model, cfg, kw, *, T_init
     with torch.no_grad():
         drr = warp_drr.DRR(volume, affine, detector, method=kw["method"], check=False)
         img_end = drr(T_end.reshape(G * N, 4, 4).to(volume.device).float()).view(G, N, H, W)
-    status, reasons = _judge(T_end, sim_end, img_end, sim0, detector, volume.shape, affine, cfg)
+    status, reasons = judge_views(T_end, sim_end, img_end, sim0, detector, volume.shape, affine, cfg)
     its = sum(torch.tensor(p.iterations).view(r, G).sum(0) for p, r in parts)
     bones = [p.bone_factor for p, _ in parts]
     bone_factor = None

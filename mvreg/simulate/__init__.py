@@ -8,18 +8,9 @@ sampled poses — images (``.npy``, optionally 16-bit PNG), their detector and t
 ``python -m mvreg.register`` reads (docs/registration.md).
 """
 
-from ..degrade import Degradation, collimation_mask, degrade
-from ..io.atomic import write_json_atomic
+from .._lazy import lazy_attributes
 
-__all__ = ["Degradation", "build_parser", "collimation_mask", "degrade", "main", "write_json_atomic"]
+__all__ = ["build_parser", "main"]
 
-_CLI = ("build_parser", "main")
-
-
-def __getattr__(name):
-    # The command line loads on first use, so that importing the package never needs it.
-    if name in _CLI:
-        from . import cli
-
-        return getattr(cli, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# The command line loads on first use, so that importing the package never needs it.
+__getattr__ = lazy_attributes(__name__, {name: "cli" for name in ("build_parser", "main")})

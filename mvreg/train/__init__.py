@@ -11,6 +11,7 @@ the steps, the finish), :mod:`.stopping` (the time budget, signals), :mod:`.vali
 asked for.
 """
 
+from .._lazy import lazy_attributes
 from .loop import train
 from .step import lr_factor, step_seed, training_step
 from .validation import validate
@@ -26,13 +27,5 @@ __all__ = [
     "validate",
 ]
 
-_CLI = ("build_parser", "config_from_args", "main")
-
-
-def __getattr__(name):
-    # The command line (argparse) loads on first use: the engine imports and runs without it.
-    if name in _CLI:
-        from . import cli
-
-        return getattr(cli, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# The command line (argparse) loads on first use: the engine imports and runs without it.
+__getattr__ = lazy_attributes(__name__, {name: "cli" for name in ("build_parser", "config_from_args", "main")})

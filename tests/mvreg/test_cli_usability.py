@@ -13,6 +13,7 @@ from mvreg import _cli
 from mvreg import evaluate as E
 from mvreg import register as R
 from mvreg import simulate as S
+from mvreg.evaluate import cli as evaluate_cli
 from tests._extras import require
 
 
@@ -114,7 +115,7 @@ def test_boxplot_figure_with_old_and_new_matplotlib(keyword, tmp_path, monkeypat
 
     plt, ax = _fake_plt(keyword)
     monkeypatch.setattr(mvreg.viz, "require_matplotlib", lambda: plt)
-    E._figures(tmp_path, _SUMMARY, _RECORDS)
+    evaluate_cli._figures(tmp_path, _SUMMARY, _RECORDS)
     assert ax.got == ["m\ninitial", "m\nfine"] and (tmp_path / "mtre_boxplot.png").is_file()
 
 
@@ -123,7 +124,7 @@ def test_boxplot_figure_with_installed_matplotlib(tmp_path):
     require("matplotlib")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a deprecated keyword fails too
-        E._figures(tmp_path, _SUMMARY, _RECORDS)
+        evaluate_cli._figures(tmp_path, _SUMMARY, _RECORDS)
     assert (tmp_path / "mtre_boxplot.png").stat().st_size > 1000
 
 

@@ -8,6 +8,7 @@ import torch
 
 from mvreg import evaluate as E
 from mvreg import se3
+from mvreg.register import register_preset
 from mvreg.sampling import volume_center
 
 
@@ -48,7 +49,7 @@ def test_aggregate_and_tables_by_hand():
 def test_sampled_pairs_and_simulated_images():
     from mvreg import config as C
     from mvreg.scene import build_scene_from_config
-    from mvreg.simulate import Degradation
+    from mvreg.degrade import Degradation
 
     cfg = C.preset("cpu")
     cfg.data.phantom_shape, cfg.detector.size = (24, 24, 24), 24
@@ -114,17 +115,17 @@ def test_evaluate_coarse_then_fine_with_both_models(tmp_path, tiny_models):
 
 
 def test_method_register_configs_and_oracle_labels():
-    paper = E.register_preset("paper", border=0.06, intensity="mu", bone_multiplier=1.0)
+    paper = register_preset("paper", border=0.06, intensity="mu", bone_multiplier=1.0)
     dp = E.method_register_config(E.DIFFPOSE_METHOD, paper)
     assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.mode) == ("mncc", "step", 7.5e-3, 7.5, "independent")
     assert (dp.border, dp.intensity, dp.bone_multiplier) == (0.06, "mu", 1.0)
     assert E.method_register_config("cross-view", paper) is paper
-    joint = E.register_preset("paper", mode="joint")
+    joint = register_preset("paper", mode="joint")
     assert "oracle twists" in E.registration_label(joint, fixed=False)
     assert "oracle" not in E.registration_label(joint, fixed=True)
     assert "oracle" not in E.registration_label(paper, fixed=False)
     assert "restarts" not in E.registration_label(paper, fixed=False)
-    again = E.register_preset("paper", restarts=3, restart_trans_mm=25.0)
+    again = register_preset("paper", restarts=3, restart_trans_mm=25.0)
     assert "3 restarts (3°, 25 mm)" in E.registration_label(again, fixed=False)
 
 

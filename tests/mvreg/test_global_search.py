@@ -9,7 +9,7 @@ import torch
 
 from mvreg import metrics as M
 from mvreg import register as R
-from mvreg.register.global_search import _Scorer, candidate_offsets, global_search
+from mvreg.register.global_search import CandidateScorer, candidate_offsets, global_search
 from mvreg.sampling import volume_center
 
 from .test_register import _clean_problem
@@ -99,7 +99,7 @@ def test_batched_candidate_scores_equal_single_renders(far, fit_bone):
     flat = targets.reshape(2, 1, 32, 32)
     bone = R.registration_bone(scene) if fit_bone else None
     labels = bone.to(torch.uint8) if fit_bone else None
-    batched = _Scorer(vol, scene.affine, scene.detector, flat, cfg, 2, "siddon", labels)(cands)  # (5, 2)
+    batched = CandidateScorer(vol, scene.affine, scene.detector, flat, cfg, 2, "siddon", labels)(cands)  # (5, 2)
     det = resize_detector(scene.detector, 16, 16)
     kw = {"labels": labels, "channels": (0, 1)} if fit_bone else {}
     drr = warp_drr.DRR(vol, scene.affine, det, method="siddon", check=False, **kw)

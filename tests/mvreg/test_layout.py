@@ -142,3 +142,58 @@ def test_no_module_over_500_lines_without_a_reason():
         and "Over 500 lines:" not in (ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or "")
     ]
     assert not long, f"modules over 500 lines with no reason given: {long}"
+
+
+def _private_imports(path: Path, label: str) -> list[str]:
+    """``from <mvreg module> import _name`` in a file: a name another file uses is public to its package."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] == "mvreg"):
+            found += [f"{label}:{node.lineno} {a.name}" for a in node.names
+                      if a.name.startswith("_") and not a.name.startswith("__")]
+    return found
+
+
+def test_no_underscore_name_is_imported_across_files():
+    bad = [hit for name, path in MODULES.items() for hit in _private_imports(path, name)]
+    assert not bad, "private names imported from another file: " + "; ".join(bad)
+
+
+def test_the_private_import_rule_sees_relative_and_absolute_imports(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text("from .loop import _judge, ok\nfrom mvreg.train import _Budget, __version__\nfrom os import _exit\n")
+    assert [hit.rsplit(" ", 1)[1] for hit in _private_imports(src, "m")] == ["_judge", "_Budget"]
+
+
+def _defined_in(module: str) -> set[str]:
+    """Names a module defines itself (functions, classes, assignments), not what it imports."""
+    names = set()
+    for node in ast.parse(MODULES[module].read_text(encoding="utf-8")).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                if isinstance(t, ast.Name):
+                    names.add(t.id)
+    return names
+
+
+PACKAGES = sorted(n for n, p in MODULES.items() if p.name == "__init__.py" and n != "mvreg")
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_a_package_exports_only_its_own_names(package):
+    """Every name in a package's ``__all__`` is defined in the package, in its ``__init__`` or one of its own
+    modules: never a re-export of another package's name."""
+    mod = importlib.import_module(package)
+    own = set().union(*(_defined_in(m) for m in MODULES if m == package or m.startswith(package + ".")))
+    foreign = []
+    for name in getattr(mod, "__all__", []):
+        home = getattr(getattr(mod, name), "__module__", None)
+        if home is None:  # a constant: defined by an assignment in the package
+            ok = name in own
+        else:
+            ok = home == package or home.startswith(package + ".")
+        if not ok:
+            foreign.append(f"{name} (from {home})")
+    assert not foreign, f"{package} re-exports other packages' names: {', '.join(foreign)}"

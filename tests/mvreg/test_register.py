@@ -10,6 +10,8 @@ import torch.nn.functional as F
 
 from mvreg import metrics as M
 from mvreg import register as R
+from mvreg.register.loop import pose_problems
+from mvreg.register.optim import LocalSteps
 from mvreg import se3
 from mvreg.losses import ncc
 from mvreg.sampling import PoseDistribution, sample_twists, volume_center
@@ -156,7 +158,7 @@ def test_exp_step_and_the_analytic_tangent_gradient():
     def loss(Tm):
         return (torch.tanh(Tm / 100) * W).sum()
 
-    steps = R._LocalSteps(T, c, "cpu")
+    steps = LocalSteps(T, c, "cpu")
     leaf = steps.state.clone().requires_grad_(True)
     g_fast = steps.grad(loss(leaf), leaf)
     pm = R.PoseModel.independent(T, c)
@@ -278,17 +280,17 @@ def test_divergence_and_leaving_the_volume_are_reported(problem):
     inside = T[0, 0].clone()
     inside[:3, 3] = center
     assert "inside the CT" in "; ".join(
-        R._pose_problems(inside, img, scene.detector, K, scene.hu.shape, scene.affine)
+        pose_problems(inside, img, scene.detector, K, scene.hu.shape, scene.affine)
     )
     away = T[0, 0].clone()
     away[:3, 3] += 900.0 * away[:3, 0]  # 900 mm sideways: the whole CT projects off the detector
     assert "entirely outside the detector" in "; ".join(
-        R._pose_problems(away, img, scene.detector, K, scene.hu.shape, scene.affine)
+        pose_problems(away, img, scene.detector, K, scene.hu.shape, scene.affine)
     )
     assert "empty" in "; ".join(
-        R._pose_problems(T[0, 0], torch.zeros(32, 32), scene.detector, K, scene.hu.shape, scene.affine)
+        pose_problems(T[0, 0], torch.zeros(32, 32), scene.detector, K, scene.hu.shape, scene.affine)
     )
-    assert R._pose_problems(T[0, 0], img, scene.detector, K, scene.hu.shape, scene.affine) == []
+    assert pose_problems(T[0, 0], img, scene.detector, K, scene.hu.shape, scene.affine) == []
 
 
 def test_bad_targets(problem):

@@ -84,7 +84,7 @@ def test_the_static_iteration_never_reads_a_value_back(pairs, monkeypatch, name)
     (``bool``, ``float``, ``int``, ``item``, ``tolist``, ``nonzero``, ``cpu``, ``numpy``)."""
     scene, vol, eps, T, targets, T0, center = pairs
     kw = CONFIGS[name]
-    step = RG._StaticLevel.step
+    step = RG.StaticLevel.step
     inside = []
 
     def guarded(self):
@@ -106,7 +106,7 @@ def test_the_static_iteration_never_reads_a_value_back(pairs, monkeypatch, name)
 
     for method in ("__bool__", "__float__", "__int__", "item", "tolist", "nonzero", "cpu", "numpy"):
         forbid(method)
-    monkeypatch.setattr(RG._StaticLevel, "step", guarded)
+    monkeypatch.setattr(RG.StaticLevel, "step", guarded)
     cfg = R.RegisterConfig(iterations=2, engine="static", **kw)
     model = _tied(scene, eps[:1], T0[:1]) if kw.get("mode") == "joint" else R.PoseModel.independent(T0[:1], center)
     res = R.register(vol, scene.affine, scene.detector, targets[:1], model, cfg, bone=scene.hu > 350)
@@ -191,7 +191,7 @@ def test_engine_choice_and_a_failed_capture_falls_back(pairs, monkeypatch, caplo
     assert R.register_config_from_args(args).engine == "static"
     # a capture that fails (here on purpose) falls back to the eager step, says why, and changes no result
     monkeypatch.setattr(R.loop, "resolve_engine", lambda engine, device: "graph")
-    monkeypatch.setattr(RG._StaticLevel, "_capture", lambda self: (None, "RuntimeError: no capture here"))
+    monkeypatch.setattr(RG.StaticLevel, "_capture", lambda self: (None, "RuntimeError: no capture here"))
     model = R.PoseModel.independent(T0[:1], center)
     cfg = R.RegisterConfig(iterations=5, engine="graph")
     with caplog.at_level(logging.WARNING, logger="mvreg.register"):
@@ -307,7 +307,7 @@ def test_cuda_graph_equals_the_eager_step_and_the_loop(pairs, name):
 def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
     """One captured iteration replayed from other starts gives the eager iterations from those starts; and
     successive registrations of other targets each give their eager result."""
-    from mvreg.register.optim import _LocalSteps
+    from mvreg.register.optim import LocalSteps
     from mvreg.register.similarity import similarity_target
     import warp_drr
 
@@ -323,9 +323,9 @@ def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
     lr = torch.tensor([cfg.lr_rot] * 3 + [cfg.lr_trans] * 3, dtype=torch.float64, device="cuda")
 
     def level(start):
-        steps = _LocalSteps(start, center, torch.device("cuda"))
+        steps = LocalSteps(start, center, torch.device("cuda"))
         on = torch.ones(G, dtype=torch.bool, device="cuda")
-        return RG._StaticLevel(steps, similarity, cfg, lr, 6, G, N, on, torch.zeros(G, dtype=torch.long, device="cuda"))
+        return RG.StaticLevel(steps, similarity, cfg, lr, 6, G, N, on, torch.zeros(G, dtype=torch.long, device="cuda"))
 
     starts = [T0, R.PoseModel.independent(T0, center).poses((0.5 * NOISE).expand(G, N, 6).contiguous())]
     prog = level(starts[0])

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from mvreg import degrade as D
 from mvreg import simulate as S
 
 
@@ -16,12 +17,12 @@ def _flat(value=2.0, size=64, m=2):
 
 def test_no_degradation_is_the_identity():
     L = torch.rand(2, 1, 16, 16) * 5
-    torch.testing.assert_close(S.degrade(L, S.Degradation.none()), L)
+    torch.testing.assert_close(D.degrade(L, D.Degradation.none()), L)
 
 
 def test_poisson_noise_statistics():
-    d = S.Degradation(photons=1000.0, blur_sigma=None, gamma=None, contrast=None, collimation=None)
-    out = S.degrade(_flat(2.0, 128), d, generator=torch.Generator().manual_seed(0))
+    d = D.Degradation(photons=1000.0, blur_sigma=None, gamma=None, contrast=None, collimation=None)
+    out = D.degrade(_flat(2.0, 128), d, generator=torch.Generator().manual_seed(0))
     counts = torch.exp(-out) * 1000.0  # back to photon counts
     lam = 1000.0 * math.exp(-2.0)
     assert counts.mean().item() == pytest.approx(lam, rel=0.01)
@@ -30,17 +31,17 @@ def test_poisson_noise_statistics():
 
 
 def test_blur_reduces_noise_and_collimation_shuts_the_margins():
-    noisy = S.Degradation(photons=500.0, blur_sigma=None, gamma=None, contrast=None, collimation=None)
-    blurred = S.Degradation(photons=500.0, blur_sigma=1.5, gamma=None, contrast=None, collimation=None)
-    a = S.degrade(_flat(1.0, 64), noisy, generator=torch.Generator().manual_seed(1))
-    b = S.degrade(_flat(1.0, 64), blurred, generator=torch.Generator().manual_seed(1))
+    noisy = D.Degradation(photons=500.0, blur_sigma=None, gamma=None, contrast=None, collimation=None)
+    blurred = D.Degradation(photons=500.0, blur_sigma=1.5, gamma=None, contrast=None, collimation=None)
+    a = D.degrade(_flat(1.0, 64), noisy, generator=torch.Generator().manual_seed(1))
+    b = D.degrade(_flat(1.0, 64), blurred, generator=torch.Generator().manual_seed(1))
     assert b.std().item() < 0.5 * a.std().item()
-    mask = S.collimation_mask((10, 12), (1, 2, 3, 0))
+    mask = D.collimation_mask((10, 12), (1, 2, 3, 0))
     assert mask.sum().item() == (10 - 3) * (12 - 3) and not mask[0].any() and mask[1, 3] and not mask[1, 2]
-    col = S.Degradation(
+    col = D.Degradation(
         photons=None, blur_sigma=None, gamma=None, contrast=None, collimation=0.3, collimator_transmission=0.1
     )
-    out = S.degrade(_flat(1.0, 40, m=8), col, generator=torch.Generator().manual_seed(2))
+    out = D.degrade(_flat(1.0, 40, m=8), col, generator=torch.Generator().manual_seed(2))
     # outside the open field the line integral rises by −log(0.1); the centre is always open
     assert torch.allclose(out[:, :, 20, 20], torch.ones(8, 1))
     shut = out > 1.5
@@ -51,9 +52,9 @@ def test_blur_reduces_noise_and_collimation_shuts_the_margins():
 
 def test_gamma_and_contrast_change_the_image_reproducibly():
     L = torch.linspace(0, 4, 32 * 32).reshape(1, 1, 32, 32).repeat(3, 1, 1, 1)
-    d = S.Degradation(photons=None, blur_sigma=None, gamma=(0.5, 2.0), contrast=(0.8, 1.2), collimation=None)
-    a = S.degrade(L, d, generator=torch.Generator().manual_seed(3))
-    b = S.degrade(L, d, generator=torch.Generator().manual_seed(3))
+    d = D.Degradation(photons=None, blur_sigma=None, gamma=(0.5, 2.0), contrast=(0.8, 1.2), collimation=None)
+    a = D.degrade(L, d, generator=torch.Generator().manual_seed(3))
+    b = D.degrade(L, d, generator=torch.Generator().manual_seed(3))
     assert torch.equal(a, b)
     # each image is a·x^γ + b of the min-max image: recover γ from three points and check the range
     x = (L[0, 0] / 4).flatten()
@@ -67,13 +68,13 @@ def test_gamma_and_contrast_change_the_image_reproducibly():
 
 def test_bad_degradations():
     with pytest.raises(ValueError, match="photons"):
-        S.Degradation(photons=0.0)
+        D.Degradation(photons=0.0)
     with pytest.raises(ValueError, match="gamma"):
-        S.Degradation(gamma=(2.0, 1.0))
+        D.Degradation(gamma=(2.0, 1.0))
     with pytest.raises(ValueError, match="collimation"):
-        S.Degradation(collimation=0.6)
+        D.Degradation(collimation=0.6)
     with pytest.raises(ValueError, match=r"\(M, 1, H, W\)"):
-        S.degrade(torch.zeros(4, 4), S.Degradation())
+        D.degrade(torch.zeros(4, 4), D.Degradation())
 
 
 def test_simulate_cli_writes_views_detector_and_truth(tmp_path):
