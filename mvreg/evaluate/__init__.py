@@ -23,19 +23,18 @@ machine), ``tables.md`` (Markdown tables shaped like the paper's Tables I and II
 total, SMRSR — plus the other metrics), and with ``--figures`` (matplotlib) a box plot and registration
 overlays.
 
-The package, by concern: :mod:`.data` (pairs and their X-rays), :mod:`.cases` (one CT's coarse and fine
-stages, measured), :mod:`.tables` (metrics, summaries, tables) and the command line (:mod:`.cli`), which loads
+The package, by concern: :mod:`.cases` (one CT's perturbed starts, coarse and fine stages, measured),
+:mod:`.deepfluoro` (DeepFluoro's real X-rays, paired per specimen), :mod:`.tables` (metrics, summaries, tables) and the command line (:mod:`.cli`), which loads
 only when asked for.
 """
 
 from .._lazy import lazy_attributes
-from .cases import ABLATION_METHOD, DIFFPOSE_METHOD, method_register_config, registration_label
-from .data import DIFFDRR_MU_SCALE, deepfluoro_pairs, perturb_poses, sample_pairs, simulate_images
+from .cases import ABLATION_METHOD, DIFFPOSE_METHOD, method_register_config, perturb_poses, registration_label
+from .deepfluoro import deepfluoro_pairs
 from .tables import METRICS, aggregate, markdown_tables, view_metrics
 
 __all__ = [
     "ABLATION_METHOD",
-    "DIFFDRR_MU_SCALE",
     "DIFFPOSE_METHOD",
     "METRICS",
     "aggregate",
@@ -46,8 +45,6 @@ __all__ = [
     "method_register_config",
     "perturb_poses",
     "registration_label",
-    "sample_pairs",
-    "simulate_images",
     "view_metrics",
 ]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -9,7 +10,6 @@ from typing import Any
 import torch
 
 from ..io.checkpoints import load_regressor
-from ..sampling import volume_center
 from ..register import (
     PoseModel,
     RegisterConfig,
@@ -19,7 +19,7 @@ from ..register import (
     registration_bone,
     registration_volume,
 )
-from .data import perturb_poses
+from ..sampling import volume_center
 from .tables import view_metrics
 
 #: Method names in the tables: DiffPose's single-view recipe, and our own model without its cross-view term.
@@ -27,6 +27,17 @@ DIFFPOSE_METHOD = "DiffPose (single-view)"
 
 
 ABLATION_METHOD = "single-view ablation (ours, no cross term)"
+
+
+def perturb_poses(T: torch.Tensor, center, rot_deg: float, trans_mm: float, generator: torch.Generator):
+    """Poses ``(..., 4, 4)`` perturbed about ``center`` (world mm) in their own camera axes: a twist with
+    rotation components ``N(0, rot_deg²)`` (degrees) and translation components ``N(0, trans_mm²)`` (mm)."""
+    T = torch.as_tensor(T, dtype=torch.float64)
+    flat = T.reshape(-1, 4, 4)
+    std = torch.tensor([math.radians(rot_deg)] * 3 + [trans_mm] * 3, dtype=torch.float64)
+    noise = torch.randn(flat.shape[0], 6, generator=generator, dtype=torch.float64) * std
+    pm = PoseModel.independent(flat[None], center)
+    return pm.poses(noise[None])[0].reshape(T.shape)
 
 
 def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConfig:

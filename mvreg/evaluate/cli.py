@@ -26,6 +26,7 @@ from ..register import (
     check_geometry,
 )
 from ..register.options import add_register_options, apply_structure_options, register_config_from_args
+from ..simulate.xrays import sample_pairs, simulate_images
 from .cases import (
     ABLATION_METHOD,
     DIFFPOSE_METHOD,
@@ -34,7 +35,7 @@ from .cases import (
     method_register_config,
     registration_label,
 )
-from .data import deepfluoro_pairs, sample_pairs, simulate_images
+from .deepfluoro import deepfluoro_pairs
 from .tables import METRICS, aggregate, markdown_tables
 
 __all__ = ["build_parser", "main", "run"]

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import torch
 
-from ..degrade import Degradation, degrade
+from ..degrade import Degradation
 from .._cli import HelpFormatter
 from ..io.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
 from ..io.files import detector_dict
+from .xrays import sample_views, simulate_images
 
 __all__ = ["build_parser", "main"]
 
@@ -86,19 +87,13 @@ def main(argv: list[str] | None = None) -> int:
             if args.clean
             else Degradation(photons=args.photons or None, blur_sigma=args.blur or None)
         )
-        from ..sampling import sample_twists
-
-        gen = torch.Generator().manual_seed(args.seed)
-        eps = sample_twists(1, args.views, cfg.sampling.distribution(), generator=gen, dtype=torch.float64)
-        T = scene.poses(eps.to(device))[0]
-        mu = scene.contrast.base if scene.intensity == "mu" else None
         import warp_drr
 
-        mu = warp_drr.hu_to_mu(scene.hu) if mu is None else mu
-        scene.drr.set_volume(mu.float(), check=False)
-        with torch.no_grad():
-            L = scene.drr(T.float())
-        images = degrade(L, deg, generator=gen)
+        gen = torch.Generator().manual_seed(args.seed)
+        eps, T = sample_views(scene, cfg.sampling, 1, args.views, gen)
+        # physical attenuation (bone x 1) through the degradations, rendered as the scene renders
+        images = simulate_images(scene, T, deg, generator=gen, method=scene.drr.method)[0]
+        T = T[0]
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         files = []

@@ -8,6 +8,7 @@ import torch
 
 from mvreg import evaluate as E
 from mvreg import se3
+from mvreg.simulate import xrays as simulate_xrays
 from mvreg.register import register_preset
 from mvreg.sampling import volume_center
 
@@ -54,18 +55,18 @@ def test_sampled_pairs_and_simulated_images():
     cfg = C.preset("cpu")
     cfg.data.phantom_shape, cfg.detector.size = (24, 24, 24), 24
     scene = build_scene_from_config(cfg.validate(), torch.device("cpu"))
-    eps, T = E.sample_pairs(scene, cfg.sampling, 3, torch.Generator().manual_seed(0))
+    eps, T = simulate_xrays.sample_pairs(scene, cfg.sampling, 3, torch.Generator().manual_seed(0))
     assert eps.shape == (3, 2, 6) and T.shape == (3, 2, 4, 4)
     se3.check_transform(T)
     torch.testing.assert_close(T, scene.poses(eps))
-    clean = E.simulate_images(scene, T, Degradation.none(), generator=torch.Generator().manual_seed(0))
+    clean = simulate_xrays.simulate_images(scene, T, Degradation.none(), generator=torch.Generator().manual_seed(0))
     import warp_drr
 
     want = warp_drr.DRR(warp_drr.hu_to_mu(scene.hu), scene.affine, scene.detector)(
         T.reshape(-1, 4, 4).float()
     )
     torch.testing.assert_close(clean.reshape(-1, 1, 24, 24), want)
-    noisy = E.simulate_images(scene, T, Degradation(), generator=torch.Generator().manual_seed(0))
+    noisy = simulate_xrays.simulate_images(scene, T, Degradation(), generator=torch.Generator().manual_seed(0))
     assert noisy.shape == (3, 2, 1, 24, 24) and torch.isfinite(noisy).all()
     # perturbation about the centre with the requested spread
     center = volume_center(tuple(scene.hu.shape), scene.affine)

@@ -81,7 +81,7 @@ def test_the_walk_finds_circles(tmp_path):
 
 
 #: The commands (packages with a ``__main__``) and the other commands whose engines each may use.
-COMMANDS = {"train": set(), "register": set(), "simulate": set(), "evaluate": {"register"}}
+COMMANDS = {"train": set(), "register": set(), "simulate": set(), "evaluate": {"register", "simulate"}}
 
 
 def _is_cli(name: str) -> bool:
