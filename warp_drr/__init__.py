@@ -1,20 +1,20 @@
 """warp_drr: exact, differentiable digitally reconstructed radiographs on NVIDIA Warp kernels.
 
 Public API: ``project`` (line integrals along arbitrary segments), ``Detector`` (pinhole X-ray camera),
-``DRR`` (nn.Module rendering batches of poses), HU conversions, and ``warp_drr.io``.
-Conventions (frames, units, pixel origin, the voxel-centre rule): docs/conventions.md.
+``DRR`` (nn.Module rendering batches of poses), HU conversions, ``warp_drr.io`` (NIfTI loading) and
+``warp_drr.interop`` (DiffDRR 0.6 geometry and poses). Conventions (frames, units, pixel origin, the voxel-centre
+rule): docs/conventions.md.
+
+Importing the package leaves Warp's global settings (``wp.config``) alone: Warp's informational lines for the
+renderer's own kernels are silenced only around the renderer's Warp initialisation and module loads (see
+``_autograd.quiet_warp``).
 """
 
-import warp as _wp
-
-if _wp.config.log_level == _wp.LOG_INFO:  # the default: keep Warp's banner and compile lines out of CLI output
-    _wp.config.log_level = _wp.LOG_WARNING
-
-from . import io  # noqa: E402
-from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu_to_mu  # noqa: E402
-from .camera import Detector  # noqa: E402
-from .functional import METHODS, project  # noqa: E402
-from .module import DRR  # noqa: E402
+from . import interop, io
+from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu_to_mu
+from .camera import Detector
+from .functional import METHODS, project
+from .module import DRR
 
 __version__ = "0.1.0"
 
@@ -28,4 +28,5 @@ __all__ = [
     "beer_lambert",
     "MU_WATER_70KEV",
     "io",
+    "interop",
 ]

@@ -6,6 +6,7 @@ matrix, plus either source/target *rows* ``(M, 3)`` with a broadcast rule ``(rep
 kernel makes each pixel's ray (``RenderFunction``, see ``module.DRR``). Outputs are one line integral per ray.
 """
 
+import contextlib
 import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -39,13 +40,48 @@ class RayPlan:
     grid_w: int = 1
 
 
+# Warp logs at INFO level (its default threshold) a banner when it initialises and a line per module it compiles or
+# loads. The renderer's own ones are kept out of the caller's output (a command line's, a training log's) without
+# touching Warp's global setting for the caller's other Warp code: the threshold is raised to WARNING only around
+# warp_drr's own wp.init() and its first launch of each kernel (where the module loads), and restored right after.
+# A threshold the caller set (LOG_DEBUG to see everything, LOG_WARNING or above) is kept as it is. False: Warp's
+# lines for the renderer's kernels too.
+QUIET_WARP = True
+_quiet_lock = threading.Lock()
+_quiet_depth = 0
+_quiet_raised = False
+
+
+@contextlib.contextmanager
+def quiet_warp():
+    """Warp's INFO lines off for the body, when ``QUIET_WARP`` and Warp's threshold is its default INFO; the
+    threshold is restored on exit (nested and concurrent uses restore it once, when the last one exits, and not
+    at all if it was changed meanwhile)."""
+    global _quiet_depth, _quiet_raised
+    with _quiet_lock:
+        if _quiet_depth == 0 and QUIET_WARP and wp.config.log_level == wp.LOG_INFO:
+            wp.config.log_level = wp.LOG_WARNING
+            _quiet_raised = True
+        _quiet_depth += 1
+    try:
+        yield
+    finally:
+        with _quiet_lock:
+            _quiet_depth -= 1
+            if _quiet_depth == 0 and _quiet_raised:
+                if wp.config.log_level == wp.LOG_WARNING:
+                    wp.config.log_level = wp.LOG_INFO
+                _quiet_raised = False
+
+
 _initialized = False
 
 
 def _ensure_warp() -> None:
     global _initialized
     if not _initialized:
-        wp.init()
+        with quiet_warp():
+            wp.init()
         _initialized = True
 
 
@@ -183,7 +219,8 @@ def _replay(kernel, num: int, args: list, wp_device, stream) -> None:
     if hit is None:
         # the block size only on CUDA, as wp.launch was always called (a CPU module is loaded with Warp's default)
         tuning = {"block_dim": CUDA_BLOCK_DIM, "stream": stream} if wp_device.is_cuda else {}
-        cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, record_cmd=True, **tuning)
+        with quiet_warp():  # the first launch of a kernel on a device loads (or compiles) its module
+            cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, record_cmd=True, **tuning)
         cache[key] = (cmd, list(args), num, CUDA_BLOCK_DIM)
         cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
         return
