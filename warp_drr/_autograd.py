@@ -17,6 +17,7 @@ import warp as wp
 from torch.autograd.function import once_differentiable
 
 from ._kernels import get_kernels
+from ._kernels.structs import make_camera, make_segments, make_volume
 from .camera import camera_points
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
@@ -103,14 +104,17 @@ def _wp(t: torch.Tensor):
     key = (t.data_ptr(), t.shape, t.stride(), t.dtype, t.device)
     desc = _descriptors.get(key)
     if desc is None:
-        _ensure_warp()
         if len(_descriptors) >= _MAX_DESCRIPTORS:
             _descriptors.clear()
-        size = t.element_size()
-        desc = _descriptors[key] = _array_t()(
-            t.data_ptr(), 0, t.dim(), tuple(t.shape), tuple(st * size for st in t.stride())
-        )
+        desc = _descriptors[key] = _descriptor(t)
     return desc
+
+
+def _descriptor(t: torch.Tensor):
+    """Warp's array descriptor of ``t`` (uncached; see ``_wp``)."""
+    _ensure_warp()
+    size = t.element_size()
+    return _array_t()(t.data_ptr(), 0, t.dim(), tuple(t.shape), tuple(st * size for st in t.stride()))
 
 
 _ARRAY_T: list = []
@@ -307,8 +311,8 @@ def locality_order(volume: torch.Tensor, inv_affine: torch.Tensor, src_rows, tgt
     """
     keys = torch.empty(plan.num_rays, device=src_rows.device, dtype=torch.int64)
     by_stride = sorted(range(3), key=lambda ax: -volume.stride()[ax])  # major .. minor memory axis
-    rows = [_wp(src_rows), plan.src_rep, plan.src_count, _wp(tgt_rows), plan.tgt_rep, plan.tgt_count]
-    inputs = [_vec3i(volume.shape), _vec3i(by_stride), _wp(inv_affine), *rows, _wp(keys)]
+    inputs = [_volume_struct(volume, inv_affine), _segments_struct(src_rows, tgt_rows, plan), _vec3i(by_stride),
+              _wp(keys)]
     _launch(_kernels(plan.method, src_rows.dtype, volume)["project_keys"], plan.num_rays, inputs, volume.device)
     return torch.argsort(keys, stable=True).to(torch.int32)
 
@@ -327,11 +331,67 @@ def _vec3i(values) -> "wp.vec3i":
     return v
 
 
-def _volume_args(volume: torch.Tensor) -> list:
-    """The volume as (flat storage array, shape, element strides): kernels address voxels by offset."""
-    span = 1 + sum((n - 1) * st for n, st in zip(volume.shape, volume.stride()))
-    flat = volume.as_strided((span,), (1,))
-    return [_wp(flat), _vec3i(volume.shape), _vec3i(volume.stride())]
+# Kernel argument structs (_kernels/structs.py), cached by the layouts they describe: like a descriptor, a struct
+# holds pointers, shapes and strides only (no tensor), so the same key always describes the same memory, and a
+# repeat call passes the very same instance (recorded launches compare arguments by identity: nothing re-packed).
+_structs: dict = {}
+
+
+def _keep_struct(key, inst):
+    if len(_structs) >= _MAX_DESCRIPTORS:
+        _structs.clear()
+    _structs[key] = inst
+    return inst
+
+
+def _volume_struct(volume: torch.Tensor, inv_affine: torch.Tensor):
+    """The kernels' ``Volume``: the volume as a flat storage array with its shape and element strides (kernels
+    address voxels by offset, so any strides work), and its index <- world matrix ``inv_affine`` ``(4, 4)``."""
+    key = ("volume", volume.data_ptr(), volume.shape, volume.stride(), volume.dtype, volume.device,
+           inv_affine.data_ptr(), inv_affine.shape, inv_affine.stride(), inv_affine.dtype)
+    inst = _structs.get(key)
+    if inst is None:
+        span = 1 + sum((n - 1) * st for n, st in zip(volume.shape, volume.stride()))
+        inst = make_volume(_WP_SCALAR[inv_affine.dtype], _WP_STORAGE[volume.dtype])()
+        inst.shape = wp.vec3i(*volume.shape)
+        inst.strides = wp.vec3i(*volume.stride())
+        # Array fields take Warp's descriptors directly (the field setters want wp.array objects).
+        inst.__ctype__().data = _descriptor(volume.as_strided((span,), (1,)))
+        inst.__ctype__().index_from_world = _descriptor(inv_affine)
+        _keep_struct(key, inst)
+    return inst
+
+
+def _camera_struct(poses: torch.Tensor, intrinsics: torch.Tensor, plan):
+    """The kernels' ``Camera``: poses ``(B, 4, 4)``, intrinsics ``(1 | B, 4)`` and the plan's image size and sdd."""
+    key = ("camera", poses.data_ptr(), poses.shape, poses.stride(), poses.dtype, poses.device,
+           intrinsics.data_ptr(), intrinsics.shape, intrinsics.stride(), plan.height, plan.width, plan.sdd)
+    inst = _structs.get(key)
+    if inst is None:
+        inst = make_camera(_WP_SCALAR[poses.dtype])()
+        inst.__ctype__().poses = _descriptor(poses)
+        inst.__ctype__().intrinsics = _descriptor(intrinsics)
+        inst.height = int(plan.height)
+        inst.width = int(plan.width)
+        inst.sdd = float(plan.sdd)
+        _keep_struct(key, inst)
+    return inst
+
+
+def _segments_struct(src_rows: torch.Tensor, tgt_rows: torch.Tensor, plan):
+    """The kernels' ``Segments``: source and target rows ``(M, 3)`` with the plan's broadcast rules."""
+    key = ("segments", src_rows.data_ptr(), src_rows.shape, src_rows.stride(), src_rows.dtype, src_rows.device,
+           tgt_rows.data_ptr(), tgt_rows.shape, tgt_rows.stride(), plan.src_rep, plan.src_count, plan.tgt_rep,
+           plan.tgt_count)
+    inst = _structs.get(key)
+    if inst is None:
+        inst = make_segments(_WP_SCALAR[src_rows.dtype])()
+        inst.__ctype__().src = _descriptor(src_rows)
+        inst.__ctype__().tgt = _descriptor(tgt_rows)
+        inst.src_rep, inst.src_count = int(plan.src_rep), int(plan.src_count)
+        inst.tgt_rep, inst.tgt_count = int(plan.tgt_rep), int(plan.tgt_count)
+        _keep_struct(key, inst)
+    return inst
 
 
 def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
@@ -396,15 +456,13 @@ def _volume_grad_to_storage(grad: torch.Tensor, volume: torch.Tensor) -> torch.T
 
 
 def _segment_args(volume, inv_affine, src_rows, tgt_rows, plan: RayPlan) -> list:
-    """The leading kernel arguments shared by project_forward and project_backward."""
-    rows = [_wp(src_rows), plan.src_rep, plan.src_count, _wp(tgt_rows), plan.tgt_rep, plan.tgt_count]
-    return _volume_args(volume) + [_wp(inv_affine), *rows, plan.samples_per_voxel]
+    """The leading kernel arguments of the project kernels: volume, rays, samples_per_voxel."""
+    return [_volume_struct(volume, inv_affine), _segments_struct(src_rows, tgt_rows, plan), plan.samples_per_voxel]
 
 
 def _image_args(volume, inv_affine, poses, intrinsics, plan) -> list:
-    """The leading kernel arguments shared by render_forward and render_backward."""
-    camera = [_wp(poses), _wp(intrinsics), plan.height, plan.width, plan.sdd]
-    return _volume_args(volume) + [_wp(inv_affine), *camera, plan.samples_per_voxel]
+    """The leading kernel arguments of the render kernels: volume, camera, samples_per_voxel."""
+    return [_volume_struct(volume, inv_affine), _camera_struct(poses, intrinsics, plan), plan.samples_per_voxel]
 
 
 class ProjectFunction(torch.autograd.Function):

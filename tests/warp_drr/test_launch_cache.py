@@ -72,3 +72,31 @@ def test_the_renderer_keeps_no_volume_alive():
         del v, drr, s, t
     gc.collect()
     assert sum(r() is not None for r in storages) == 0
+
+
+def test_argument_structs_are_cached_by_layout_and_describe_it():
+    """The kernels' argument structs are cached by the layouts they describe: the same tensors give the same
+    instance (a recorded launch then re-packs nothing), another layout another instance, and the fields are the
+    tensors' pointers, shapes and element strides."""
+    from warp_drr import _autograd
+
+    vol = torch.rand(5, 6, 7, dtype=torch.float64)
+    inv = torch.eye(4, dtype=torch.float64)
+    a = _autograd._volume_struct(vol, inv)
+    assert _autograd._volume_struct(vol, inv) is a
+    view = vol.permute(2, 0, 1)
+    b = _autograd._volume_struct(view, inv)
+    assert b is not a
+    assert tuple(b.shape) == (7, 5, 6) and tuple(b.strides) == view.stride()
+    data, index_from_world = b.__ctype__().data, b.__ctype__().index_from_world
+    assert data.data == vol.data_ptr() and data.ndim == 1 and data.shape[0] == vol.numel()
+    assert index_from_world.data == inv.data_ptr() and tuple(index_from_world.shape[:2]) == (4, 4)
+
+    poses, intrinsics = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1), torch.ones(1, 4, dtype=torch.float64)
+    plan = _autograd.ImagePlan(height=9, width=7, sdd=500.0, method="siddon", samples_per_voxel=2.0)
+    cam = _autograd._camera_struct(poses, intrinsics, plan)
+    assert _autograd._camera_struct(poses, intrinsics, plan) is cam
+    assert (cam.height, cam.width, float(cam.sdd)) == (9, 7, 500.0)
+    assert cam.__ctype__().poses.data == poses.data_ptr() and cam.__ctype__().poses.shape[0] == 3
+    other = _autograd.ImagePlan(height=9, width=8, sdd=500.0, method="siddon", samples_per_voxel=2.0)
+    assert _autograd._camera_struct(poses, intrinsics, other) is not cam

@@ -8,10 +8,13 @@ space too; only the length ``|t - s|`` must be measured in world mm.
 
 import warp as wp
 
+from .structs import make_segments
+
 
 def make_geometry(scalar):
     """Return the ``@wp.func`` helpers for one compute dtype (``wp.float32`` or ``wp.float64``)."""
     vec3 = wp.types.vector(3, dtype=scalar)
+    Segments = make_segments(scalar)
     # Components of the direction smaller than this (in voxels over the whole segment) are treated as parallel
     # to the voxel planes: their crossing parameters would overflow and they cross no plane inside the segment.
     tiny = scalar(1.0e-12) if scalar == wp.float64 else scalar(1.0e-7)
@@ -21,6 +24,14 @@ def make_geometry(scalar):
         # Broadcast rule: ray n reads row (n // rep) % count (see functional._broadcast_plan).
         row = (ray // rep) % count
         return vec3(points[row, 0], points[row, 1], points[row, 2])
+
+    @wp.func
+    def source_of(rays: Segments, ray: int):
+        return load_point(rays.src, ray, rays.src_rep, rays.src_count)
+
+    @wp.func
+    def target_of(rays: Segments, ray: int):
+        return load_point(rays.tgt, ray, rays.tgt_rep, rays.tgt_count)
 
     @wp.func
     def to_index(inv_affine: wp.array2d(dtype=scalar), p: vec3):
@@ -56,9 +67,7 @@ def make_geometry(scalar):
         grid_w: int,
         fast_axis: int,
         inv_affine: wp.array2d(dtype=scalar),
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
+        rays: Segments,
     ):
         """Map a thread to a ray so that consecutive threads walk neighbouring rays through neighbouring memory.
 
@@ -74,9 +83,9 @@ def make_geometry(scalar):
         base = group * per_group
         ray = tid
         if grid_h > 1 and grid_w > 1 and fast_axis >= 0:
-            t00 = to_index(inv_affine, load_point(tgt, base, tgt_rep, tgt_count))
-            t01 = to_index(inv_affine, load_point(tgt, base + grid_w - 1, tgt_rep, tgt_count))
-            t10 = to_index(inv_affine, load_point(tgt, base + (grid_h - 1) * grid_w, tgt_rep, tgt_count))
+            t00 = to_index(inv_affine, target_of(rays, base))
+            t01 = to_index(inv_affine, target_of(rays, base + grid_w - 1))
+            t10 = to_index(inv_affine, target_of(rays, base + (grid_h - 1) * grid_w))
             along_cols = t01 - t00
             along_rows = t10 - t00
             col_align = wp.abs(along_cols[fast_axis]) / (wp.length(along_cols) + tiny)
@@ -129,7 +138,8 @@ def make_geometry(scalar):
     return {
         "vec3": vec3,
         "tiny": tiny,
-        "load_point": load_point,
+        "source_of": source_of,
+        "target_of": target_of,
         "to_index": to_index,
         "ray_for_thread": ray_for_thread,
         "index_grad_to_world": index_grad_to_world,

@@ -1,10 +1,16 @@
 """Kernels built from a method's traversal: arbitrary segments (``project``) and detector images (``render``).
 
 Every method supplies ``(value, with_grads, labelled_value, labelled_grads)`` traversals with one signature,
-``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base, stride)
+``(volume, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base, stride)
 -> (S, dS/ds, dS/dt)`` in shifted index space; this module turns them into world-space line integrals
 ``I = |t_w - s_w| S`` and their world-space gradients, and launches them over rays. The single-channel kernels
 pass placeholders (0) for the four label arguments, which only the labelled variants read.
+
+Kernel arguments are bundled by what they describe (structs.py): ``volume`` (a ``Volume``: storage, shape,
+strides, index <- world matrix), ``camera`` (a ``Camera``: poses, intrinsics, image size, sdd) for the renders and
+``rays`` (``Segments``: source and target rows with their broadcast rules) for ``project``; then the method's
+``samples_per_voxel``, the outputs or gradient buffers, and the thread mapping (``fast_axis``, ``tile`` or
+``order``, and ``ray_offset``, always last).
 
 ``render_labels_*`` render C channels in one traversal per pixel (see siddon.py): ``chan_of`` ``(X, Y, Z)`` int32
 maps each voxel to its channel (-1: none); images are ``(B, C, H, W)`` flat, so channel ``c`` of a pixel sits at
@@ -38,15 +44,20 @@ import typing
 import warp as wp
 
 from .geometry import make_geometry
+from .structs import make_camera, make_segments, make_volume
 
 
 def make_kernels(traversals, scalar, storage) -> dict:
     traverse_value, traverse_grads, traverse_label_value, traverse_label_grads = traversals
     geo = make_geometry(scalar)
+    Volume = make_volume(scalar, storage)
+    Camera = make_camera(scalar)
+    Segments = make_segments(scalar)
     vec3 = geo["vec3"]
     mat33 = wp.types.matrix(shape=(3, 3), dtype=scalar)
     tiny = geo["tiny"]
-    load_point = geo["load_point"]
+    source_of = geo["source_of"]
+    target_of = geo["target_of"]
     to_index = geo["to_index"]
     index_grad_to_world = geo["index_grad_to_world"]
     ray_for_thread = geo["ray_for_thread"]
@@ -55,10 +66,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
     def make_segment_value(traverse):
         @wp.func
         def segment_value(
-            vol: wp.array(dtype=storage),
-            shape: wp.vec3i,
-            strides: wp.vec3i,
-            inv_affine: wp.array2d(dtype=scalar),
+            volume: Volume,
             s_w: vec3,
             t_w: vec3,
             samples_per_voxel: scalar,
@@ -72,10 +80,11 @@ def make_kernels(traversals, scalar, storage) -> dict:
             length = wp.length(t_w - s_w)
             result = scalar(0.0)
             if length > scalar(0.0):
+                inv_affine = volume.index_from_world
                 s = to_index(inv_affine, s_w)
                 d = to_index(inv_affine, t_w) - s
                 total, gs, gt = traverse(
-                    vol, shape, strides, s, d, samples_per_voxel, dummy_grad, length, 0, chan_of, chan_w, base, stride
+                    volume, s, d, samples_per_voxel, dummy_grad, length, 0, chan_of, chan_w, base, stride
                 )
                 result = length * total
             return result
@@ -88,10 +97,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
     def make_segment_grads(traverse):
         @wp.func
         def segment_grads(
-            vol: wp.array(dtype=storage),
-            shape: wp.vec3i,
-            strides: wp.vec3i,
-            inv_affine: wp.array2d(dtype=scalar),
+            volume: Volume,
             s_w: vec3,
             t_w: vec3,
             samples_per_voxel: scalar,
@@ -110,11 +116,11 @@ def make_kernels(traversals, scalar, storage) -> dict:
             ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
             dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
             if length > scalar(0.0):
+                inv_affine = volume.index_from_world
                 s = to_index(inv_affine, s_w)
                 d = to_index(inv_affine, t_w) - s
                 total, gs, gt = traverse(
-                    vol, shape, strides, s, d, samples_per_voxel, grad_vol, g * length, want_vol,
-                    chan_of, chan_w, base, stride,
+                    volume, s, d, samples_per_voxel, grad_vol, g * length, want_vol, chan_of, chan_w, base, stride
                 )
                 # I = |t - s| S:  dI/ds = -S u + |t - s| M^T dS/ds_index,  u = (t - s) / |t - s|
                 u = diff / length
@@ -129,10 +135,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
 
     @wp.func
     def segment_value_jacobian(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
+        volume: Volume,
         s_w: vec3,
         t_w: vec3,
         samples_per_voxel: scalar,
@@ -146,11 +149,10 @@ def make_kernels(traversals, scalar, storage) -> dict:
         ds_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         dt_w = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         if length > scalar(0.0):
+            inv_affine = volume.index_from_world
             s = to_index(inv_affine, s_w)
             d = to_index(inv_affine, t_w) - s
-            total, gs, gt = traverse_grads(
-                vol, shape, strides, s, d, samples_per_voxel, dummy_grad, length, 0, 0, 0, 0, 0
-            )
+            total, gs, gt = traverse_grads(volume, s, d, samples_per_voxel, dummy_grad, length, 0, 0, 0, 0, 0)
             u = diff / length
             value = length * total
             ds_w = -total * u + length * index_grad_to_world(inv_affine, gs)
@@ -171,30 +173,20 @@ def make_kernels(traversals, scalar, storage) -> dict:
         grid_h: int,
         grid_w: int,
         fast_axis: int,
-        inv_affine: wp.array2d(dtype=scalar),
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
+        volume: Volume,
+        rays: Segments,
         order: wp.array(dtype=int),
     ):
         """The ray of a thread: ``order[tid]`` when a locality order is given (non-empty), else the image-grid
         lane mapping of geometry.ray_for_thread."""
         if order.shape[0] > 0:
             return order[tid]
-        return ray_for_thread(tid, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count)
+        return ray_for_thread(tid, grid_h, grid_w, fast_axis, volume.index_from_world, rays)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_forward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        src: wp.array2d(dtype=scalar),
-        src_rep: int,
-        src_count: int,
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
+        volume: Volume,
+        rays: Segments,
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
@@ -204,23 +196,15 @@ def make_kernels(traversals, scalar, storage) -> dict:
         order: wp.array(dtype=int),
         ray_offset: int,
     ):
-        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
-        s_w = load_point(src, ray, src_rep, src_count)
-        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
-        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
+        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, volume, rays, order)
+        s_w = source_of(rays, ray)
+        t_w = target_of(rays, ray)
+        out[ray] = segment_value(volume, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_backward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        src: wp.array2d(dtype=scalar),
-        src_rep: int,
-        src_count: int,
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
+        volume: Volume,
+        rays: Segments,
         samples_per_voxel: scalar,
         grad_out: wp.array(dtype=scalar),
         want_rays: int,
@@ -234,28 +218,18 @@ def make_kernels(traversals, scalar, storage) -> dict:
         order: wp.array(dtype=int),
         ray_offset: int,
     ):
-        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
-        s_w = load_point(src, ray, src_rep, src_count)
-        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
-        ds_w, dt_w = segment_grads(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0
-        )
+        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, volume, rays, order)
+        s_w = source_of(rays, ray)
+        t_w = target_of(rays, ray)
+        ds_w, dt_w = segment_grads(volume, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0)
         if want_rays != 0:
             store3(grad_src, ray, ds_w)
             store3(grad_tgt, ray, dt_w)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_forward_jacobian(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        src: wp.array2d(dtype=scalar),
-        src_rep: int,
-        src_count: int,
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
+        volume: Volume,
+        rays: Segments,
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
@@ -267,12 +241,10 @@ def make_kernels(traversals, scalar, storage) -> dict:
         ray_offset: int,
     ):
         """out[ray] = I and jac[ray] = (dI/ds_w, dI/dt_w) (6 values): the backward is then g * jac per ray."""
-        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, inv_affine, tgt, tgt_rep, tgt_count, order)
-        s_w = load_point(src, ray, src_rep, src_count)
-        t_w = load_point(tgt, ray, tgt_rep, tgt_count)
-        value, ds_w, dt_w = segment_value_jacobian(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad
-        )
+        ray = thread_ray(wp.tid() + ray_offset, grid_h, grid_w, fast_axis, volume, rays, order)
+        s_w = source_of(rays, ray)
+        t_w = target_of(rays, ray)
+        value, ds_w, dt_w = segment_value_jacobian(volume, s_w, t_w, samples_per_voxel, dummy_grad)
         out[ray] = value
         for i in range(3):
             jac[ray, i] = ds_w[i]
@@ -280,23 +252,19 @@ def make_kernels(traversals, scalar, storage) -> dict:
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_keys(
-        shape: wp.vec3i,
+        volume: Volume,
+        rays: Segments,
         by_stride: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        src: wp.array2d(dtype=scalar),
-        src_rep: int,
-        src_count: int,
-        tgt: wp.array2d(dtype=scalar),
-        tgt_rep: int,
-        tgt_count: int,
         keys: wp.array(dtype=wp.int64),
         ray_offset: int,
     ):
         """Locality key of each ray (see _autograd.locality_order): dominant axis, then the voxel of the ray's
         point closest to the volume centre on the two other axes, ``by_stride`` = axes from major to minor."""
         ray = wp.tid() + ray_offset
-        s = to_index(inv_affine, load_point(src, ray, src_rep, src_count))
-        d = to_index(inv_affine, load_point(tgt, ray, tgt_rep, tgt_count)) - s
+        inv_affine = volume.index_from_world
+        shape = volume.shape
+        s = to_index(inv_affine, source_of(rays, ray))
+        d = to_index(inv_affine, target_of(rays, ray)) - s
         half = scalar(0.5)
         centre = vec3(scalar(shape[0]) * half, scalar(shape[1]) * half, scalar(shape[2]) * half)
         a = wp.clamp(wp.dot(centre - s, d) / wp.max(wp.dot(d, d), tiny), scalar(0.0), scalar(1.0))
@@ -326,15 +294,7 @@ def make_kernels(traversals, scalar, storage) -> dict:
         )
 
     @wp.func
-    def pixel_for_thread(
-        tid: int,
-        height: int,
-        width: int,
-        fast_axis: int,
-        tile: int,
-        inv_affine: wp.array2d(dtype=scalar),
-        poses: wp.array3d(dtype=scalar),
-    ):
+    def pixel_for_thread(tid: int, camera: Camera, volume: Volume, fast_axis: int, tile: int):
         """(pose, row, col, valid) of a thread.
 
         ``tile > 0``: threads cover square ``tile x tile`` pixel tiles, one after another (row-major tiles,
@@ -343,6 +303,8 @@ def make_kernels(traversals, scalar, storage) -> dict:
         ``tile == 0``: rows of the image, with lanes along the image axis best aligned with the fastest memory
         axis of the volume (see geometry.ray_for_thread), judged from the camera axes in index space.
         """
+        height = camera.height
+        width = camera.width
         valid = bool(True)
         if tile > 0:
             tiles_x = (width + tile - 1) // tile
@@ -364,11 +326,11 @@ def make_kernels(traversals, scalar, storage) -> dict:
         row = local // width
         col = local - row * width
         if fast_axis >= 0 and height > 1 and width > 1:
-            R = rotation_of(poses, b)
+            R = rotation_of(camera.poses, b)
             cam_x = vec3(R[0, 0], R[1, 0], R[2, 0])
             cam_y = vec3(R[0, 1], R[1, 1], R[2, 1])
-            ix = index_direction(inv_affine, cam_x)
-            iy = index_direction(inv_affine, cam_y)
+            ix = index_direction(volume.index_from_world, cam_x)
+            iy = index_direction(volume.index_from_world, cam_y)
             col_align = wp.abs(ix[fast_axis]) / (wp.length(ix) + tiny)
             row_align = wp.abs(iy[fast_axis]) / (wp.length(iy) + tiny)
             if row_align > col_align:
@@ -377,16 +339,12 @@ def make_kernels(traversals, scalar, storage) -> dict:
         return b, row, col, valid
 
     @wp.func
-    def camera_ray(
-        poses: wp.array3d(dtype=scalar),
-        intrinsics: wp.array2d(dtype=scalar),
-        b: int,
-        row: int,
-        col: int,
-        sdd: scalar,
-    ):
+    def camera_ray(camera: Camera, b: int, row: int, col: int):
         """World source ``o``, world target ``t = R pc + o`` and camera-frame pixel point ``pc`` of pixel
         (row, col) of pose b."""
+        poses = camera.poses
+        intrinsics = camera.intrinsics
+        sdd = camera.sdd
         k = b
         if intrinsics.shape[0] == 1:
             k = 0
@@ -405,15 +363,8 @@ def make_kernels(traversals, scalar, storage) -> dict:
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_forward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        poses: wp.array3d(dtype=scalar),
-        intrinsics: wp.array2d(dtype=scalar),
-        height: int,
-        width: int,
-        sdd: scalar,
+        volume: Volume,
+        camera: Camera,
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
@@ -421,24 +372,17 @@ def make_kernels(traversals, scalar, storage) -> dict:
         tile: int,
         ray_offset: int,
     ):
-        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, camera, volume, fast_axis, tile)
         if not valid:
             return
-        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
-        ray = (b * height + row) * width + col
-        out[ray] = segment_value(vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
+        s_w, t_w, pc = camera_ray(camera, b, row, col)
+        ray = (b * camera.height + row) * camera.width + col
+        out[ray] = segment_value(volume, s_w, t_w, samples_per_voxel, dummy_grad, 0, 0, 0, 0)
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_forward_jacobian(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        poses: wp.array3d(dtype=scalar),
-        intrinsics: wp.array2d(dtype=scalar),
-        height: int,
-        width: int,
-        sdd: scalar,
+        volume: Volume,
+        camera: Camera,
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         out: wp.array(dtype=scalar),
@@ -452,14 +396,12 @@ def make_kernels(traversals, scalar, storage) -> dict:
         With ``s = o`` and ``t = R pc + o``: ``dI/dR_ij = (dI/dt)_i pc_j`` and ``dI/do = dI/ds + dI/dt``, so the
         pose gradient of a loss is ``sum over the image's pixels of g * jac`` (one batched matrix product).
         """
-        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, camera, volume, fast_axis, tile)
         if not valid:
             return
-        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
-        ray = (b * height + row) * width + col
-        value, ds_w, dt_w = segment_value_jacobian(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad
-        )
+        s_w, t_w, pc = camera_ray(camera, b, row, col)
+        ray = (b * camera.height + row) * camera.width + col
+        value, ds_w, dt_w = segment_value_jacobian(volume, s_w, t_w, samples_per_voxel, dummy_grad)
         out[ray] = value
         for i in range(3):
             jac[ray, 4 * i + 0] = dt_w[i] * pc[0]
@@ -469,15 +411,8 @@ def make_kernels(traversals, scalar, storage) -> dict:
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_backward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        poses: wp.array3d(dtype=scalar),
-        intrinsics: wp.array2d(dtype=scalar),
-        height: int,
-        width: int,
-        sdd: scalar,
+        volume: Volume,
+        camera: Camera,
         samples_per_voxel: scalar,
         grad_out: wp.array(dtype=scalar),
         want_rays: int,
@@ -489,29 +424,20 @@ def make_kernels(traversals, scalar, storage) -> dict:
         tile: int,
         ray_offset: int,
     ):
-        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, camera, volume, fast_axis, tile)
         if not valid:
             return
-        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
-        ray = (b * height + row) * width + col
-        ds_w, dt_w = segment_grads(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0
-        )
+        s_w, t_w, pc = camera_ray(camera, b, row, col)
+        ray = (b * camera.height + row) * camera.width + col
+        ds_w, dt_w = segment_grads(volume, s_w, t_w, samples_per_voxel, grad_out[ray], grad_vol, want_vol, 0, 0, 0, 0)
         if want_rays != 0:
             store3(grad_src, ray, ds_w)
             store3(grad_tgt, ray, dt_w)
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_labels_forward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        poses: wp.array3d(dtype=scalar),
-        intrinsics: wp.array2d(dtype=scalar),
-        height: int,
-        width: int,
-        sdd: scalar,
+        volume: Volume,
+        camera: Camera,
         samples_per_voxel: scalar,
         dummy_grad: wp.array3d(dtype=scalar),
         chan_of: wp.array3d(dtype=wp.int32),
@@ -522,27 +448,18 @@ def make_kernels(traversals, scalar, storage) -> dict:
         ray_offset: int,
     ):
         """out (B, C, H, W) flat, zeroed by the caller: each pixel's channels accumulate along its one traversal."""
-        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, camera, volume, fast_axis, tile)
         if not valid:
             return
-        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
-        per_image = height * width
-        base = b * channels * per_image + row * width + col
-        label_segment_value(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, dummy_grad, chan_of, out, base, per_image
-        )
+        s_w, t_w, pc = camera_ray(camera, b, row, col)
+        per_image = camera.height * camera.width
+        base = b * channels * per_image + row * camera.width + col
+        label_segment_value(volume, s_w, t_w, samples_per_voxel, dummy_grad, chan_of, out, base, per_image)
 
     @wp.kernel(enable_backward=False, module="unique")
     def render_labels_backward(
-        vol: wp.array(dtype=storage),
-        shape: wp.vec3i,
-        strides: wp.vec3i,
-        inv_affine: wp.array2d(dtype=scalar),
-        poses: wp.array3d(dtype=scalar),
-        intrinsics: wp.array2d(dtype=scalar),
-        height: int,
-        width: int,
-        sdd: scalar,
+        volume: Volume,
+        camera: Camera,
         samples_per_voxel: scalar,
         chan_of: wp.array3d(dtype=wp.int32),
         channels: int,
@@ -557,16 +474,15 @@ def make_kernels(traversals, scalar, storage) -> dict:
         ray_offset: int,
     ):
         """Gradients of sum over channels of grad_out (B, C, H, W) x image, per ray as render_backward's."""
-        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, height, width, fast_axis, tile, inv_affine, poses)
+        b, row, col, valid = pixel_for_thread(wp.tid() + ray_offset, camera, volume, fast_axis, tile)
         if not valid:
             return
-        s_w, t_w, pc = camera_ray(poses, intrinsics, b, row, col, sdd)
-        per_image = height * width
-        ray = (b * height + row) * width + col
-        base = b * channels * per_image + row * width + col
+        s_w, t_w, pc = camera_ray(camera, b, row, col)
+        per_image = camera.height * camera.width
+        ray = (b * camera.height + row) * camera.width + col
+        base = b * channels * per_image + row * camera.width + col
         ds_w, dt_w = label_segment_grads(
-            vol, shape, strides, inv_affine, s_w, t_w, samples_per_voxel, scalar(1.0), grad_vol, want_vol,
-            chan_of, grad_out, base, per_image,
+            volume, s_w, t_w, samples_per_voxel, scalar(1.0), grad_vol, want_vol, chan_of, grad_out, base, per_image
         )
         if want_rays != 0:
             store3(grad_src, ray, ds_w)

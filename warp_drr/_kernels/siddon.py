@@ -22,6 +22,7 @@ import typing
 import warp as wp
 
 from .geometry import make_geometry
+from .structs import make_volume
 
 
 def make_siddon(scalar, storage):
@@ -29,11 +30,12 @@ def make_siddon(scalar, storage):
     volume storage ``storage``.
 
     All have the signature shared by every method (see rays.py):
-    ``(vol, shape, strides, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base,
-    stride) -> (S, dS/ds, dS/dt)``; ``samples_per_voxel`` is unused here, and the last four only by the labelled
-    variants.
+    ``(volume, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base, stride)
+    -> (S, dS/ds, dS/dt)``, ``volume`` a structs.Volume; ``samples_per_voxel`` is unused here, and the last four
+    only by the labelled variants.
     """
     geo = make_geometry(scalar)
+    Volume = make_volume(scalar, storage)
     vec3 = geo["vec3"]
     tiny = geo["tiny"]
     clip_to_box = geo["clip_to_box"]
@@ -58,9 +60,7 @@ def make_siddon(scalar, storage):
     def make_traverse(with_grads: bool, labelled: bool):
         @wp.func
         def traverse(
-            vol: wp.array(dtype=storage),
-            shape: wp.vec3i,
-            strides: wp.vec3i,
+            volume: Volume,
             s: vec3,
             d: vec3,
             samples_per_voxel: scalar,
@@ -77,10 +77,13 @@ def make_siddon(scalar, storage):
             Labelled: ``chan_of[i, j, k]`` is voxel (i, j, k)'s channel (-1: none); ``chan_w[base + c * stride]`` is
             channel c's output (forward: vol_weight * segment * V is added) or upstream gradient (backward).
 
-            ``vol`` is the volume's storage as a flat array read at ``i*strides[0] + j*strides[1] + k*strides[2]``;
-            the loop keeps that offset up to date instead of recomputing it, and keeps each axis in its own
-            scalars (dynamically indexed local vectors would live in slow local memory on CUDA).
+            ``volume.data`` is the volume's storage as a flat array read at ``i*strides[0] + j*strides[1] +
+            k*strides[2]``; the loop keeps that offset up to date instead of recomputing it, and keeps each axis in
+            its own scalars (dynamically indexed local vectors would live in slow local memory on CUDA).
             """
+            vol = volume.data
+            shape = volume.shape
+            strides = volume.strides
             size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
             total = scalar(0.0)
             zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))

@@ -24,12 +24,14 @@ import typing
 import warp as wp
 
 from .geometry import make_geometry
+from .structs import make_volume
 
 
 def make_trilinear(scalar, storage):
     """Trilinear marches ``(value, with_grads, labelled_value, labelled_grads)`` with the traversal signature
     shared by every method (rays.py)."""
     geo = make_geometry(scalar)
+    Volume = make_volume(scalar, storage)
     vec3 = geo["vec3"]
     clip_to_box = geo["clip_to_box"]
     plane_param_grads = geo["plane_param_grads"]
@@ -68,9 +70,7 @@ def make_trilinear(scalar, storage):
     def make_march(with_grads: bool, labelled: bool):
         @wp.func
         def march(
-            vol: wp.array(dtype=storage),
-            shape: wp.vec3i,
-            strides: wp.vec3i,
+            volume: Volume,
             s: vec3,
             d: vec3,
             samples_per_voxel: scalar,
@@ -86,6 +86,9 @@ def make_trilinear(scalar, storage):
 
             Labelled (see siddon.py for ``chan_of``, ``chan_w``): forward adds vol_weight * h * w_corner * V_corner
             to each corner's channel; backward reads g_chan * V at the corners."""
+            vol = volume.data
+            shape = volume.shape
+            strides = volume.strides
             size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
             zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
             a_s, a_e, axis_s, axis_e = clip_to_box(s, d, size)
