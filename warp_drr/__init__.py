@@ -14,7 +14,7 @@ from . import interop, io
 from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu_to_mu
 from .camera import Detector
 from .functional import METHODS, project
-from .module import DRR
+from .drr import DRR
 
 __version__ = "0.1.0"
 
