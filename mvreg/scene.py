@@ -275,7 +275,7 @@ def build_scene(
     """
     import warp_drr
 
-    from .data.nifti import load_ct
+    from .data.ct import load_ct
     from .data.phantom import make_phantom
 
     if is_deepfluoro_path(volume):

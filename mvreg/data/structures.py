@@ -33,7 +33,7 @@ def load_structure_mask(path, labels, shape, affine) -> torch.Tensor:
     """
     from warp_drr import io as drr_io
 
-    from .ct import ct_format, read_itk
+    from .itk import ct_format, read_itk
 
     path = Path(path)
     if not path.exists():

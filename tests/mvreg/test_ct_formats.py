@@ -11,7 +11,7 @@ import torch
 
 from mvreg import metrics as M
 from mvreg.data import load_ct
-from mvreg.data.ct import ct_format
+from mvreg.data.itk import ct_format
 from mvreg.scene import build_scene
 from tests._extras import require
 

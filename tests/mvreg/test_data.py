@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mvreg.data import DEEPFLUORO_LANDMARKS, load_landmarks, validate_landmarks
-from mvreg.data.nifti import load_ct
+from mvreg.data.ct import load_ct
 
 AFFINE = np.array([[2.0, 0, 0, -16.0], [0, 2.0, 0, -16.0], [0, 0, 3.0, 10.0], [0, 0, 0, 1]])
 
