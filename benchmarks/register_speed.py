@@ -46,7 +46,7 @@ import _measure as measure
 import _record as run_record
 import torch
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg import metrics as M
 from mvreg.register import PoseModel, RegisterConfig, register, registration_volume
 from mvreg.sampling import sample_twists

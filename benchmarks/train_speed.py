@@ -38,7 +38,7 @@ import _measure as measure
 import _record as run_record
 import torch
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg.losses import LossWeights
 from mvreg.model import PoseRegressor
 from mvreg.scene import build_scene

@@ -5,7 +5,7 @@ import sys
 from .train.cli import main
 
 if len(sys.argv) == 1:
-    from . import config as C
+    from . import training_config as C
 
     cfg = C.preset("cpu")
     print(

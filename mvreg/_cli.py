@@ -76,7 +76,7 @@ def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, se
         ValueError: the file is missing or unreadable, or names an option the command does not have, or a
             value of the wrong kind (a list for a one-value option, a non-boolean for a flag).
     """
-    from .config import load_config_file
+    from .training_config import load_config_file
 
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)

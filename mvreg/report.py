@@ -29,7 +29,7 @@ def load_run(path) -> dict:
     loss = "?"
     cfg_path = path / "config.toml"
     if cfg_path.is_file():
-        from .config import from_dict, load_config_file, single_view_recipe
+        from .training_config import from_dict, load_config_file, single_view_recipe
 
         cfg = from_dict(load_config_file(cfg_path))
         recipe = single_view_recipe(cfg)

@@ -353,7 +353,7 @@ def build_scene(
 
 
 def build_scene_from_config(cfg, device: torch.device) -> Scene:
-    """:func:`build_scene` from a :class:`mvreg.config.Config` (its data, detector and sampling sections)."""
+    """:func:`build_scene` from a :class:`mvreg.training_config.Config` (its data, detector and sampling sections)."""
     return build_scene(
         volume=cfg.data.volume,
         landmarks=cfg.data.landmarks,

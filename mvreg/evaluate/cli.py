@@ -192,7 +192,7 @@ def _degradation(args) -> Degradation:
 
 def _cases(args, device) -> list[Case]:
     """Build one case per CT from the checkpoints (or the phantom / DeepFluoro specimens for --init-noise)."""
-    from .. import config as C
+    from .. import training_config as C
     from ..scene import build_scene_from_config
 
     if args.init_noise is not None and (args.cross or args.single or args.diffpose):

@@ -45,7 +45,7 @@ def load_checkpoint(path, *, volume=None, landmarks=None, mask=None, resolve: bo
         FileNotFoundError: no such file, or its CT (landmarks, mask) is found nowhere. ValueError: not an mvreg
             checkpoint, or its CT found has other content than the one trained on.
     """
-    from .. import config as C
+    from .. import training_config as C
 
     path = Path(path)
     if not path.is_file():

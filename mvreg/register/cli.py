@@ -164,7 +164,7 @@ def _device(name: str) -> torch.device:
 
 def _scene_config(args, ckpt):
     """The training config whose data / detector / sampling sections describe the CT (checkpoint or CLI)."""
-    from .. import config as C
+    from .. import training_config as C
 
     cfg = ckpt["config"] if ckpt is not None else C.preset("cpu")
     cfg = C.from_dict(C.to_dict(cfg))  # a copy

@@ -219,7 +219,7 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
 def apply_structure_options(cfg, args) -> None:
     """``--mask SEG [--labels K,...]`` onto ``cfg.data``: the structures the DRRs render. Without ``--mask`` the
     config's own (a checkpoint's training structures) stay; ``--labels`` alone changes the labels of that mask."""
-    from .. import config as C
+    from .. import training_config as C
 
     mask, labels = getattr(args, "mask", None), getattr(args, "labels", None)
     if mask is not None:

@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .. import config as C
+    from .. import training_config as C
     from ..io.checkpoints import load_checkpoint
     from ..scene import build_scene_from_config
 

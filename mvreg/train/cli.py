@@ -7,7 +7,7 @@ import argparse
 import sys
 from typing import Any
 
-from .. import config as C
+from .. import training_config as C
 from .._cli import HelpFormatter
 from .loop import train
 from .resume import apply_overrides_and_epochs
@@ -208,7 +208,7 @@ def _cli_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 
 
 def config_from_args(args: argparse.Namespace) -> C.Config:
-    """Resolve preset < config file < options into a validated :class:`~mvreg.config.Config`."""
+    """Resolve preset < config file < options into a validated :class:`~mvreg.training_config.Config`."""
     given = vars(args)
     file_data = C.load_config_file(given["config"]) if "config" in given else {}
     name = given.get("preset", file_data.get("preset", "cpu"))

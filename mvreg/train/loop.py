@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from .. import config as C
+from .. import training_config as C
 from ..io.atomic import save_atomic, write_text_atomic
 from ..io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
 from ..io.datafiles import record_data_files

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .. import config as C
+from .. import training_config as C
 
 # What a resumed run may change; everything else must match the checkpoint's configuration.
 _RESUME_MUTABLE = {

@@ -16,7 +16,7 @@ import warnings
 
 import torch
 
-from .. import config as C
+from .. import training_config as C
 from ..losses import LossWeights, multiview_loss
 from ..sampling import sample_twists, twists_from_normal
 

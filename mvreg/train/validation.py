@@ -6,7 +6,7 @@ from typing import Any
 
 import torch
 
-from .. import config as C
+from .. import training_config as C
 from .. import metrics as M
 from ..losses import ncc
 from ..sampling import sample_twists

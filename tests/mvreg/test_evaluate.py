@@ -48,7 +48,7 @@ def test_aggregate_and_tables_by_hand():
 
 
 def test_sampled_pairs_and_simulated_images():
-    from mvreg import config as C
+    from mvreg import training_config as C
     from mvreg.scene import build_scene_from_config
     from mvreg.degrade import Degradation
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg import fixed_views as fv
 from mvreg import sampling, se3
 from mvreg.scene import build_scene_from_config

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg.data import load_structure_mask, make_phantom
 from mvreg.register import RegisterConfig, registration_volume
 from mvreg.scene import build_scene_from_config, intensity_volume

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg.train import build_parser, config_from_args, lr_factor, main, step_seed, train
 from mvreg.train.stopping import TimeBudget
 

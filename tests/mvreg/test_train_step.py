@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg.losses import LossWeights
 from mvreg.model import PoseRegressor
 from mvreg.scene import build_scene_from_config

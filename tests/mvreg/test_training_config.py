@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from mvreg import config as C
+from mvreg import training_config as C
 from mvreg.train import build_parser, config_from_args
 
 
@@ -107,7 +107,7 @@ def test_precedence_preset_file_cli(tmp_path):
 
 
 def test_single_view_recipes():
-    from mvreg import config as C
+    from mvreg import training_config as C
     from mvreg.train import build_parser, config_from_args
 
     base = C.preset("cpu")
