@@ -44,7 +44,7 @@ ROOT = HERE.parent
 if str(ROOT) not in sys.path:  # a fresh clone runs without `pip install -e .`
     sys.path.append(str(ROOT))
 
-from mvreg.io.atomic import write_json_atomic, write_text_atomic  # noqa: E402  (the project's atomic writers)
+from mvreg.files.atomic import write_json_atomic, write_text_atomic  # noqa: E402  (the project's atomic writers)
 
 SCHEMA = "gpu_campaign/1"
 STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")

@@ -7,7 +7,7 @@ follows the floors of docs/design.md:
   :mod:`mvreg.metrics`, :mod:`mvreg.model`, :mod:`mvreg.carm`
 - data and images: :mod:`mvreg.data` (phantom, CTs, landmarks, DeepFluoro), :mod:`mvreg.preprocess`,
   :mod:`mvreg.degrade` (simulated X-ray degradations)
-- :mod:`mvreg.scene` (one CT and its renderer), :mod:`mvreg.training_config`, :mod:`mvreg.io` (atomic writes,
+- :mod:`mvreg.scene` (one CT and its renderer), :mod:`mvreg.training_config`, :mod:`mvreg.files` (atomic writes,
   checkpoints, detector / pose files)
 - one package per command, engine apart from its command line: :mod:`mvreg.train`, :mod:`mvreg.register`,
   :mod:`mvreg.simulate`, :mod:`mvreg.evaluate` (``python -m mvreg.<command>``)

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from ..io.checkpoints import load_regressor
+from ..files.checkpoints import load_regressor
 from ..register import (
     PoseModel,
     RegisterConfig,

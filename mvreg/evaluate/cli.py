@@ -17,10 +17,10 @@ import torch
 
 from .._cli import HelpFormatter, Progress, parse_and_run
 from ..degrade import Degradation
-from ..io.atomic import write_json_atomic, write_text_atomic
-from ..io.checkpoints import load_checkpoint
-from ..io.datafiles import resolve_data_files
-from ..io.files import detector_from_dict
+from ..files.atomic import write_json_atomic, write_text_atomic
+from ..files.checkpoints import load_checkpoint
+from ..files.datafiles import resolve_data_files
+from ..files.geometry import detector_from_dict
 from ..register import (
     check_ct,
     check_geometry,

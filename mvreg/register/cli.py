@@ -18,9 +18,9 @@ from typing import Any
 import torch
 
 from .._cli import HelpFormatter, Progress, parse_and_run
-from ..io.atomic import write_json_atomic
-from ..io.checkpoints import load_checkpoint, load_regressor
-from ..io.files import detector_dict, detector_from_dict, read_json, read_poses, read_twists
+from ..files.atomic import write_json_atomic
+from ..files.checkpoints import load_checkpoint, load_regressor
+from ..files.geometry import detector_dict, detector_from_dict, read_json, read_poses, read_twists
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from ..sampling import volume_center

@@ -12,8 +12,8 @@ import torch
 
 from ..degrade import Degradation
 from .._cli import HelpFormatter
-from ..io.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
-from ..io.files import detector_dict
+from ..files.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
+from ..files.geometry import detector_dict
 from .xrays import sample_views, simulate_images
 
 __all__ = ["build_parser", "main"]
@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from .. import training_config as C
-    from ..io.checkpoints import load_checkpoint
+    from ..files.checkpoints import load_checkpoint
     from ..scene import build_scene_from_config
 
     args = build_parser().parse_args(argv)

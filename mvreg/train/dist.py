@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..io.atomic import write_text_atomic
+from ..files.atomic import write_text_atomic
 
 
 @dataclass

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from ..io.atomic import write_text_atomic
+from ..files.atomic import write_text_atomic
 from .dist import Dist
 
 

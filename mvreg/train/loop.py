@@ -12,9 +12,9 @@ from typing import Any
 import torch
 
 from .. import training_config as C
-from ..io.atomic import save_atomic, write_text_atomic
-from ..io.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
-from ..io.datafiles import record_data_files
+from ..files.atomic import save_atomic, write_text_atomic
+from ..files.checkpoints import CHECKPOINT_FORMAT, MODEL_FORMAT, load_training_state
+from ..files.datafiles import record_data_files
 from ..losses import LossWeights
 from ..model import PoseRegressor
 from .dist import Dist, record_replicas, setup_distributed, unwrap

@@ -85,7 +85,7 @@ def test_training_and_registration_render_the_masked_volume(seg):
 
 def test_train_register_and_evaluate_take_mask_and_labels(seg, tmp_path):
     from mvreg.evaluate import main as evaluate_main
-    from mvreg.io.checkpoints import load_checkpoint
+    from mvreg.files.checkpoints import load_checkpoint
     from mvreg.register.cli import _scene_config, build_parser
     from mvreg.train import main as train_main
 

@@ -1,5 +1,5 @@
 """``mvreg.train`` checkpoints: their formats, and reading them back (for resuming, registration, evaluation and
-simulation). Saving is :func:`mvreg.io.atomic.save_atomic`; what a checkpoint holds is written by
+simulation). Saving is :func:`mvreg.files.atomic.save_atomic`; what a checkpoint holds is written by
 :mod:`mvreg.train`."""
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def load_checkpoint(path, *, volume=None, landmarks=None, mask=None, resolve: bo
     """Read a ``mvreg.train`` checkpoint (``model.pt`` or ``last.pt``).
 
     With ``resolve`` (default), the config's CT, landmarks and mask paths are pointed at the files it was
-    trained on (:func:`mvreg.io.datafiles.resolve_data_files`: the recorded absolute path, or the path relative
+    trained on (:func:`mvreg.files.datafiles.resolve_data_files`: the recorded absolute path, or the path relative
     to the checkpoint's folder, their content checked), or at ``volume`` / ``landmarks`` / ``mask`` when given.
 
     Returns:
