@@ -137,7 +137,7 @@ def global_search(
     Returns:
         :class:`GlobalSearchResult`.
     """
-    from .loop import bone_labels
+    from .scales import bone_labels
 
     t0 = time.perf_counter()
     K, M, rounds = cfg.global_candidates, cfg.global_keep, cfg.global_rounds

@@ -9,11 +9,12 @@ from typing import Any
 
 import torch
 
-from ..preprocess import border_mask, check_image, resize, resize_detector
+from ..preprocess import check_image
 from .config import RegisterConfig
 from .graph import StaticLevel, resolve_engine
 from .optim import LocalSteps, TiedSteps, adam_update
-from .similarity import bone_fit, similarity_target, view_weights
+from .scales import Scales, TrajectoryLog
+from .similarity import view_weights
 
 
 @dataclass
@@ -194,15 +195,9 @@ def judge_views(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> 
     return status, reasons
 
 
-def register_once(
-    volume, affine, detector, targets, model, cfg, *, method: str, progress, bone
-) -> RegistrationResult:
-    """One optimisation from ``model``'s starts: :func:`mvreg.register.register` without restarts (whose
-    docstring gives the arguments)."""
-    import warp_drr
-
-    t_setup = time.perf_counter()
-    device = volume.device
+def _checked_targets(targets, detector, model, device) -> torch.Tensor:
+    """The X-rays ``(G, N, 1, H, W)`` checked against their detector and the pose model, as ``(G·N, 1, H, W)``
+    float32 on ``device``."""
     if targets.ndim != 5 or targets.shape[2] != 1:
         raise ValueError(f"targets must be (G, N, 1, H, W), got {tuple(targets.shape)}")
     G, N, _, H, W = targets.shape
@@ -212,130 +207,98 @@ def register_once(
         )
     if model.shape != (G, N):
         raise ValueError(f"the pose model has {model.shape} groups x views, the targets {(G, N)}")
-    targets = check_image(targets.to(device).float(), "X-ray").reshape(G * N, 1, H, W)
+    return check_image(targets.to(device).float(), "X-ray").reshape(G * N, 1, H, W)
+
+
+def _static_level(prog, factor, logs: TrajectoryLog, timing: dict, global_it: int, cfg, device) -> int:
+    """Log the iterations a static-state program executed for one scale and its timings; returns the next
+    global iteration."""
+    n_exec = prog.executed()
+    timing["capture_s"] += prog.capture_s
+    timing["launch_s"] += prog.launch_s
+    timing["call_s"] = max(timing["call_s"], prog.call_s)
+    timing["iterations_launched"] += prog.n_it
+    if device.type == "cuda":
+        timing["device_s"] = (timing["device_s"] or 0.0) + prog.device_s()
+    logs.sims += list(prog.sim_log[:n_exec])
+    logs.lr += list(prog.lr_log[:n_exec])
+    for k in range(n_exec):
+        logs.its.append(global_it)
+        logs.scale.append(factor)
+        if global_it % cfg.trajectory_every == 0:
+            logs.poses.append(prog.pose_log[k])
+            logs.pose_its.append(global_it)
+        global_it += 1
+    return global_it
+
+
+def register_once(
+    volume, affine, detector, targets, model, cfg, *, method: str, progress, bone
+) -> RegistrationResult:
+    """One optimisation from ``model``'s starts: :func:`mvreg.register.register` without restarts (whose
+    docstring gives the arguments)."""
+    t_setup = time.perf_counter()
+    device = volume.device
+    G, N = model.shape
+    H, W = detector.height, detector.width
+    targets = _checked_targets(targets, detector, model, device)
     T_init = model.initial_poses()
-    if model.center is not None:
-        steps = LocalSteps(T_init, model.center, device)
-    else:
-        steps = TiedSteps(model, device)
+    steps = LocalSteps(T_init, model.center, device) if model.center is not None else TiedSteps(model, device)
     lr = torch.tensor([cfg.lr_rot] * 3 + [cfg.lr_trans] * 3, device=device, dtype=torch.float64)
-    fitted = {}  # the bone factors of the last similarity evaluated (--fit-bone)
-    label_kw = {}
-    if cfg.fit_bone:
-        label_kw = {"labels": bone_labels(bone, volume), "channels": (0, 1)}
-
-    def make_drr(det):
-        return warp_drr.DRR(volume, affine, det, method=method, check=False, **label_kw)
-
-    def mask(h, w):
-        return border_mask(h, w, cfg.border, device) if cfg.border > 0 else None
-
-    def make_similarity(tgt, patch, msk):
-        base = similarity_target(tgt, cfg.similarity, patch, cfg.patch_weight, msk)
-        if not cfg.fit_bone:
-            return base
-        fit = bone_fit(tgt, msk, cfg.fit_bone_range)
-
-        def sim(channels):
-            img, fitted["factor"] = fit(channels)
-            return base(img)
-
-        return sim
-
-    full_drr = make_drr(detector)
-    sim_full = make_similarity(targets, cfg.patch_size, mask(H, W))
-
-    def similarity(drr, sim_fn, T):
-        img = drr(T.reshape(G * N, 4, 4))
-        return sim_fn(img).view(G, N), img
-
+    scales = Scales(volume, affine, detector, targets, cfg, method, bone, G, N)
     with torch.no_grad():
-        sim0, _ = similarity(full_drr, sim_full, steps.poses()[0].detach())
-    levels = []
-    for factor, n_it in zip(cfg.scales, cfg.iterations_per_scale()):
-        if factor == 1:
-            levels.append((full_drr, sim_full, n_it, factor))
-            continue
-        h, w = max(2, round(H / factor)), max(2, round(W / factor))
-        drr_s = make_drr(resize_detector(detector, h, w))
-        # the patch window scales with the image (13 px at full size → 7 at half size), at least 3 px
-        patch = max(3, min(round(cfg.patch_size / factor), h, w))
-        sim_s = make_similarity(resize(targets, (h, w)), patch, mask(h, w))
-        levels.append((drr_s, sim_s, n_it, factor))
+        sim0, _ = scales(scales.full_drr, scales.sim_full, steps.poses()[0].detach())
 
     rows = steps.shape[1]
-    sims, lr_log, its, scale_log, pose_log, pose_its = [], [], [], [], [], []
+    logs = TrajectoryLog()
     active = torch.ones(G, dtype=torch.bool, device=device)
     done_its = torch.zeros(G, dtype=torch.long, device=device)
     _sync(device)
     setup_s = time.perf_counter() - t_setup
     t0 = time.perf_counter()
     global_it = 0
-    total_its = sum(n for *_, n, _ in levels)
+    total_its = sum(n for *_, n, _ in scales.levels)
     engine = resolve_engine(cfg.engine, device)
     ran = []  # what each scale's iterations ran as
     timing = {"capture_s": 0.0, "launch_s": 0.0, "call_s": 0.0, "device_s": None, "iterations_launched": 0}
-    for level, (drr, sim_fn, n_it, factor) in enumerate(levels):
+    for level, (drr, sim_fn, n_it, factor) in enumerate(scales.levels):
         if engine != "loop":
             prog = StaticLevel(
-                steps, lambda T, d=drr, f=sim_fn: similarity(d, f, T)[0], cfg, lr, n_it, G, N, active, done_its
+                steps, lambda T, d=drr, f=sim_fn: scales(d, f, T)[0], cfg, lr, n_it, G, N, active, done_its
             )
             ran.append(prog.run(engine))
-            n_exec = prog.executed()
-            timing["capture_s"] += prog.capture_s
-            timing["launch_s"] += prog.launch_s
-            timing["call_s"] = max(timing["call_s"], prog.call_s)
-            timing["iterations_launched"] += n_it
-            if device.type == "cuda":
-                timing["device_s"] = (timing["device_s"] or 0.0) + prog.device_s()
             steps.state = prog.state
             active, done_its, best_score, best_state = prog.active, prog.done_its, prog.best_score, prog.best_state
-            sims += list(prog.sim_log[:n_exec])
-            lr_log += list(prog.lr_log[:n_exec])
-            for k in range(n_exec):
-                its.append(global_it)
-                scale_log.append(factor)
-                if global_it % cfg.trajectory_every == 0:
-                    pose_log.append(prog.pose_log[k])
-                    pose_its.append(global_it)
-                global_it += 1
-            if progress is not None and n_exec:
-                progress(global_it, total_its, sims[-1])
+            global_it = _static_level(prog, factor, logs, timing, global_it, cfg, device)
+            if progress is not None and prog.executed():
+                progress(global_it, total_its, logs.sims[-1])
         else:
             ran.append("loop")
             state_out = _host_level(
-                steps, drr, sim_fn, n_it, factor, similarity, cfg, lr, G, N, rows, active, done_its,
-                (sims, lr_log, its, scale_log, pose_log, pose_its), global_it, total_its, progress,
+                steps, drr, sim_fn, n_it, factor, scales, cfg, lr, G, N, rows, active, done_its,
+                logs.lists(), global_it, total_its, progress,
             )  # fmt: skip
             active, done_its, best_score, best_state, global_it = state_out
-        if cfg.return_best and level == len(levels) - 1:
+        if cfg.return_best and level == len(scales.levels) - 1:
             # the last iterate has not been scored: score it and keep the better of it and the best
             with torch.no_grad():
-                s_last, _ = similarity(drr, sim_fn, steps.poses()[0].detach())
+                s_last, _ = scales(drr, sim_fn, steps.poses()[0].detach())
                 score = s_last if rows == N else s_last.mean(1, keepdim=True)
                 keep = (score >= best_score).view(G, rows, *([1] * (steps.state.ndim - 2)))
                 steps.state = torch.where(keep, steps.state, best_state)
-        if level < len(levels) - 1:
+        if level < len(scales.levels) - 1:
             active = torch.ones(G, dtype=torch.bool, device=device)  # a new scale starts every group again
     _sync(device)
     time_s = time.perf_counter() - t0
     T_end = steps.final(steps.state).double()
     with torch.no_grad():
-        sim_last = sims[-1] if sims else sim0
-        sim_end, img_end = similarity(full_drr, sim_full, T_end.to(device).float())
-    bone_factor = fitted["factor"].view(G, N).double().cpu() if cfg.fit_bone else None
+        sim_last = logs.sims[-1] if logs.sims else sim0
+        sim_end, img_end = scales(scales.full_drr, scales.sim_full, T_end.to(device).float())
+    bone_factor = scales.fitted["factor"].view(G, N).double().cpu() if cfg.fit_bone else None
     status, reasons = judge_views(
         # (with --fit-bone the channels add up to the plain render, which the 'left the volume' checks look at)
         T_end, sim_end, img_end.sum(1).view(G, N, H, W), sim0, detector, volume.shape, affine, cfg
     )
-    traj = {
-        "iteration": torch.tensor(its, dtype=torch.long),
-        "scale": torch.tensor(scale_log, dtype=torch.long),
-        "similarity": torch.stack(sims).cpu().double() if sims else torch.empty(0, G, N),
-        "lr_factor": torch.stack(lr_log).cpu().double() if lr_log else torch.empty(0, G),
-        "pose_iteration": torch.tensor(pose_its, dtype=torch.long),
-        "T_world_from_cam": torch.stack(pose_log).cpu().double() if pose_log else torch.empty(0, G, N, 4, 4),
-    }
     return RegistrationResult(
         T_world_from_cam=T_end.detach().cpu(),
         T_initial=T_init.detach().double().cpu(),
@@ -347,7 +310,7 @@ def register_once(
         iterations=[int(n) for n in done_its.cpu()],
         time_s=time_s,
         setup_s=setup_s,
-        trajectory=traj,
+        trajectory=logs.trajectory(G, N),
         bone_factor=bone_factor,
         engine=ran[0] if len(set(ran)) == 1 else ", ".join(ran),
         engine_timing=timing if engine != "loop" else None,
@@ -434,20 +397,6 @@ def _host_level(
             if not bool(active.any()):
                 break
     return active, done_its, best_score, best_state, global_it
-
-
-def bone_labels(bone, volume) -> torch.Tensor:
-    """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``--fit-bone``, checked against the volume."""
-    if bone is None:
-        raise ValueError("fit_bone needs the bone voxels: pass bone= (e.g. registration_bone(scene))")
-    bone = torch.as_tensor(bone)
-    if tuple(bone.shape) != tuple(volume.shape):
-        raise ValueError(f"the bone mask is {tuple(bone.shape)} but the volume {tuple(volume.shape)}")
-    if not bool(bone.any()):
-        raise ValueError(
-            "fit_bone: the CT has no bone voxel (none above 350 HU); register without --fit-bone"
-        )
-    return bone.to(device=volume.device, dtype=torch.uint8)
 
 
 def registration_bone(scene) -> torch.Tensor:

@@ -11,7 +11,8 @@ import torch
 from .checks import warn_implausible
 from .config import RegisterConfig
 from .global_search import CandidateScorer, global_search
-from .loop import RegistrationResult, bone_labels, judge_views, register_once
+from .loop import RegistrationResult, judge_views, register_once
+from .scales import bone_labels
 from .poses import PoseModel
 
 
