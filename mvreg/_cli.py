@@ -11,7 +11,15 @@ from typing import Any
 
 import torch
 
-__all__ = ["HelpFormatter", "Progress", "argv_with_config", "parse_and_run", "parse_device"]
+__all__ = [
+    "HelpFormatter",
+    "Progress",
+    "add_device_option",
+    "add_run_options",
+    "argv_with_config",
+    "parse_and_run",
+    "parse_device",
+]
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -30,6 +38,30 @@ class HelpFormatter(argparse.HelpFormatter):
         ):
             return text
         return text + " (default: %(default)s)"
+
+
+def add_device_option(group, default: str = "auto") -> None:
+    """``--device``, as every command declares it (checked by :func:`parse_device`)."""
+    group.add_argument("--device", default=default, help="auto, cpu, cuda or cuda:K")
+
+
+def add_run_options(group, parser: argparse.ArgumentParser, section: str) -> None:
+    """The options every registration-running command shares, declared once: ``--device``, ``--threads`` and
+    ``--progress`` on ``group``, and ``--config`` (a file of options, read under ``[section]``) on ``parser``."""
+    add_device_option(group)
+    group.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    group.add_argument(
+        "--progress",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="progress lines on stderr (auto: only on a terminal)",
+    )
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help=f"TOML, YAML or JSON file of options (option = value, top level or under [{section}]); "
+        "options given on the command line win",
+    )
 
 
 def parse_device(name: str) -> torch.device:

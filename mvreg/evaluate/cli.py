@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from .._cli import HelpFormatter, Progress, parse_and_run
+from .._cli import HelpFormatter, Progress, add_run_options, parse_and_run
 from ..degrade import Degradation
 from ..files.atomic import write_json_atomic, write_text_atomic
 from ..files.checkpoints import load_checkpoint
@@ -151,20 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="mtre_boxplot.png and, per method, overlays_<method>.png: the DRR edges at the estimated (orange) "
         "and true (cyan) poses over the X-ray for the worst and best fine registrations (needs matplotlib)",
     )
-    o.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
-    o.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
-    o.add_argument(
-        "--progress",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="progress lines on stderr (auto: only on a terminal)",
-    )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML, YAML or JSON file of options (option = value, top level or under [evaluate]); "
-        "options given on the command line win",
-    )
+    add_run_options(o, p, "evaluate")
     return p
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from .._cli import HelpFormatter, Progress, parse_and_run
+from .._cli import HelpFormatter, Progress, add_run_options, parse_and_run
 from ..files.atomic import write_json_atomic
 from ..files.checkpoints import load_checkpoint, load_regressor
 from ..files.geometry import detector_dict, detector_from_dict, read_json, read_poses, read_twists
@@ -136,21 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", default="runs/register/result.json", metavar="JSON", help="result file (atomic)"
     )
     out.add_argument("--figures", metavar="DIR", help="PNG figures (needs matplotlib)")
-    out.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     out.add_argument("--method", choices=("siddon", "trilinear"), help="renderer (default: the checkpoint's)")
-    out.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
-    out.add_argument(
-        "--progress",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="progress lines on stderr (auto: only on a terminal)",
-    )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML, YAML or JSON file of options (option = value, top level or under [register]); "
-        "options given on the command line win",
-    )
+    add_run_options(out, p, "register")
     # Unset unless given: by default the DRR matches the physics a simulation's truth.json records.
     p.set_defaults(drr_intensity=None, bone_multiplier=None)
     return p

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from ..degrade import Degradation
-from .._cli import HelpFormatter
+from .._cli import HelpFormatter, add_device_option
 from ..files.atomic import save_npy_atomic, save_png16_atomic, write_json_atomic
 from ..files.geometry import detector_dict
 from .xrays import sample_views, simulate_images
@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--clean", action="store_true", help="no degradation at all")
     p.add_argument("--png", action="store_true", help="also write 16-bit PNGs")
-    p.add_argument("--device", default="cpu")
+    add_device_option(p, default="cpu")
     return p
 
 
