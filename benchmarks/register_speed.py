@@ -92,7 +92,18 @@ def bench(
 
     with torch.no_grad():
         drr = warp_drr.DRR(volume, scene.affine, scene.detector, method=method, check=False)
-        targets = drr(T.reshape(-1, 4, 4).to(device).float()).reshape(groups, views, 1, size, size)
+        for _ in range(100):
+            targets = drr(T.reshape(-1, 4, 4).to(device).float()).reshape(groups, views, 1, size, size)
+            flat = targets.flatten(2)
+            # a sampled pose may miss the CT (a constant X-ray, which registration refuses): draw that group again
+            missed = (flat.amax(2) <= flat.amin(2)).any(1).cpu()
+            if not bool(missed.any()):
+                break
+            eps[missed] = sample_twists(int(missed.sum()), views, cfg.sampling.distribution(), generator=gen,
+                                        dtype=torch.float64)
+            T = scene.poses(eps.to(device)).cpu()
+        else:
+            raise RuntimeError("100 draws of the pose distribution left a view outside the CT")
     noise = torch.randn(groups, views, 6, generator=gen, dtype=torch.float64)
     noise = noise * torch.tensor([math.radians(2.0)] * 3 + [10.0] * 3, dtype=torch.float64)
     T0 = PoseModel.for_scene(scene, T).poses(noise)  # the truth moved about the CT centre
