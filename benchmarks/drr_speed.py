@@ -353,29 +353,9 @@ def _finish_args(args):
     return device
 
 
-def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
-    device = _finish_args(args)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out_path = Path(args.json) if args.json else run_record.REPO_ROOT / "runs" / f"drr_speed_{device.type}.json"
-    t_start = time.perf_counter()
-
-    have_warp, warp_ver = warp_status()
-    have_dd, dd_ver = diffdrr_status()
-    use_warp = "warp_drr" in args.renderers and have_warp
-    use_project = "warp_drr.project" in args.renderers and have_warp
-    use_project_check = "warp_drr.project+check" in args.renderers and have_warp
-    use_dd = "diffdrr" in args.renderers and have_dd
-    wl = load_workload(args)
-    shape = tuple(wl.density.shape)
-
-    machine = run_record.machine_info()
-    gpu = run_record.gpu_info(device)
-    versions = run_record.package_versions(["torch", "warp-lang", "numpy", "nibabel", "torchio", "diffdrr"])
-    versions["warp_drr"] = warp_ver if have_warp else None
-    versions["diffdrr_module"] = dd_ver if have_dd else None
-    git = run_record.git_info()
+def _print_context(device, gpu, machine, versions, git, wl, args, status) -> None:
+    """What the run measures on what: device, machine, versions, workload, and why rows will be missing."""
+    (have_warp, warp_ver), (have_dd, dd_ver) = status
     print(f"drr_speed: device {device}" + (f" ({gpu['name']})" if gpu else ""))
     print(
         f"  machine: {machine['cpu_model']}, {machine['usable_cores']} usable cores, torch threads "
@@ -387,8 +367,8 @@ def main(argv=None) -> dict:
         + (" (dirty)" if git["dirty"] else "")
     )
     print(
-        f"  workload: {wl.source}, shape {shape}, spacing {tuple(round(s, 4) for s in wl.spacing)} mm; AP view, "
-        f"sdd {args.sdd:g} mm, source {args.sdr:g} mm from the volume centre, detector {args.fov:g} mm wide"
+        f"  workload: {wl.source}, shape {tuple(wl.density.shape)}, spacing {tuple(round(s, 4) for s in wl.spacing)} "
+        f"mm; AP view, sdd {args.sdd:g} mm, source {args.sdr:g} mm from the volume centre, detector {args.fov:g} mm wide"
     )
     if "warp_drr" in args.renderers and not have_warp:
         print(f"  warp_drr rows skipped: warp_drr is not importable ({warp_ver})")
@@ -396,46 +376,52 @@ def main(argv=None) -> dict:
         print(
             f"  DiffDRR rows skipped: diffdrr is not importable ({dd_ver}); install it with pip install -e .[bench]"
         )
-    elif use_dd and not str(dd_ver).startswith("0.6.1"):
+    elif "diffdrr" in args.renderers and not str(dd_ver).startswith("0.6.1"):
         print(f"  warning: DiffDRR {dd_ver} is not the 0.6.1 this benchmark was written against")
     if args.repeats < 5:
         print(f"  note: {args.repeats} repeats (< 5): the spread is not meaningful")
 
-    bandwidth = None
-    if args.floor == "on" or (args.floor == "auto" and device.type == "cuda"):
-        bandwidth = measure.measure_copy_bandwidth(device, nbytes=(1 << 30) if device.type == "cuda" else (1 << 28))
-        print(
-            f"  copy bandwidth: {bandwidth['gbps']:.0f} GB/s (read + write, {run_record.fmt_bytes(bandwidth['bytes_per_copy'])}"
-            " buffers); floor of a batch of B DRRs = B x volume bytes / bandwidth"
+
+def _print_sanity(sanity: list[dict]) -> None:
+    for s in sanity:
+        if s["status"] != "ok":
+            print(f"  sanity {s['method']}: {s['status']}: {s.get('message')}")
+            continue
+        verdict = "OK" if s["passed"] else "MISMATCH"
+        line = (
+            f"  sanity {s['method']} {s['size']}² x{s['batch']} poses: warp_drr vs DiffDRR relative L2 "
+            f"difference {s['rel_l2']:.2e}, max |diff|/max {s['max_abs_rel']:.2e} "
+            f"(tolerance {s['tolerance']:g}) {verdict}"
         )
+        if s["best_alignment"] != "none":
+            line += f"; best match with DiffDRR's image {s['best_alignment']} ({s['alignment_rel_l2'][s['best_alignment']]:.2e})"
+        print(line)
 
-    sanity = []
-    if use_warp and use_dd and not args.no_sanity:
-        sanity = sanity_check(wl, args, device, args.methods)
-        for s in sanity:
-            if s["status"] != "ok":
-                print(f"  sanity {s['method']}: {s['status']}: {s.get('message')}")
-                continue
-            verdict = "OK" if s["passed"] else "MISMATCH"
-            line = (
-                f"  sanity {s['method']} {s['size']}² x{s['batch']} poses: warp_drr vs DiffDRR relative L2 "
-                f"difference {s['rel_l2']:.2e}, max |diff|/max {s['max_abs_rel']:.2e} "
-                f"(tolerance {s['tolerance']:g}) {verdict}"
-            )
-            if s["best_alignment"] != "none":
-                line += f"; best match with DiffDRR's image {s['best_alignment']} ({s['alignment_rel_l2'][s['best_alignment']]:.2e})"
-            print(line)
 
+def _renderer_list(args, have_warp: bool, have_dd: bool) -> list[tuple[str, str]]:
+    """(renderer, storage dtype) pairs to time, in table order; DiffDRR stores float32 only."""
+    out = []
+    for name in ("warp_drr", "warp_drr.project", "warp_drr.project+check"):
+        if name in args.renderers and have_warp:
+            out += [(name, dt) for dt in args.dtypes]
+    if "diffdrr" in args.renderers and have_dd:
+        out.append(("diffdrr", "float32"))
+    return out
+
+
+def _make_renderer(name, wl, device, size, spacing, method, dtype, args):
+    if name.startswith("warp_drr"):
+        extra = {} if name == "warp_drr" else {"project_check": name.endswith("+check")}
+        cls = WarpRenderer if name == "warp_drr" else ProjectRenderer
+        return cls(wl, device, size, spacing, args.sdd, method, dtype, args.samples_per_voxel, check=False, **extra)
+    return DiffDRRRenderer(wl, device, size, spacing, args.sdd, method, args.diffdrr_n_points)
+
+
+def _grid_rows(args, wl, device, renderers, bandwidth) -> list[dict]:
+    """Every (method, size, renderer, batch, mode) row, a renderer built once per (method, size, dtype); build
+    failures, OOM and DiffDRR rows that would not fit the CPU's memory recorded as rows, not raised."""
     rows: list[dict] = []
-    renderers = []
-    if use_warp:
-        renderers += [("warp_drr", dt) for dt in args.dtypes]
-    if use_project:
-        renderers += [("warp_drr.project", dt) for dt in args.dtypes]
-    if use_project_check:
-        renderers += [("warp_drr.project+check", dt) for dt in args.dtypes]
-    if use_dd:
-        renderers.append(("diffdrr", "float32"))
+    shape = tuple(wl.density.shape)
     mem_avail = measure.mem_available_bytes()
     for method in args.methods:
         for size in args.sizes:
@@ -463,24 +449,7 @@ def main(argv=None) -> dict:
                 renderer = None
                 build_error = None
                 try:
-                    if name.startswith("warp_drr"):
-                        extra = {} if name == "warp_drr" else {"project_check": name.endswith("+check")}
-                        renderer = (WarpRenderer if name == "warp_drr" else ProjectRenderer)(
-                            wl,
-                            device,
-                            size,
-                            spacing,
-                            args.sdd,
-                            method,
-                            dtype,
-                            args.samples_per_voxel,
-                            check=False,
-                            **extra,
-                        )
-                    else:
-                        renderer = DiffDRRRenderer(
-                            wl, device, size, spacing, args.sdd, method, args.diffdrr_n_points
-                        )
+                    renderer = _make_renderer(name, wl, device, size, spacing, method, dtype, args)
                 except Exception as exc:
                     if args.fail_on_error and not measure.is_oom(exc):
                         raise
@@ -504,8 +473,6 @@ def main(argv=None) -> dict:
                                 f"estimated {run_record.fmt_bytes(est)} > 80% of available memory "
                                 f"({run_record.fmt_bytes(mem_avail)})",
                             )
-                            rows.append(row)
-                            _print_progress(row)
                         else:
                             for variant in _variants(name, mode, args, device):
                                 with _settings(variant):
@@ -517,7 +484,62 @@ def main(argv=None) -> dict:
                         _print_progress(row)
                 del renderer
                 measure.free_memory(device)
+    return rows
 
+
+def _workload_record(wl, args) -> dict:
+    return {
+        "source": wl.source,
+        "path": wl.path,
+        "shape": list(wl.density.shape),
+        "spacing_mm": list(wl.spacing),
+        "affine_centred": wl.affine.tolist(),
+        "density": f"max(HU + 1000, 0) / 1000 * {MU_WATER} (mm^-1), float32, the same values for both renderers",
+        "geometry": {
+            "view": "AP",
+            "sdd_mm": args.sdd,
+            "source_to_centre_mm": args.sdr,
+            "fov_mm": args.fov,
+            "diffdrr": "DRR(subject, sdd, height=size, delx=fov/size, x0=y0=0, reverse_x_axis=True), AP reorient, "
+            "pose E = [R | t], pose 0: R = I, t = (0, sdr, 0)",
+            "warp_drr": "Detector(size, size, sdd, fov/size, fov/size), pose T_world_from_cam = E @ REORIENT_AP @ "
+            "diag(-1, -1, 1, 1)",
+            "jitter": {"deg": args.jitter_deg, "mm": args.jitter_mm, "seed": args.seed},
+        },
+    }
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
+    device = _finish_args(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out_path = Path(args.json) if args.json else run_record.REPO_ROOT / "runs" / f"drr_speed_{device.type}.json"
+    t_start = time.perf_counter()
+
+    (have_warp, warp_ver), (have_dd, dd_ver) = status = (warp_status(), diffdrr_status())
+    wl = load_workload(args)
+    machine = run_record.machine_info()
+    gpu = run_record.gpu_info(device)
+    versions = run_record.package_versions(["torch", "warp-lang", "numpy", "nibabel", "torchio", "diffdrr"])
+    versions["warp_drr"] = warp_ver if have_warp else None
+    versions["diffdrr_module"] = dd_ver if have_dd else None
+    git = run_record.git_info()
+    _print_context(device, gpu, machine, versions, git, wl, args, status)
+
+    bandwidth = None
+    if args.floor == "on" or (args.floor == "auto" and device.type == "cuda"):
+        bandwidth = measure.measure_copy_bandwidth(device, nbytes=(1 << 30) if device.type == "cuda" else (1 << 28))
+        print(
+            f"  copy bandwidth: {bandwidth['gbps']:.0f} GB/s (read + write, {run_record.fmt_bytes(bandwidth['bytes_per_copy'])}"
+            " buffers); floor of a batch of B DRRs = B x volume bytes / bandwidth"
+        )
+    sanity = []
+    if "warp_drr" in args.renderers and have_warp and "diffdrr" in args.renderers and have_dd and not args.no_sanity:
+        sanity = sanity_check(wl, args, device, args.methods)
+        _print_sanity(sanity)
+
+    rows = _grid_rows(args, wl, device, _renderer_list(args, have_warp, have_dd), bandwidth)
     comparisons = _pair(rows)
     table = _table(comparisons, device, floor=bandwidth is not None)
     print()
@@ -533,25 +555,7 @@ def main(argv=None) -> dict:
         "versions": versions,
         "git": git,
         "config": {k: v for k, v in vars(args).items()},
-        "workload": {
-            "source": wl.source,
-            "path": wl.path,
-            "shape": list(shape),
-            "spacing_mm": list(wl.spacing),
-            "affine_centred": wl.affine.tolist(),
-            "density": f"max(HU + 1000, 0) / 1000 * {MU_WATER} (mm^-1), float32, the same values for both renderers",
-            "geometry": {
-                "view": "AP",
-                "sdd_mm": args.sdd,
-                "source_to_centre_mm": args.sdr,
-                "fov_mm": args.fov,
-                "diffdrr": "DRR(subject, sdd, height=size, delx=fov/size, x0=y0=0, reverse_x_axis=True), AP reorient, "
-                "pose E = [R | t], pose 0: R = I, t = (0, sdr, 0)",
-                "warp_drr": "Detector(size, size, sdd, fov/size, fov/size), pose T_world_from_cam = E @ REORIENT_AP @ "
-                "diag(-1, -1, 1, 1)",
-                "jitter": {"deg": args.jitter_deg, "mm": args.jitter_mm, "seed": args.seed},
-            },
-        },
+        "workload": _workload_record(wl, args),
         "bandwidth": bandwidth,
         "diffdrr": {"available": have_dd, "detail": dd_ver},
         "warp_drr": {"available": have_warp, "detail": warp_ver},
