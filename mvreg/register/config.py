@@ -212,6 +212,15 @@ class RegisterConfig:
 #: after a global stage of 64 candidates × 3 rounds (4°, 30 mm, scored at half the image size): on 12 views at 64²
 #: (2-core CPU) views over 10 mm 17 % against ``robust``'s 25 %, worst view 54 against 336 mm, a median of 1.94
 #: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md).
+_ROBUST_LOCAL: dict[str, Any] = {  # the local stage that ``robust`` and ``global`` share
+    "similarity": "mncc",
+    "scales": (4, 2, 1),
+    "schedule": "step",
+    "lr_rot": 1.75e-3,
+    "lr_trans": 1.75,
+    "return_best": True,
+    "fit_bone": True,
+}
 REGISTER_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "diffpose": {
@@ -222,25 +231,13 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "weighting": "equal",
     },
     "robust": {
-        "similarity": "mncc",
-        "scales": (4, 2, 1),
-        "schedule": "step",
-        "lr_rot": 1.75e-3,
-        "lr_trans": 1.75,
-        "return_best": True,
-        "fit_bone": True,
+        **_ROBUST_LOCAL,
         "restarts": 3,
         "restart_rot_deg": 5.0,
         "restart_trans_mm": 25.0,
     },
     "global": {
-        "similarity": "mncc",
-        "scales": (4, 2, 1),
-        "schedule": "step",
-        "lr_rot": 1.75e-3,
-        "lr_trans": 1.75,
-        "return_best": True,
-        "fit_bone": True,
+        **_ROBUST_LOCAL,
         "global_candidates": 64,
         "global_keep": 1,
         "global_rot_deg": 4.0,
