@@ -168,6 +168,7 @@ class Context:
     chunks: list = field(default_factory=list)  # drr_speed chunks to run (empty: all)
     quick: bool = False  # a short window: the targeted rows only, fewer repeats
     volume: str | None = None  # train_eval's CT (NIfTI etc.; None: the built-in phantom)
+    train_rate: float | None = None  # optimisation steps/s of a cross-view run, when not measured by train_speed
     landmarks: str | None = None  # its landmarks file
     results: dict = field(default_factory=dict)  # step name -> its record (later steps read earlier ones)
 
@@ -371,7 +372,7 @@ def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
             if ms:
                 r = 1e3 / ms
                 rate = r if rate is None else max(rate, r)
-    rate = rate or 5.0
+    rate = rate or ctx.train_rate or 5.0
     # setup (256³ phantom, kernel cache), validations and checkpoints take roughly a third of a short window
     steps = int(max(100, min(25_000, rate * seconds * 0.6)))
     return steps, max(10, min(1000, steps // 10))
@@ -725,6 +726,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "the built-in phantom, e.g. DiffDRR's chest CT")
     p.add_argument("--landmarks", default=None,
                    help="landmarks of --volume for the 3D mTRE, e.g. benchmarks/data/diffdrr_chest_landmarks.csv")
+    p.add_argument("--train-rate", type=float, default=None,
+                   help="train_eval's training speed in optimisation steps/s (cross-view, 256², 8 pairs per step) "
+                   "when this campaign does not run train_speed, e.g. the rate an earlier run measured on the "
+                   "same card (default: train_speed's row, else 5)")
     p.add_argument("--commit", default=None,
                    help="the commit measured, recorded where the checkout has no git metadata (a copied tree)")
     p.add_argument("--rehearsal", action="store_true",
@@ -746,7 +751,9 @@ def main(argv=None) -> int:
     ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs,
                   tests=[t.strip() for t in args.tests.split(",") if t.strip()],
                   chunks=[c.strip() for c in args.chunks.split(",") if c.strip()], quick=args.quick,
-                  volume=args.volume, landmarks=args.landmarks)
+                  volume=args.volume, landmarks=args.landmarks, train_rate=args.train_rate)
+    if args.train_rate is not None and not (math.isfinite(args.train_rate) and args.train_rate > 0):
+        raise SystemExit("--train-rate must be a positive number of steps per second")
     if args.landmarks and not args.volume:
         raise SystemExit("--landmarks needs --volume (the built-in phantom has its own landmarks)")
     for path in (args.volume, args.landmarks):

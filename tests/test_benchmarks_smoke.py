@@ -407,3 +407,13 @@ def test_pipeline_distribution_statistics():
     assert d["n"] == 4 and d["median"] == pytest.approx(1.25) and d["mean"] == pytest.approx(5.675)
     assert d["under_1mm_pct"] == 50 and d["over_10mm_pct"] == 25
     assert d["p90"] == pytest.approx(14.6)  # linear between the order statistics
+
+
+def test_campaign_train_plan_uses_the_measured_rate_else_the_given_one(campaign, tmp_path):
+    ctx = campaign.Context(device="cuda", rehearsal=False, work=tmp_path, python=sys.executable, pairs=2)
+    assert campaign._train_plan(ctx, 100.0) == (300, 30)  # no rate known: 5 steps/s
+    ctx.train_rate = 60.0
+    assert campaign._train_plan(ctx, 100.0) == (3600, 360)
+    ctx.results["train_speed"] = {"records": [{"rows": [{"loss": "cross-view", "median_ms": 10.0}]}]}
+    assert campaign._train_plan(ctx, 100.0) == (6000, 600)  # a measurement beats the given rate
+    assert campaign._train_plan(ctx, 1e6)[0] == 25_000  # never beyond the paper's schedule
