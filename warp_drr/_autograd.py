@@ -599,9 +599,14 @@ class RenderFunction(torch.autograd.Function):
 
 
 def _pose_grad_from_jacobian(grad_out: torch.Tensor, jac: torch.Tensor, batch: int) -> torch.Tensor:
-    """``dL/dT`` ``(B, 4, 4)`` from ``dL/dI`` ``(B*H*W,)`` and the stored ``dI/dT[:3, :4]`` ``(B*H*W, 12)``."""
-    g = grad_out.to(jac.dtype).reshape(batch, 1, -1)
-    top = torch.bmm(g, jac.view(batch, -1, 12)).view(batch, 3, 4)
+    """``dL/dT`` ``(B, 4, 4)`` from ``dL/dI`` ``(B*H*W,)`` and the stored ``dI/dT[:3, :4]`` ``(B*H*W, 12)``.
+
+    The sum over a pose's pixels is accumulated in float64 whatever the rays' dtype: near an optimum its terms
+    cancel, and a float32 sum's rounding would then depend on how the reduction is split, which on a GPU
+    depends on the batch size (a batched matmul picks its kernel by shape), so a pose's gradient would change
+    with the other poses rendered beside it. In float64 that rounding stays below the float32 result's."""
+    g = grad_out.to(jac.dtype).reshape(batch, -1, 1)
+    top = (g * jac.view(batch, -1, 12)).sum(1, dtype=torch.float64).to(jac.dtype).view(batch, 3, 4)
     return torch.nn.functional.pad(top, (0, 0, 0, 1))  # the bottom row [0, 0, 0, 1] is not differentiated
 
 
@@ -662,6 +667,8 @@ def _pose_grad(grads: dict, poses: torch.Tensor, intrinsics: torch.Tensor, plan:
     d_tgt = grads["tgt"].view(batch, -1, 3)
     points = camera_points(intrinsics, plan.height, plan.width, plan.sdd)  # (1|B, HW, 3)
     d_pose = torch.zeros_like(poses)
-    d_pose[:, :3, :3] = d_tgt.transpose(1, 2) @ points.expand(batch, -1, -1)
-    d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1)
+    # sums over the pixels in float64, as in _pose_grad_from_jacobian (the same gradient whatever the batch)
+    outer = d_tgt[..., :, None] * points.expand(batch, -1, -1)[..., None, :]  # (B, HW, 3, 3)
+    d_pose[:, :3, :3] = outer.sum(1, dtype=torch.float64).to(poses.dtype)
+    d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1, dtype=torch.float64).to(poses.dtype)
     return d_pose

@@ -1,10 +1,21 @@
 """The image similarity registration ascends: z-scored NCC, DiffPose's multiscale NCC, gradient correlation,
-and the per-view weights."""
+and the per-view weights.
+
+Every similarity is evaluated in float64 from the (float32) renders, and returns the renders' dtype. Float32 is
+not enough here: the windowed NCC divides by window variances down to ``eps = 1e-5`` of the image variance, so in
+near-flat windows (an X-ray's background) float32 rounding of the window statistics reaches the gradient
+magnified ~10⁵ times (about 1 % of the gradient's norm on a 32² phantom pair), and the optimiser's result then
+hangs on summation order: a pair registered in a batch of 32 on a GPU, whose reductions are split by batch size,
+would not end where it ends alone. In float64 both effects are below float32's own rounding.
+"""
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+
+_F64 = torch.float64
 
 
 def _zscore(x: torch.Tensor, eps: float = 1e-8, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -52,17 +63,17 @@ def similarity_target(
             raise ValueError(f"mask must be {tuple(target.shape[-2:])}, got {tuple(mask.shape)}")
         if not bool(mask.any()):
             raise ValueError("the similarity mask keeps no pixel")
-        m = mask.to(device=target.device, dtype=torch.float32)[None, None]
-    zt = _zscore(target.float(), mask=m)
+        m = mask.to(device=target.device, dtype=_F64)[None, None]
+    zt = _zscore(target.to(_F64), mask=m)
     count = float(m.sum()) if m is not None else float(target.shape[-1] * target.shape[-2])
     if kind == "ncc":
 
         def sim(moving: torch.Tensor) -> torch.Tensor:
-            return (_zscore(moving, mask=m) * zt).flatten(1).sum(1) / count
+            return ((_zscore(moving.to(_F64), mask=m) * zt).flatten(1).sum(1) / count).to(moving.dtype)
 
         return sim
     if kind == "gc":
-        return _gradient_correlation(target.float(), m)
+        return _gradient_correlation(target.to(_F64), m)
     if kind != "mncc":
         raise ValueError(f"similarity must be 'ncc', 'mncc' or 'gc', got {kind!r}")
     p = int(patch_size)
@@ -79,13 +90,13 @@ def similarity_target(
     vt = (box(zt * zt) - mt * mt).clamp_min(0)
     w = float(patch_weight)
     # windows wholly inside the mask (all of them without one)
-    inside = None if m is None else (box(m) > 1 - 1e-6).float()
+    inside = None if m is None else (box(m) > 1 - 1e-6).to(_F64)
     n_windows = float(inside.sum()) if inside is not None else float(mt.shape[-1] * mt.shape[-2])
     if n_windows == 0:
         raise ValueError(f"no {p}x{p} window fits inside the similarity mask")
 
     def sim(moving: torch.Tensor) -> torch.Tensor:
-        zm = _zscore(moving, mask=m)
+        zm = _zscore(moving.to(_F64), mask=m)
         glob = (zm * zt).flatten(1).sum(1) / count
         mm = box(zm)
         vm = (box(zm * zm) - mm * mm).clamp_min(0)
@@ -93,7 +104,7 @@ def similarity_target(
         local = cov / torch.sqrt((vm + eps) * (vt + eps))
         if inside is not None:
             local = local * inside
-        return (1 - w) * glob + w * local.flatten(1).sum(1) / n_windows
+        return ((1 - w) * glob + w * local.flatten(1).sum(1) / n_windows).to(moving.dtype)
 
     return sim
 
@@ -107,11 +118,12 @@ def bone_fit(target: torch.Tensor, mask: torch.Tensor | None = None, bounds=(0.2
     ``rest + factor · bone`` (for ``α > 0``); clamped to ``bounds``, and 1 where the fit is degenerate (no bone in
     the view, ``α ≤ 0``). It is computed without gradient: at an interior optimum the similarity's derivative
     with respect to it is zero (envelope theorem), so the pose gradient through the two channels is exact.
+    The fit's sums are float64 (as the similarities, module docstring); the image keeps the channels' dtype.
     """
     lo, hi = (float(b) for b in bounds)
     w = None
     if mask is not None:
-        w = mask.to(device=target.device, dtype=torch.float32)[None, None]
+        w = mask.to(device=target.device, dtype=_F64)[None, None]
     n = float(w.sum()) if w is not None else float(target.shape[-1] * target.shape[-2])
 
     def centred(x):
@@ -119,7 +131,7 @@ def bone_fit(target: torch.Tensor, mask: torch.Tensor | None = None, bounds=(0.2
         mu = xw.flatten(1).sum(1).view(-1, 1, 1, 1) / n
         return (x - mu) if w is None else (x - mu) * w
 
-    tc = centred(target.float())
+    tc = centred(target.to(_F64))
 
     def dot(a, b):
         return (a * b).flatten(1).sum(1)
@@ -127,7 +139,7 @@ def bone_fit(target: torch.Tensor, mask: torch.Tensor | None = None, bounds=(0.2
     def combine(channels: torch.Tensor):
         rest, bone = channels[:, :1], channels[:, 1:2]
         with torch.no_grad():
-            rc, bc = centred(rest.float()), centred(bone.float())
+            rc, bc = centred(rest.to(_F64)), centred(bone.to(_F64))
             grr, gbb, grb = dot(rc, rc), dot(bc, bc), dot(rc, bc)
             cr, cb = dot(tc, rc), dot(tc, bc)
             det = grr * gbb - grb * grb
@@ -135,8 +147,8 @@ def bone_fit(target: torch.Tensor, mask: torch.Tensor | None = None, bounds=(0.2
             beta = grr * cb - grb * cr
             ok = (det > 1e-12 * grr * gbb) & (alpha * det.sign() > 0) & (gbb > 0)
             factor = torch.where(ok, beta / alpha.where(ok, torch.ones_like(alpha)), torch.ones_like(alpha))
-            factor = factor.nan_to_num(1.0).clamp(lo, hi)
-        return rest + factor.to(bone.dtype).view(-1, 1, 1, 1) * bone, factor
+            factor = factor.nan_to_num(1.0).clamp(lo, hi).to(bone.dtype)
+        return rest + factor.view(-1, 1, 1, 1) * bone, factor
 
     return combine
 
@@ -161,7 +173,7 @@ def _gradient_correlation(target: torch.Tensor, m: torch.Tensor | None):
             f"gradient correlation needs images of at least 3x3 pixels, got {tuple(target.shape[-2:])}"
         )
     # pixels whose whole 3 × 3 stencil is inside the mask
-    inner = None if m is None else (F.avg_pool2d(m, 3, stride=1) > 1 - 1e-6).float()
+    inner = None if m is None else (F.avg_pool2d(m, 3, stride=1) > 1 - 1e-6).to(_F64)
     if inner is not None and not bool(inner.any()):
         raise ValueError("no 3x3 neighbourhood fits inside the similarity mask")
     count = (
@@ -175,7 +187,7 @@ def _gradient_correlation(target: torch.Tensor, m: torch.Tensor | None):
     zt = z(target)
 
     def sim(moving: torch.Tensor) -> torch.Tensor:
-        return (z(moving) * zt).flatten(1).sum(1).view(-1, 2).mean(1) / count
+        return ((z(moving.to(_F64)) * zt).flatten(1).sum(1).view(-1, 2).mean(1) / count).to(moving.dtype)
 
     return sim
 

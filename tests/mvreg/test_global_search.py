@@ -14,8 +14,9 @@ from mvreg.sampling import volume_center
 
 from .test_register import _clean_problem
 
-# The local stage: multiscale NCC (5 px windows at 32²), StepLR, the best iterate, 60 iterations.
-LOCAL = dict(iterations=60, similarity="mncc", patch_size=5, lr_rot=3e-3, lr_trans=3.0, schedule="step",
+# The local stage: multiscale NCC (5 px windows at 32²), StepLR, the best iterate, 90 iterations (at 60 a
+# recovered view is still between 0.3 and 3.5 mm, by rounding: a float64 sum for a float32 one moves it).
+LOCAL = dict(iterations=90, similarity="mncc", patch_size=5, lr_rot=3e-3, lr_trans=3.0, schedule="step",
              return_best=True)  # fmt: skip
 GLOBAL = dict(global_candidates=32, global_keep=3, global_rounds=3, global_rot_deg=8.0, global_trans_mm=40.0,
               global_scale=2)  # fmt: skip
@@ -57,7 +58,7 @@ def test_global_stage_recovers_a_start_the_local_stage_alone_cannot(far):
     torch.testing.assert_close(gs["chosen"], gs["similarity"].argmax(0))
     torch.testing.assert_close(res.similarity, gs["similarity"].amax(0))
     assert gs["candidates"] == 32 + 2 * 3 * 32
-    assert res.iterations == [3 * 60] and res.time_s > gs["time_s"] > 0
+    assert res.iterations == [3 * LOCAL["iterations"]] and res.time_s > gs["time_s"] > 0
     doc = res.group_json(0)
     assert doc["views"][1]["global_search"]["chosen_track"] == int(gs["chosen"][0, 1])
     json.dumps(doc)

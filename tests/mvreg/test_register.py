@@ -252,7 +252,9 @@ def test_joint_modes(fixed):
         scene.detector,
         targets,
         pm,
-        R.RegisterConfig(iterations=100, schedule="step", mode="joint"),
+        # 200 iterations: at 100 the error is still in Adam's noisy phase, where a rounding change anywhere
+        # (a float64 sum for a float32 one) moves one problem's result between 0.01 and 1.2 mm
+        R.RegisterConfig(iterations=200, schedule="step", mode="joint"),
     )
     after = M.mtre_3d(T, res.T_world_from_cam, scene.points)
     assert (after < 0.3 * M.mtre_3d(T, pm.initial_poses(), scene.points)).all()

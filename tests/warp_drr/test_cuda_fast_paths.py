@@ -84,13 +84,23 @@ def test_pixel_tiles_give_the_row_mapping_results(tile, method):
 @needs_warp_cpu
 @pytest.mark.parametrize("dtype", [d for d in (torch.float16, torch.bfloat16) if d in _checks.VOLUME_DTYPES])
 def test_16_bit_storage_cuda_equals_cpu(dtype):
+    """16-bit storage read the same on both devices: float64 rays agree to float64 rounding, images and
+    gradients; float32 rays agree in the images.
+
+    The float32 pose gradient is not compared: these poses look along the volume's axes, so rays pass within
+    float32 rounding of voxel edges, where a line integral's derivative jumps (its chord lengths have kinks),
+    and each device's rounding picks its own side. The CPU alone shows it: its float32 and float64 gradients
+    differ there by up to 2e-3 of the largest entry."""
     vol = smooth_volume((20, 24, 18)).float().to(dtype)
-    T = _poses("cpu")
-    w = torch.rand(T.shape[0], 1, 37, 29)
+    T = _poses("cpu", torch.float64)
+    w = torch.rand(T.shape[0], 1, 37, 29, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     img_cpu, g_cpu = _render_grad(_drr(vol), T, w)
     img_gpu, g_gpu = _render_grad(_drr(vol).cuda(), T.cuda(), w.cuda())
-    torch.testing.assert_close(img_gpu.cpu(), img_cpu, rtol=1e-5, atol=1e-5 * float(img_cpu.abs().max()))
-    torch.testing.assert_close(g_gpu.cpu(), g_cpu, rtol=1e-4, atol=1e-4 * float(g_cpu.abs().max()))
+    torch.testing.assert_close(img_gpu.cpu(), img_cpu, rtol=1e-10, atol=1e-10 * float(img_cpu.abs().max()))
+    torch.testing.assert_close(g_gpu.cpu(), g_cpu, rtol=1e-9, atol=1e-9 * float(g_cpu.abs().max()))
+    img32_cpu = _drr(vol)(T.float())
+    img32_gpu = _drr(vol).cuda()(T.float().cuda())
+    torch.testing.assert_close(img32_gpu.cpu(), img32_cpu, rtol=1e-5, atol=1e-5 * float(img32_cpu.abs().max()))
 
 
 def test_jacobian_backward_inside_a_cuda_graph_with_new_poses():
