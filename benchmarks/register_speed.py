@@ -70,6 +70,7 @@ def bench(
     repeats: int,
     method: str,
     engine: str,
+    seed: int = 0,
 ) -> dict:
     """One configuration: ``warmup`` + ``repeats`` registrations; one result row."""
     cfg = C.preset("cpu")
@@ -81,7 +82,7 @@ def bench(
     t0 = time.perf_counter()
     scene = build_scene_from_config(cfg, device)
     setup_scene_s = time.perf_counter() - t0
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator().manual_seed(seed)
     eps = sample_twists(groups, views, cfg.sampling.distribution(), generator=gen, dtype=torch.float64)
     T = scene.poses(eps.to(device)).cpu()
     reg_cfg = RegisterConfig(
@@ -220,6 +221,7 @@ def main(argv=None) -> int:
     p.add_argument("--method", default="siddon", choices=("siddon", "trilinear"), help="renderer")
     p.add_argument("--warmup", type=int, default=1, help="untimed registrations first")
     p.add_argument("--repeats", type=int, default=5, help="timed registrations")
+    p.add_argument("--seed", type=int, default=0, help="seed of the poses and the starts")
     p.add_argument("--json", default=None, help="JSON output (default runs/register_speed_<device>.json)")
     args = p.parse_args(argv)
     device = measure.resolve_device(args.device)
@@ -264,6 +266,7 @@ def main(argv=None) -> int:
                             repeats=args.repeats,
                             method=args.method,
                             engine=engine,
+                            seed=args.seed,
                         )
                     )
                     measure.free_memory(device)
