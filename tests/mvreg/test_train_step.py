@@ -159,12 +159,17 @@ def test_optimizer_state_crosses_step_modes():
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("single_view", [False, True], ids=["cross", "single"])
-def test_graph_steps_equal_eager_steps_on_cuda(single_view):
-    """Three warm-up steps, the capture and three replays give the eager run's losses and weights."""
-    torch.backends.cudnn.benchmark = False  # one convolution algorithm for both runs
+def test_graph_steps_equal_eager_steps_on_cuda(single_view, monkeypatch):
+    """Three warm-up steps, the capture and three replays give the eager run's losses and weights.
+
+    cuDNN's deterministic algorithms on: its default ones may accumulate weight gradients with atomics, and on
+    ResNet18 with 2-4 images per batch the run-to-run differences that leaves grow over seven steps, so a
+    graph-vs-eager comparison would not say which is wrong. Two eager runs come first to show they agree."""
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)  # one convolution algorithm for every run
+    monkeypatch.setattr(torch.backends.cudnn, "deterministic", True)
     cfg = _cfg("cuda", views=1 if single_view else 2, single_view=single_view)
     runs = {}
-    for mode in ("eager", "graph"):
+    for name, mode in (("eager", "eager"), ("eager again", "eager"), ("graph", "graph")):
         scene, dist, model, opt, sched, weights = _setup(cfg, "cuda", capturable=True)
         lines = []
         step = TrainStep(model, scene, opt, sched, cfg, dist, weights, mode=mode, say=lines.append)
@@ -174,15 +179,17 @@ def test_graph_steps_equal_eager_steps_on_cuda(single_view):
             logs.append(step.read_log())
         if mode == "graph":
             assert step.captured and step.fallback is None, lines
-        runs[mode] = (logs, [p.detach().clone() for p in model.parameters()], sched.get_last_lr())
-    (le, pe, lre), (lg, pg, lrg) = runs["eager"], runs["graph"]
-    assert lre == lrg
-    for a, b in zip(le, lg):
-        assert b["nonfinite"] == 0
-        for k in a:
-            assert b[k] == pytest.approx(a[k], rel=1e-4, abs=1e-6), k
-    for a, b in zip(pe, pg):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+        runs[name] = (logs, [p.detach().clone() for p in model.parameters()], sched.get_last_lr())
+    le, pe, lre = runs["eager"]
+    for name in ("eager again", "graph"):
+        lg, pg, lrg = runs[name]
+        assert lre == lrg
+        for i, (a, b) in enumerate(zip(le, lg)):
+            assert b["nonfinite"] == 0
+            for k in a:
+                assert b[k] == pytest.approx(a[k], rel=1e-4, abs=1e-6), (name, i, k)
+        for a, b in zip(pe, pg):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=lambda m: f"{name}: {m}")
 
 
 @pytest.mark.cuda
