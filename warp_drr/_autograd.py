@@ -604,9 +604,10 @@ def _pose_grad_from_jacobian(grad_out: torch.Tensor, jac: torch.Tensor, batch: i
     The sum over a pose's pixels is accumulated in float64 whatever the rays' dtype: near an optimum its terms
     cancel, and a float32 sum's rounding would then depend on how the reduction is split, which on a GPU
     depends on the batch size (a batched matmul picks its kernel by shape), so a pose's gradient would change
-    with the other poses rendered beside it. In float64 that rounding stays below the float32 result's."""
-    g = grad_out.to(jac.dtype).reshape(batch, -1, 1)
-    top = (g * jac.view(batch, -1, 12)).sum(1, dtype=torch.float64).to(jac.dtype).view(batch, 3, 4)
+    with the other poses rendered beside it. Accumulated in float64, that rounding is ~10⁹ times smaller; the
+    float64 copy of a float32 Jacobian is transient (twice its bytes, during the backward)."""
+    g = grad_out.to(torch.float64).reshape(batch, 1, -1)
+    top = torch.bmm(g, jac.view(batch, -1, 12).to(torch.float64)).to(jac.dtype).view(batch, 3, 4)
     return torch.nn.functional.pad(top, (0, 0, 0, 1))  # the bottom row [0, 0, 0, 1] is not differentiated
 
 
@@ -668,7 +669,7 @@ def _pose_grad(grads: dict, poses: torch.Tensor, intrinsics: torch.Tensor, plan:
     points = camera_points(intrinsics, plan.height, plan.width, plan.sdd)  # (1|B, HW, 3)
     d_pose = torch.zeros_like(poses)
     # sums over the pixels in float64, as in _pose_grad_from_jacobian (the same gradient whatever the batch)
-    outer = d_tgt[..., :, None] * points.expand(batch, -1, -1)[..., None, :]  # (B, HW, 3, 3)
-    d_pose[:, :3, :3] = outer.sum(1, dtype=torch.float64).to(poses.dtype)
-    d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1, dtype=torch.float64).to(poses.dtype)
+    f64 = torch.float64
+    d_pose[:, :3, :3] = (d_tgt.transpose(1, 2).to(f64) @ points.expand(batch, -1, -1).to(f64)).to(poses.dtype)
+    d_pose[:, :3, 3] = (d_src + d_tgt).sum(dim=1, dtype=f64).to(poses.dtype)
     return d_pose
