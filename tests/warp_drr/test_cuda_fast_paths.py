@@ -90,7 +90,7 @@ def test_16_bit_storage_cuda_equals_cpu(dtype):
     The float32 pose gradient is not compared: these poses look along the volume's axes, so rays pass within
     float32 rounding of voxel edges, where a line integral's derivative jumps (its chord lengths have kinks),
     and each device's rounding picks its own side. The CPU alone shows it: its float32 and float64 gradients
-    differ there by up to 2e-3 of the largest entry."""
+    differ there by up to 1.6e-3 of the largest entry."""
     vol = smooth_volume((20, 24, 18)).float().to(dtype)
     T = _poses("cpu", torch.float64)
     w = torch.rand(T.shape[0], 1, 37, 29, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
