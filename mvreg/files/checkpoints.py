@@ -18,17 +18,23 @@ CHECKPOINT_FORMAT = "mvreg-train-checkpoint-v1"
 MODEL_FORMAT = "mvreg-pose-regressor-v1"
 
 
-def load_training_state(path: Path) -> dict[str, Any]:
-    """The raw ``last.pt`` dict of a training run, to resume it (``mvreg.train --resume``)."""
+def _read(path: Path, formats: tuple, missing: str, not_ours: str) -> dict[str, Any]:
+    """``torch.load`` of a checkpoint dict whose ``"format"`` is one of ``formats``; clear errors otherwise."""
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint to resume from not found: {path}")
+        raise FileNotFoundError(f"{missing}: {path}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:
         raise ValueError(f"could not read checkpoint {path}: {exc}") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not an mvreg training checkpoint (format {CHECKPOINT_FORMAT})")
+    if not isinstance(ckpt, dict) or ckpt.get("format") not in formats:
+        raise ValueError(f"{path} is not {not_ours}")
     return ckpt
+
+
+def load_training_state(path: Path) -> dict[str, Any]:
+    """The raw ``last.pt`` dict of a training run, to resume it (``mvreg.train --resume``)."""
+    return _read(path, (CHECKPOINT_FORMAT,), "checkpoint to resume from not found",
+                 f"an mvreg training checkpoint (format {CHECKPOINT_FORMAT})")
 
 
 def load_checkpoint(path, *, volume=None, landmarks=None, mask=None, resolve: bool = True) -> dict[str, Any]:
@@ -48,14 +54,8 @@ def load_checkpoint(path, *, volume=None, landmarks=None, mask=None, resolve: bo
     from .. import training_config as C
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"could not read checkpoint {path}: {exc}") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") not in (MODEL_FORMAT, CHECKPOINT_FORMAT):
-        raise ValueError(f"{path} is not an mvreg.train checkpoint ({MODEL_FORMAT} or {CHECKPOINT_FORMAT})")
+    ckpt = _read(path, (MODEL_FORMAT, CHECKPOINT_FORMAT), "checkpoint not found",
+                 f"an mvreg.train checkpoint ({MODEL_FORMAT} or {CHECKPOINT_FORMAT})")
     for key in ("config", "model", "reference"):
         if key not in ckpt:
             raise ValueError(f"{path}: checkpoint lacks '{key}'")
