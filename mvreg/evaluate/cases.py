@@ -111,7 +111,7 @@ def _fine(
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.fit_bone else None
-    outs, status, sims, times, iters, engines = [], [], [], [], [], []
+    outs, status, sims, times, iters, engines, starts = [], [], [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
         twists = None
@@ -119,8 +119,13 @@ def _fine(
             if case.eps_true is None:
                 raise ValueError("--mode joint needs known twists between the views (simulated temporal pairs)")
             twists = case.eps_true[sl]
-        pm = PoseModel.for_scene(scene, T0[sl], mode=reg_cfg.mode, fixed=case.fixed, twists=twists,
-                                 eps_hat=None if eps_hat is None else eps_hat[sl])
+        T0_sl, eps_sl = T0[sl], None if eps_hat is None else eps_hat[sl]
+        if eps_sl is not None and reg_cfg.hypotheses == "cross":
+            eps_sl, picked = _cross_view_starts(case, sl, eps_sl, reg_cfg, volume, bone, method)
+            T0_sl = scene.poses(eps_sl.to(scene.device)).cpu().double()
+            starts += picked
+        pm = PoseModel.for_scene(scene, T0_sl, mode=reg_cfg.mode, fixed=case.fixed, twists=twists,
+                                 eps_hat=eps_sl)
         if progress is not None:
             progress.label = f"pairs {sl.start + 1}-{sl.stop} of {P}"
         res = register(
@@ -142,7 +147,41 @@ def _fine(
         times.append(res.time_s)
         iters += res.iterations
         engines.append(res.engine)
-    return torch.cat(outs), status, torch.cat(sims), times, iters, engines
+    return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None
+
+
+def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, volume, bone, method: str):
+    """``reg_cfg.hypotheses = "cross"``: the pairs ``sl``'s starts chosen among both views' estimates through the
+    views' relation (:func:`mvreg.register.hypotheses.choose_twists`). Returns the start twists ``(p, 2, 6)`` and,
+    per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or "mean"),
+    "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
+    from ..register.hypotheses import choose_twists, disagreement_mm, implied_twists
+    from ..register.scales import bone_labels
+
+    scene = case.scene
+    offsets = None
+    if not case.fixed:
+        if case.eps_true is None:
+            raise ValueError("--hypotheses cross needs the views' relation: a fixed rig or the temporal views' twists")
+        tw = case.eps_true[sl].double()
+        offsets = tw - tw[:, :1]  # the oracle twists between the views, as --mode joint uses them
+
+    def poses_of(e):
+        return scene.poses(e.to(scene.device)).cpu().double()
+
+    labels = bone_labels(bone, volume) if reg_cfg.fit_bone else None
+    choice = choose_twists(volume, scene.affine, case.detector, case.images[sl].to(scene.device), eps_hat,
+                           poses_of, reg_cfg, offsets=offsets, mode=reg_cfg.mode, method=method, labels=labels)
+    gap = disagreement_mm(poses_of(implied_twists(eps_hat, offsets)), scene.points.cpu())  # (p, 2, 2)
+    picked = [
+        [
+            {"start_hypothesis": "mean" if int(choice.chosen[p, i]) == 2 else int(choice.chosen[p, i]),
+             "disagreement_mm": float(gap[p, i, 1 - i])}
+            for i in range(2)
+        ]
+        for p in range(eps_hat.shape[0])
+    ]  # fmt: skip
+    return choice.eps_start, picked
 
 
 def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
@@ -175,7 +214,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         t0 = time.perf_counter()
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
-        T_fine, status, sims, times, iters, engines = _fine(
+        T_fine, status, sims, times, iters, engines, starts = _fine(
             case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress
         )
         wall = time.perf_counter() - t0
@@ -213,6 +252,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "iterations": iters[p],
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
+                        **(starts[p][i] if starts else {}),
                     }
                 )
         counted = int(case.counted.sum())

@@ -312,8 +312,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "pairs", None):
         return _run_batch(args)
     device, reg_cfg, ckpt, cfg, scene, t0 = _setup(args)
-    pair = _prepare(args, scene, ckpt, device, reg_cfg, cfg)
     volume = registration_volume(scene, reg_cfg)
+    pair = _prepare(args, scene, ckpt, device, reg_cfg, cfg, volume)
     setup_s = time.perf_counter() - t0
     res = _register(args, scene, pair.det, pair.images[:, None][None], pair.model, reg_cfg, cfg, volume, device)
     doc = _document(args, scene, ckpt, pair, res, 0, reg_cfg, device, setup_s)
@@ -364,9 +364,10 @@ def _setup(args):
     return device, reg_cfg, ckpt, cfg, scene, t0
 
 
-def _prepare(args, scene, ckpt, device, reg_cfg, cfg) -> argparse.Namespace:
+def _prepare(args, scene, ckpt, device, reg_cfg, cfg, volume) -> argparse.Namespace:
     """One pair (group of views): its images, detector, names, truth, recipe, initial poses, regressor twists
-    and :class:`PoseModel`."""
+    and :class:`PoseModel` (with ``--hypotheses cross``, the starts chosen among the views' estimates; ``volume``
+    is what the DRRs integrate)."""
     init_dicom = getattr(args, "init_from_dicom", False)
     raw, detector, names, truth, recipe = _load_views(args, scene, ckpt)
     images, det = recipe.apply(raw, detector)
@@ -395,11 +396,51 @@ def _prepare(args, scene, ckpt, device, reg_cfg, cfg) -> argparse.Namespace:
                 "--mode joint for temporal views needs their known twists (--twists JSON), or --fixed-views"
             )
         twists = read_twists(args.twists, N)[None]
+    if reg_cfg.hypotheses == "cross" and eps_hat is None:
+        raise ValueError("--hypotheses cross chooses among a regressor's estimates: give --checkpoint, not given poses")
+    hypotheses, eps_start = None, eps_hat
+    if eps_hat is not None and reg_cfg.hypotheses == "cross":
+        eps_start, hypotheses = _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume)
+        T0 = scene.poses((eps_start[None] if fixed else eps_start).to(device)).reshape(N, 4, 4).cpu().double()
     pm = PoseModel.for_scene(scene, T0[None], mode=reg_cfg.mode, fixed=fixed, twists=twists,
-                             eps_hat=None if eps_hat is None else eps_hat[None])
+                             eps_hat=None if eps_start is None else eps_start[None])
     return argparse.Namespace(
-        images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm, fixed=fixed
+        images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm, fixed=fixed,
+        hypotheses=hypotheses,
     )
+
+
+def _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume):
+    """``--hypotheses cross``: the views' start twists ``(N, 6)`` chosen among every view's estimate through the
+    views' relation (the fixed rig, or ``--twists``), and per view ``{"start_hypothesis", "scores",
+    "disagreement_mm"}`` for the result document."""
+    from .hypotheses import choose_twists, disagreement_mm, implied_twists
+    from .scales import bone_labels
+
+    N = eps_hat.shape[0]
+    offsets = None
+    if not fixed:
+        if args.twists is None:
+            raise ValueError(
+                "--hypotheses cross needs the views' relation: --fixed-views, or the temporal views' --twists JSON"
+            )
+        tw = read_twists(args.twists, N).double()
+        offsets = (tw - tw[:1])[None]
+
+    def poses_of(e):  # (1, N, J, 6) → (1, N, J, 4, 4)
+        return scene.poses(e.to(scene.device)).cpu().double()
+
+    labels = bone_labels(registration_bone(scene), volume) if reg_cfg.fit_bone else None
+    choice = choose_twists(volume, scene.affine, det, images[None, :, None].to(volume.device), eps_hat[None],
+                           poses_of, reg_cfg, offsets=offsets, mode=reg_cfg.mode, method=cfg.data.method,
+                           labels=labels)  # fmt: skip
+    gap = disagreement_mm(poses_of(implied_twists(eps_hat[None], offsets)), scene.points.cpu())[0]
+    info = [
+        {"start_hypothesis": "mean" if int(choice.chosen[0, i]) == N else int(choice.chosen[0, i]),
+         "scores": choice.score[0, i].tolist(), "disagreement_mm": gap[i].tolist()}
+        for i in range(N)
+    ]  # fmt: skip
+    return choice.eps_start[0], info
 
 
 def _register(args, scene, det, targets, model, reg_cfg, cfg, volume, device):
@@ -446,6 +487,9 @@ def _document(args, scene, ckpt, pair, res, g: int, reg_cfg, device, setup_s) ->
     if pair.eps_hat is not None:
         for i, v in enumerate(doc["views"]):
             v["twist_regressor"] = pair.eps_hat[i].tolist()
+    if getattr(pair, "hypotheses", None) is not None:
+        for v, h in zip(doc["views"], pair.hypotheses):
+            v["hypotheses"] = h
     if pair.truth is not None:
         before = _errors_json(pair.truth, res.T_initial[g], scene, pair.det)
         after = _errors_json(pair.truth, res.T_world_from_cam[g], scene, pair.det)
@@ -471,7 +515,8 @@ def _run_batch(args) -> dict[str, Any]:
     device, reg_cfg, ckpt, cfg, scene, t0 = _setup(first)  # physics defaults from the first pair's files
     for a in per_pair:
         a.drr_intensity, a.bone_multiplier = first.drr_intensity, first.bone_multiplier
-    pairs = [_prepare(a, scene, ckpt, device, reg_cfg, cfg) for a in per_pair]
+    volume = registration_volume(scene, reg_cfg)
+    pairs = [_prepare(a, scene, ckpt, device, reg_cfg, cfg, volume) for a in per_pair]
     shapes = {(tuple(p.images.shape), tuple(sorted(detector_dict(p.det).items()))) for p in pairs}
     if len(shapes) != 1:
         raise ValueError(
@@ -480,7 +525,6 @@ def _run_batch(args) -> dict[str, Any]:
         )
     targets = torch.stack([p.images[:, None] for p in pairs])
     model = PoseModel.batch([p.model for p in pairs])
-    volume = registration_volume(scene, reg_cfg)
     setup_s = time.perf_counter() - t0
     res = _register(first, scene, pairs[0].det, targets, model, reg_cfg, cfg, volume, device)
     docs = []

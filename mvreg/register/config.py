@@ -57,6 +57,11 @@ class RegisterConfig:
             regressor's error distribution).
         global_shrink, global_scale, global_seed: the spread's factor per round, the downsampling factor of the
             scoring render and the seed of the offsets.
+        hypotheses: ``"own"`` (the paper's): each view starts from its own estimate (joint: their mean);
+            ``"cross"``: each view (joint: each group) starts from the best-scoring of the cross-view hypotheses —
+            every view's estimate carried through the views' known relation, scored like the global stage at the
+            image size / ``global_scale`` (:mod:`mvreg.register.hypotheses`). Applies where a regressor gives the
+            estimates and the views' relation is known (a fixed rig, or the temporal views' twists).
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         max_move_mm: a view that did not fail is a ``"warning"`` when its pose moved the CT (the mean
             displacement of the corners of its central half) more than this from the initial pose (mm; 0: off).
@@ -108,6 +113,7 @@ class RegisterConfig:
     global_shrink: float = 0.5
     global_scale: int = 4
     global_seed: int = 0
+    hypotheses: str = "own"
     fail_drop: float = 0.0
     max_move_mm: float = 100.0
     min_field_fraction: float = 0.5
@@ -129,6 +135,7 @@ class RegisterConfig:
             "schedule": ("none", "step", "plateau"),
             "mode": ("independent", "joint"),
             "intensity": ("diffdrr", "mu"),
+            "hypotheses": ("own", "cross"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -252,6 +259,7 @@ PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
     "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
     "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",
+    "hypotheses",
 )  # fmt: skip
 
 

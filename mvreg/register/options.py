@@ -144,6 +144,13 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     )
     g.add_argument("--global-seed", type=int, default=d.global_seed, help="seed of the global stage's offsets")
     g.add_argument(
+        "--hypotheses",
+        choices=("own", "cross"),
+        help="where each view starts: own, its own regressor estimate (joint: the views' mean; paper); cross, the "
+        "best-scoring of every view's estimate carried through the views' known relation (fixed rig, or temporal "
+        "views' twists), scored at 1/--global-scale of the image size",
+    )
+    g.add_argument(
         "--max-move",
         type=float,
         default=d.max_move_mm,
