@@ -81,6 +81,11 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             else ""
         )
         + (", bone contrast fitted" if cfg.fit_bone else "")
+        + (
+            ", starts chosen among the cross-view hypotheses" + ("" if fixed else " (oracle twists)")
+            if cfg.hypotheses == "cross"
+            else ""
+        )
         + f", returns the {cfg.returned_iterate}"
     )
 

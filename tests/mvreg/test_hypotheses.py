@@ -172,3 +172,5 @@ def test_evaluate_records_each_views_start_hypothesis(tiny_models, tmp_path):
     fine = [r for r in json.loads((out / "results.json").read_text())["views"] if r["stage"] == "fine"]
     assert len(fine) == 4
     assert all(r["start_hypothesis"] in (0, 1) and r["disagreement_mm"] > 0 for r in fine)
+    assert "cross-view hypotheses (oracle twists)" in json.loads((out / "results.json").read_text())[
+        "registration_by_method"]["cross-view"]
