@@ -159,8 +159,12 @@ def choose_twists(
     score = score.nan_to_num(-math.inf)
     if mode == "joint":
         score = score.mean(1, keepdim=True).expand(G, N, J)
-    chosen = score.argmax(-1)  # the first of equal maxima: the view's own estimate before its partners'
+    chosen = score.argmax(-1)
     if mode == "joint":
         chosen = chosen[:, :1].expand(G, N)
+    else:  # a tie keeps the view's own estimate (the paper's start)
+        own = torch.arange(N).expand(G, N)
+        keep = score.gather(-1, own[..., None])[..., 0] >= score.gather(-1, chosen[..., None])[..., 0]
+        chosen = torch.where(keep, own, chosen)
     start = hyp.gather(2, chosen[:, :, None, None].expand(G, N, 1, 6))[:, :, 0]
     return HypothesisChoice(eps_start=start, chosen=chosen.clone(), score=score.clone())

@@ -90,6 +90,10 @@ def test_each_view_starts_from_the_estimate_that_scores_best(pair):
     assert before[0, 1] > 40 and before[1, 0] > 40, before
     assert after.max() < 8, after
     # deterministic, and a group scored in a batch chooses as it would alone
+    # consistent estimates (the truth) imply the same pose twice: the tie keeps each view's own estimate
+    tie = choose_twists(vol, scene.affine, scene.detector, targets, eps, scene.poses, cfg, offsets=d)
+    assert torch.equal(tie.score[..., 0], tie.score[..., 1])
+    assert tie.chosen.tolist() == [[0, 1], [0, 1]]
     again = choose_twists(vol, scene.affine, scene.detector, targets[1:], eps_hat[1:], scene.poses, cfg,
                           offsets=d[1:])  # fmt: skip
     assert torch.equal(again.chosen, choice.chosen[1:])
