@@ -167,7 +167,7 @@ def test_register_cli_records_the_hypotheses(sim_dir, tiny_models, tmp_path, cap
     assert "--checkpoint" in capsys.readouterr().err
 
 
-def test_evaluate_records_each_views_start_hypothesis(tiny_models, tmp_path):
+def test_evaluate_records_each_views_start_hypothesis(tiny_models, tmp_path, capsys):
     from mvreg import evaluate as E
 
     out = tmp_path / "ev"
@@ -176,5 +176,7 @@ def test_evaluate_records_each_views_start_hypothesis(tiny_models, tmp_path):
     fine = [r for r in json.loads((out / "results.json").read_text())["views"] if r["stage"] == "fine"]
     assert len(fine) == 4
     assert all(r["start_hypothesis"] in (0, 1) and r["disagreement_mm"] > 0 for r in fine)
+    assert E.main(["--init-noise", "3,15", "--pairs", "1", "--hypotheses", "cross", "--out", str(out)]) == 2
+    assert "--init-noise" in capsys.readouterr().err
     assert "cross-view hypotheses (oracle twists)" in json.loads((out / "results.json").read_text())[
         "registration_by_method"]["cross-view"]
