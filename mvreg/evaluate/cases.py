@@ -156,9 +156,9 @@ def _fine(
 
 
 def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, volume, bone, method: str):
-    """``reg_cfg.hypotheses = "cross"``: the pairs ``sl``'s starts chosen among both views' estimates through the
-    views' relation (:func:`mvreg.register.hypotheses.choose_twists`). Returns the start twists ``(p, 2, 6)`` and,
-    per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or "mean"),
+    """``reg_cfg.hypotheses = "cross"``: the pairs ``sl``'s starts chosen among both views' estimates through
+    the views' relation (:func:`mvreg.register.hypotheses.choose_twists`). Returns the start twists ``(p, 2, 6)``
+    and, per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or "mean"),
     "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
     from ..register.hypotheses import choose_twists, disagreement_mm, implied_twists
     from ..register.scales import bone_labels
@@ -167,7 +167,9 @@ def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, 
     offsets = None
     if not case.fixed:
         if case.eps_true is None:
-            raise ValueError("--hypotheses cross needs the views' relation: a fixed rig or the temporal views' twists")
+            raise ValueError(
+                "--hypotheses cross needs the views' relation: a fixed rig or the temporal views' twists"
+            )
         tw = case.eps_true[sl].double()
         offsets = tw - tw[:, :1]  # the oracle twists between the views, as --mode joint uses them
 
@@ -176,7 +178,8 @@ def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, 
 
     labels = bone_labels(bone, volume) if reg_cfg.fit_bone else None
     choice = choose_twists(volume, scene.affine, case.detector, case.images[sl].to(scene.device), eps_hat,
-                           poses_of, reg_cfg, offsets=offsets, mode=reg_cfg.mode, method=method, labels=labels)
+                           poses_of, reg_cfg, offsets=offsets, mode=reg_cfg.mode, method=method,
+                           labels=labels)  # fmt: skip
     gap = disagreement_mm(poses_of(implied_twists(eps_hat, offsets)), scene.points.cpu())  # (p, 2, 2)
     picked = [
         [

@@ -379,7 +379,9 @@ def run(args) -> dict[str, Any]:
         args.border = 0.0 if (args.deepfluoro or args.clean) else float(args.collimation or 0.0)
     reg_cfg = register_config_from_args(args)
     if reg_cfg.hypotheses == "cross" and args.init_noise is not None:
-        raise ValueError("--hypotheses cross chooses among a regressor's estimates; --init-noise starts have none")
+        raise ValueError(
+            "--hypotheses cross chooses among a regressor's estimates; --init-noise starts have none"
+        )
     t0 = time.perf_counter()
     cases = _cases(args, device)
     records = []

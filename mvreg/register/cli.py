@@ -366,8 +366,8 @@ def _setup(args):
 
 def _prepare(args, scene, ckpt, device, reg_cfg, cfg, volume) -> argparse.Namespace:
     """One pair (group of views): its images, detector, names, truth, recipe, initial poses, regressor twists
-    and :class:`PoseModel` (with ``--hypotheses cross``, the starts chosen among the views' estimates; ``volume``
-    is what the DRRs integrate)."""
+    and :class:`PoseModel` (with ``--hypotheses cross``, the starts chosen among the views' estimates;
+    ``volume`` is what the DRRs integrate)."""
     init_dicom = getattr(args, "init_from_dicom", False)
     raw, detector, names, truth, recipe = _load_views(args, scene, ckpt)
     images, det = recipe.apply(raw, detector)
@@ -397,22 +397,26 @@ def _prepare(args, scene, ckpt, device, reg_cfg, cfg, volume) -> argparse.Namesp
             )
         twists = read_twists(args.twists, N)[None]
     if reg_cfg.hypotheses == "cross" and eps_hat is None:
-        raise ValueError("--hypotheses cross chooses among a regressor's estimates: give --checkpoint, not given poses")
+        raise ValueError(
+            "--hypotheses cross chooses among a regressor's estimates: give --checkpoint, not given poses"
+        )
     hypotheses, eps_start = None, eps_hat
     if eps_hat is not None and reg_cfg.hypotheses == "cross":
-        eps_start, hypotheses = _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume)
+        eps_start, hypotheses = _cross_view_starts(
+            args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume
+        )
         T0 = scene.poses((eps_start[None] if fixed else eps_start).to(device)).reshape(N, 4, 4).cpu().double()
     pm = PoseModel.for_scene(scene, T0[None], mode=reg_cfg.mode, fixed=fixed, twists=twists,
                              eps_hat=None if eps_start is None else eps_start[None])
     return argparse.Namespace(
-        images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm, fixed=fixed,
-        hypotheses=hypotheses,
+        images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm,
+        fixed=fixed, hypotheses=hypotheses,
     )
 
 
 def _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume):
-    """``--hypotheses cross``: the views' start twists ``(N, 6)`` chosen among every view's estimate through the
-    views' relation (the fixed rig, or ``--twists``), and per view ``{"start_hypothesis", "scores",
+    """``--hypotheses cross``: the views' start twists ``(N, 6)`` chosen among every view's estimate through
+    the views' relation (the fixed rig, or ``--twists``), and per view ``{"start_hypothesis", "scores",
     "disagreement_mm"}`` for the result document."""
     from .hypotheses import choose_twists, disagreement_mm, implied_twists
     from .scales import bone_labels
@@ -422,7 +426,8 @@ def _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, v
     if not fixed:
         if args.twists is None:
             raise ValueError(
-                "--hypotheses cross needs the views' relation: --fixed-views, or the temporal views' --twists JSON"
+                "--hypotheses cross needs the views' relation: --fixed-views, or the temporal views' "
+                "--twists JSON"
             )
         tw = read_twists(args.twists, N).double()
         offsets = (tw - tw[:1])[None]

@@ -3,18 +3,19 @@ views' known relation and scored by the similarity.
 
 The cross-view regressor predicts every view of a group on its own, but the views are tied: temporal views by
 their known twists (``ε_i = ε_1 + d_i``, as training samples them), a fixed PA + LAT rig by one shared patient
-pose (``d = 0``). So each view's estimate implies a pose for every other view of its group, and a group of ``N``
-views gives each view ``N`` hypotheses: its own estimate and its partners'. Where the regressor erred on one view
-(an unusual field of view, a shutter, a metal implant) its partner's estimate may still lie inside the capture
-range. Two things follow from the hypotheses:
+pose (``d = 0``). So each view's estimate implies a pose for every other view of its group, and a group of
+``N`` views gives each view ``N`` hypotheses: its own estimate and its partners'. Where the regressor erred on
+one view (an unusual field of view, a shutter, a metal implant) its partner's estimate may still lie inside
+the capture range. Two things follow from the hypotheses:
 
-- their **disagreement** (:func:`disagreement_mm`): how far, in mm, a partner's hypothesis moves the CT's points
-  from the view's own estimate — a test of the estimate that needs no truth (consistent views need not be right,
-  but inconsistent ones cannot both be);
-- a **choice** (:func:`choose_twists`): every hypothesis of every view rendered in one batched low-resolution call
-  and scored by the similarity the local stage ascends; each view starts from its best (``mode="independent"``),
-  or each group from the shared twist whose views score best on average (``mode="joint"``, where the mean of the
-  views' estimates, the paper-free default start, is one more hypothesis).
+- their **disagreement** (:func:`disagreement_mm`): how far, in mm, a partner's hypothesis moves the CT's
+  points from the view's own estimate — a test of the estimate that needs no truth (consistent views need not
+  be right, but inconsistent ones cannot both be);
+- a **choice** (:func:`choose_twists`): every hypothesis of every view rendered in one batched low-resolution
+  call and scored by the similarity the local stage ascends; each view starts from its best
+  (``mode="independent"``), or each group from the shared twist whose views score best on average
+  (``mode="joint"``, where the mean of the views' estimates, the joint mode's usual start, is one more
+  hypothesis).
 
 The similarity alone chooses, never the truth; with ``cfg.hypotheses = "own"`` (the default) nothing changes.
 """
@@ -39,8 +40,8 @@ def implied_twists(eps_hat: torch.Tensor, offsets: torch.Tensor | None = None) -
     Args:
         eps_hat: ``(G, N, 6)`` the regressor's twists (ω rad, v mm), view ``j`` of group ``g``.
         offsets: ``(G, N, 6)`` the views' known twists relative to a reference, ``d_i`` with
-            ``ε_i = x + d_i`` for the group's shared ``x`` (temporal views: ``twists_i − twists_0``); ``None`` for a
-            fixed rig (``d = 0``: one shared patient pose).
+            ``ε_i = x + d_i`` for the group's shared ``x`` (temporal views: ``twists_i − twists_0``);
+            ``None`` for a fixed rig (``d = 0``: one shared patient pose).
 
     Returns:
         ``(G, N, N, 6)`` float64: ``[g, i, j] = ε̂_j − d_j + d_i``, view ``i``'s twist implied by view ``j``'s
@@ -59,8 +60,8 @@ def implied_twists(eps_hat: torch.Tensor, offsets: torch.Tensor | None = None) -
 
 
 def disagreement_mm(T_hyp: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """How far each hypothesis lies from the view's own estimate: the mean distance (mm) the CT's ``points`` move
-    in the camera's frame between ``T_hyp[g, i, i]`` and ``T_hyp[g, i, j]`` (a 3D mTRE between the two poses).
+    """How far each hypothesis lies from the view's own estimate: the mean distance (mm) the CT's ``points``
+    move in the camera's frame between ``T_hyp[g, i, i]`` and ``T_hyp[g, i, j]`` (a 3D mTRE between the two poses).
 
     Args:
         T_hyp: ``(G, N, N, 4, 4)`` ``T_world_from_cam`` of view ``i`` as implied by view ``j`` (mm).
@@ -126,7 +127,8 @@ def choose_twists(
         cfg: the registration's settings; reads the similarity's (``similarity``, ``patch_size``,
             ``patch_weight``, ``border``, ``fit_bone_range``) and ``global_scale``, the scoring render's
             downsampling factor.
-        offsets: ``(G, N, 6)`` the views' known relative twists (:func:`implied_twists`); ``None``: a fixed rig.
+        offsets: ``(G, N, 6)`` the views' known relative twists (:func:`implied_twists`); ``None``: a fixed
+            rig.
         mode: ``"independent"`` (each view its best hypothesis) or ``"joint"`` (each group the shared twist of
             best mean score; the mean of the views' estimates is hypothesis ``N``).
         method: renderer, ``"siddon"`` or ``"trilinear"``.

@@ -20,8 +20,8 @@ NEAR = torch.tensor([0.01, -0.01, 0.01, 2.0, -2.0, 2.0], dtype=torch.float64)
 
 @pytest.fixture(scope="module")
 def pair():
-    """Two groups of clean 32² temporal views and their known twists; in group 0 view 1's estimate is far off and
-    view 0's close, in group 1 the other way round."""
+    """Two groups of clean 32² temporal views and their known twists; in group 0 view 1's estimate is far off
+    and view 0's close, in group 1 the other way round."""
     scene, vol, eps, T, targets = _clean_problem(2, 1)
     eps_hat = eps.clone()
     eps_hat[0, 0] += NEAR
@@ -39,7 +39,8 @@ def _mtre(scene, T, T_hat):
 
 def test_implied_twists_carry_each_estimate_through_the_relation():
     gen = torch.Generator().manual_seed(0)
-    eps, d = torch.randn(3, 2, 6, generator=gen, dtype=torch.float64), torch.randn(3, 2, 6, generator=gen, dtype=torch.float64)
+    eps = torch.randn(3, 2, 6, generator=gen, dtype=torch.float64)
+    d = torch.randn(3, 2, 6, generator=gen, dtype=torch.float64)
     hyp = implied_twists(eps, d)
     assert hyp.shape == (3, 2, 2, 6) and hyp.dtype == torch.float64
     torch.testing.assert_close(torch.diagonal(hyp, dim1=1, dim2=2).permute(0, 2, 1), eps)  # own estimates
@@ -105,13 +106,14 @@ def test_joint_groups_start_from_one_shared_hypothesis(pair):
     cfg = R.RegisterConfig(global_scale=2, mode="joint")
     choice = choose_twists(vol, scene.affine, scene.detector, targets, eps_hat, scene.poses, cfg, offsets=d,
                            mode="joint")  # fmt: skip
-    # three hypotheses per group (view 0's, view 1's, their mean), the group's mean score, one choice per group
+    # three hypotheses per group (view 0's, view 1's, their mean), the group's mean score, one choice each
     assert choice.score.shape == (2, 2, 3)
     assert torch.equal(choice.score[:, 0], choice.score[:, 1])
-    assert choice.chosen.tolist() == [[0, 0], [1, 1]]  # the near view's estimate beats the mean with a far one
+    assert choice.chosen.tolist() == [[0, 0], [1, 1]]  # the near view's estimate beats a mean with the far
     start = choice.eps_start - d
     torch.testing.assert_close(start[:, 0], start[:, 1])  # the views stay tied
-    pm = R.PoseModel.for_scene(scene, scene.poses(choice.eps_start), mode="joint", twists=d, eps_hat=choice.eps_start)
+    T0 = scene.poses(choice.eps_start)
+    pm = R.PoseModel.for_scene(scene, T0, mode="joint", twists=d, eps_hat=choice.eps_start)
     assert _mtre(scene, T, pm.initial_poses()).max() < 8
 
 
@@ -155,15 +157,16 @@ def test_register_cli_records_the_hypotheses(sim_dir, tiny_models, tmp_path, cap
         assert len(v["twist_regressor"]) == 6  # the regressor's own estimate, whichever start was chosen
     # a fixed PA + LAT rig in joint mode: three hypotheses per group (both views' and their mean), one choice
     out = tmp_path / "f.json"
-    assert R.main(base + ["--checkpoint", str(tiny_models["fixed"]), "--mode", "joint", "--out", str(out)]) in (0, 1)
+    fixed = ["--checkpoint", str(tiny_models["fixed"]), "--mode", "joint", "--out", str(out)]
+    assert R.main(base + fixed) in (0, 1)
     views = json.loads(out.read_text())["views"]
     assert len(views[0]["hypotheses"]["scores"]) == 3
     assert views[0]["hypotheses"]["start_hypothesis"] == views[1]["hypotheses"]["start_hypothesis"]
     # without the views' relation, or without a regressor, there is nothing to choose among
     assert R.main(base + ["--checkpoint", str(tiny_models["cross"]), "--out", str(out)]) == 2
     assert "relation" in capsys.readouterr().err
-    assert R.main(base + ["--init-poses", str(sim_dir / "init.json"), "--detector", str(sim_dir / "detector.json"),
-                          "--out", str(out)]) == 2  # fmt: skip
+    given = ["--init-poses", str(sim_dir / "init.json"), "--detector", str(sim_dir / "detector.json")]
+    assert R.main(base + given + ["--out", str(out)]) == 2
     assert "--checkpoint" in capsys.readouterr().err
 
 
@@ -171,8 +174,8 @@ def test_evaluate_records_each_views_start_hypothesis(tiny_models, tmp_path, cap
     from mvreg import evaluate as E
 
     out = tmp_path / "ev"
-    assert E.main(["--cross", str(tiny_models["cross"]), "--pairs", "2", "--iterations", "2", "--device", "cpu",
-                   "--hypotheses", "cross", "--out", str(out)]) == 0  # fmt: skip
+    assert E.main(["--cross", str(tiny_models["cross"]), "--pairs", "2", "--iterations", "2",
+                   "--device", "cpu", "--hypotheses", "cross", "--out", str(out)]) == 0  # fmt: skip
     fine = [r for r in json.loads((out / "results.json").read_text())["views"] if r["stage"] == "fine"]
     assert len(fine) == 4
     assert all(r["start_hypothesis"] in (0, 1) and r["disagreement_mm"] > 0 for r in fine)
