@@ -60,11 +60,11 @@ class RegisterConfig:
         hypotheses: ``"own"`` (the paper's): each view starts from its own estimate (joint: their mean);
             ``"cross"``: each view (joint: each group) starts from the best-scoring of the cross-view
             hypotheses — every view's estimate carried through the views' known relation, scored like the
-            global stage at the image size / ``global_scale`` (:mod:`mvreg.register.hypotheses`). Applies where
-            a regressor gives the estimates and the views' relation is known (a fixed rig, or the temporal
-            views' twists); the command lines of ``mvreg.register`` and ``mvreg.evaluate`` choose the starts
-            before :func:`register`, which itself starts from the pose model it is given (in Python: ``hypotheses.choose_twists``, then the
-            model).
+            global stage at the image size / ``global_scale`` (:mod:`mvreg.register.hypotheses`). Applies
+            where a regressor gives the estimates and the views' relation is known (a fixed rig, or the
+            temporal views' twists); the command lines of ``mvreg.register`` and ``mvreg.evaluate`` choose the
+            starts before :func:`register`, which itself starts from the pose model it is given (in Python:
+            ``hypotheses.choose_twists``, then the model).
         fail_drop: a view fails when its final similarity is below its initial one by more than this.
         max_move_mm: a view that did not fail is a ``"warning"`` when its pose moved the CT (the mean
             displacement of the corners of its central half) more than this from the initial pose (mm; 0: off).

@@ -61,7 +61,8 @@ def implied_twists(eps_hat: torch.Tensor, offsets: torch.Tensor | None = None) -
 
 def disagreement_mm(T_hyp: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """How far each hypothesis lies from the view's own estimate: the mean distance (mm) the CT's ``points``
-    move in the camera's frame between ``T_hyp[g, i, i]`` and ``T_hyp[g, i, j]`` (a 3D mTRE between the two poses).
+    move in the camera's frame between ``T_hyp[g, i, i]`` and ``T_hyp[g, i, j]`` (a 3D mTRE between the two
+    poses).
 
     Args:
         T_hyp: ``(G, N, N, 4, 4)`` ``T_world_from_cam`` of view ``i`` as implied by view ``j`` (mm).
