@@ -158,8 +158,8 @@ def _fine(
 def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, volume, bone, method: str):
     """``reg_cfg.hypotheses = "cross"``: the pairs ``sl``'s starts chosen among both views' estimates through
     the views' relation (:func:`mvreg.register.hypotheses.choose_twists`). Returns the start twists
-    ``(p, 2, 6)`` and, per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or "mean"),
-    "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
+    ``(p, 2, 6)`` and, per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or
+    "mean"), "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
     from ..register.hypotheses import choose_twists, disagreement_mm, implied_twists
     from ..register.scales import bone_labels
 

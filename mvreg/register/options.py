@@ -147,8 +147,8 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "--hypotheses",
         choices=("own", "cross"),
         help="where each view starts: own, its own regressor estimate (joint: the views' mean; paper); "
-        "cross, the best-scoring of every view's estimate carried through the views' known relation (fixed rig, or "
-        "temporal views' twists), scored at 1/--global-scale of the image size",
+        "cross, the best-scoring of every view's estimate carried through the views' known relation (fixed "
+        "rig, or temporal views' twists), scored at 1/--global-scale of the image size",
     )
     g.add_argument(
         "--max-move",
