@@ -17,7 +17,8 @@ the capture range. Two things follow from the hypotheses:
   (``mode="joint"``, where the mean of the views' estimates, the joint mode's usual start, is one more
   hypothesis).
 
-The similarity alone chooses, never the truth; with ``cfg.hypotheses = "own"`` (the default) nothing changes.
+The similarity alone chooses, never the truth; a tie keeps the usual start (a view's own estimate; joint: the
+views' mean). With ``cfg.hypotheses = "own"`` (the default) nothing changes.
 """
 
 from __future__ import annotations
@@ -163,11 +164,11 @@ def choose_twists(
     if mode == "joint":
         score = score.mean(1, keepdim=True).expand(G, N, J)
     chosen = score.argmax(-1)
+    # a tie keeps the usual start: each view's own estimate, or in joint mode the views' mean
+    usual = torch.full((G, N), N, dtype=torch.long) if mode == "joint" else torch.arange(N).expand(G, N)
+    keep = score.gather(-1, usual[..., None])[..., 0] >= score.gather(-1, chosen[..., None])[..., 0]
+    chosen = torch.where(keep, usual, chosen)
     if mode == "joint":
         chosen = chosen[:, :1].expand(G, N)
-    else:  # a tie keeps the view's own estimate (the paper's start)
-        own = torch.arange(N).expand(G, N)
-        keep = score.gather(-1, own[..., None])[..., 0] >= score.gather(-1, chosen[..., None])[..., 0]
-        chosen = torch.where(keep, own, chosen)
     start = hyp.gather(2, chosen[:, :, None, None].expand(G, N, 1, 6))[:, :, 0]
     return HypothesisChoice(eps_start=start, chosen=chosen.clone(), score=score.clone())

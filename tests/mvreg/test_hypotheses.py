@@ -110,6 +110,10 @@ def test_joint_groups_start_from_one_shared_hypothesis(pair):
     assert choice.score.shape == (2, 2, 3)
     assert torch.equal(choice.score[:, 0], choice.score[:, 1])
     assert choice.chosen.tolist() == [[0, 0], [1, 1]]  # the near view's estimate beats a mean with the far
+    # consistent estimates (the truth): all three hypotheses are one pose, and the tie keeps the views' mean
+    tie = choose_twists(vol, scene.affine, scene.detector, targets, _eps, scene.poses, cfg, offsets=d,
+                        mode="joint")  # fmt: skip
+    assert tie.chosen.tolist() == [[2, 2], [2, 2]]
     start = choice.eps_start - d
     torch.testing.assert_close(start[:, 0], start[:, 1])  # the views stay tied
     T0 = scene.poses(choice.eps_start)
