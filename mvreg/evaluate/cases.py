@@ -160,8 +160,7 @@ def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, 
     the views' relation (:func:`mvreg.register.hypotheses.choose_twists`). Returns the start twists
     ``(p, 2, 6)`` and, per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or
     "mean"), "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
-    from ..register.hypotheses import choose_twists, disagreement_mm, implied_twists
-    from ..register.scales import bone_labels
+    from ..register.hypotheses import choose_for_scene
 
     scene = case.scene
     offsets = None
@@ -172,15 +171,8 @@ def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, 
             )
         tw = case.eps_true[sl].double()
         offsets = tw - tw[:, :1]  # the oracle twists between the views, as --mode joint uses them
-
-    def poses_of(e):
-        return scene.poses(e.to(scene.device)).cpu().double()
-
-    labels = bone_labels(bone, volume) if reg_cfg.fit_bone else None
-    choice = choose_twists(volume, scene.affine, case.detector, case.images[sl].to(scene.device), eps_hat,
-                           poses_of, reg_cfg, offsets=offsets, mode=reg_cfg.mode, method=method,
-                           labels=labels)  # fmt: skip
-    gap = disagreement_mm(poses_of(implied_twists(eps_hat, offsets)), scene.points.cpu())  # (p, 2, 2)
+    choice, gap = choose_for_scene(scene, volume, case.detector, case.images[sl].to(scene.device), eps_hat,
+                                   reg_cfg, offsets=offsets, method=method, bone=bone)  # fmt: skip
     picked = [
         [
             {"start_hypothesis": "mean" if int(choice.chosen[p, i]) == 2 else int(choice.chosen[p, i]),

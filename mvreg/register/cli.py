@@ -418,8 +418,7 @@ def _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, v
     """``--hypotheses cross``: the views' start twists ``(N, 6)`` chosen among every view's estimate through
     the views' relation (the fixed rig, or ``--twists``), and per view ``{"start_hypothesis", "scores",
     "disagreement_mm"}`` for the result document."""
-    from .hypotheses import choose_twists, disagreement_mm, implied_twists
-    from .scales import bone_labels
+    from .hypotheses import choose_for_scene
 
     N = eps_hat.shape[0]
     offsets = None
@@ -431,15 +430,10 @@ def _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, v
             )
         tw = read_twists(args.twists, N).double()
         offsets = (tw - tw[:1])[None]
-
-    def poses_of(e):  # (1, N, J, 6) → (1, N, J, 4, 4)
-        return scene.poses(e.to(scene.device)).cpu().double()
-
-    labels = bone_labels(registration_bone(scene), volume) if reg_cfg.fit_bone else None
-    choice = choose_twists(volume, scene.affine, det, images[None, :, None].to(volume.device), eps_hat[None],
-                           poses_of, reg_cfg, offsets=offsets, mode=reg_cfg.mode, method=cfg.data.method,
-                           labels=labels)  # fmt: skip
-    gap = disagreement_mm(poses_of(implied_twists(eps_hat[None], offsets)), scene.points.cpu())[0]
+    bone = registration_bone(scene) if reg_cfg.fit_bone else None
+    choice, gap = choose_for_scene(scene, volume, det, images[None, :, None].to(volume.device), eps_hat[None],
+                                   reg_cfg, offsets=offsets, method=cfg.data.method, bone=bone)  # fmt: skip
+    gap = gap[0]
     info = [
         {"start_hypothesis": "mean" if int(choice.chosen[0, i]) == N else int(choice.chosen[0, i]),
          "scores": choice.score[0, i].tolist(), "disagreement_mm": gap[i].tolist()}

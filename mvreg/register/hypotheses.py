@@ -172,3 +172,20 @@ def choose_twists(
         chosen = chosen[:, :1].expand(G, N)
     start = hyp.gather(2, chosen[:, :, None, None].expand(G, N, 1, 6))[:, :, 0]
     return HypothesisChoice(eps_start=start, chosen=chosen.clone(), score=score.clone())
+
+
+def choose_for_scene(scene, volume, detector, targets, eps_hat, cfg: RegisterConfig, *, offsets=None,
+                     method: str = "siddon", bone: torch.Tensor | None = None):
+    """:func:`choose_twists` for the views of a :class:`mvreg.scene.Scene` (its poses, its CT's landmarks),
+    with the bone labels ``cfg.fit_bone`` needs made from ``bone``. Returns the :class:`HypothesisChoice` and the
+    ``(G, N, N)`` :func:`disagreement_mm` of the estimates — the one path the command lines share."""
+    from .scales import bone_labels
+
+    def poses_of(e):
+        return scene.poses(e.to(scene.device)).cpu().double()
+
+    labels = bone_labels(bone, volume) if cfg.fit_bone else None
+    choice = choose_twists(volume, scene.affine, detector, targets, eps_hat, poses_of, cfg, offsets=offsets,
+                           mode=cfg.mode, method=method, labels=labels)  # fmt: skip
+    gap = disagreement_mm(poses_of(implied_twists(eps_hat, offsets)), scene.points.cpu())
+    return choice, gap
