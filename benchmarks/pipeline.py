@@ -6,7 +6,8 @@ CT are made with another physics than the DRRs': physical attenuation (μ) with 
 training's bone-weighted density, bone contrast ``--sim-bone``, Poisson noise (``--photons``), detector blur
 (``--blur``), a gamma and contrast change (``--gamma``, ``--contrast``) and collimator shutters
 (``--collimation``), as :mod:`mvreg.degrade` makes them. The regressor predicts each view's pose from its X-ray;
-the fine registration (``--preset``, any registration option after ``--``) refines it with DRRs of
+the fine registration (``--preset``, by default ``rig`` for a fixed PA + LAT checkpoint and ``paper``
+otherwise; any registration option after ``--``) refines it with DRRs of
 ``--drr-intensity`` at bone contrast ``--bone-multiplier`` (by default μ at 1: another bone contrast than the
 X-rays'). The run is ``python -m mvreg.evaluate`` on these settings; this script adds the distributions:
 
@@ -54,7 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--checkpoint", metavar="PT", help="cross-view checkpoint (default: train a small one first)")
-    p.add_argument("--preset", choices=tuple(REGISTER_PRESETS), default="paper", help="fine-registration preset")
+    p.add_argument(
+        "--preset", choices=("auto", *REGISTER_PRESETS), default="auto",
+        help="fine-registration preset (auto: rig for a fixed PA + LAT checkpoint, paper otherwise)",
+    )  # fmt: skip
     p.add_argument("--pairs", type=int, default=10, help="simulated pairs (2 X-rays each)")
     p.add_argument("--seed", type=int, default=2024, help="seed of the pairs, degradations and noise")
     p.add_argument("--sim-bone", type=float, default=1.5, help="bone contrast of the X-rays")
@@ -191,6 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
     ]  # fmt: skip
     ev_args = E.build_parser().parse_args(ev_argv)
     doc = E.run(ev_args)
+    args.preset = doc["register_preset"]  # auto resolved by the checkpoint's views
     rows = summarize(doc["views"])
     try:
         import diffdrr  # noqa: F401
@@ -228,6 +233,9 @@ def main(argv: list[str] | None = None) -> dict:
     print(table)
     path = Path(args.json) if args.json else out / "pipeline.json"
     args.extra, args.trained, args.diffdrr = extra, trained, diffdrr_note
+    if trained is None:  # a given checkpoint: the small training's options did not apply
+        for name in ("train_steps", "train_size", "train_phantom", "train_batch"):
+            setattr(args, name, None)
     run_record.write_run_record(
         path,
         schema=SCHEMA,

@@ -25,7 +25,12 @@ from ..register import (
     check_ct,
     check_geometry,
 )
-from ..register.options import add_register_options, apply_structure_options, register_config_from_args
+from ..register.options import (
+    add_register_options,
+    apply_structure_options,
+    chosen_preset,
+    register_config_from_args,
+)
 from ..simulate.xrays import sample_pairs, simulate_images
 from .cases import (
     ABLATION_METHOD,
@@ -377,20 +382,26 @@ def run(args) -> dict[str, Any]:
         args.bone_multiplier = 2.5 if args.deepfluoro else args.sim_bone
     if args.border is None:  # simulated shutters cover at most --collimation of each side
         args.border = 0.0 if (args.deepfluoro or args.clean) else float(args.collimation or 0.0)
-    reg_cfg = register_config_from_args(args)
-    if reg_cfg.hypotheses == "cross" and args.init_noise is not None:
+    if register_config_from_args(args).hypotheses == "cross" and args.init_noise is not None:
         raise ValueError(
             "--hypotheses cross chooses among a regressor's estimates; --init-noise starts have none"
         )
     t0 = time.perf_counter()
     cases = _cases(args, device)
+    fixed = any(c.fixed for c in cases)
+    if args.preset == "auto" and fixed and not all(c.fixed for c in cases):
+        raise ValueError(
+            "--preset auto means rig for fixed PA + LAT checkpoints and paper for temporal ones, and these "
+            "checkpoints mix both: name a --preset"
+        )
+    reg_cfg = register_config_from_args(args, fixed=fixed)
+    args.preset = chosen_preset(args, fixed)  # recorded by name in results.json and tables.md
     records = []
     progress = Progress("mvreg.evaluate", getattr(args, "progress", "auto"))
     for case in cases:
         records += evaluate_case(case, reg_cfg, args, device, case.scene.drr.method, progress)
     summary = aggregate(records)
     labels = {c.label: f"{c.label} ({c.scene.source})" for c in cases}
-    fixed = any(c.fixed for c in cases)
     setting = {m: registration_label(method_register_config(m, reg_cfg), fixed) for m in summary["methods"]}
     tables = (
         "Fine registration (preset " + args.preset + "):\n\n"

@@ -56,6 +56,7 @@ __all__ = [
     "build_parser",
     "check_ct",
     "check_geometry",
+    "chosen_preset",
     "exp_step",
     "main",
     "predict_twists",
@@ -72,6 +73,7 @@ __getattr__ = lazy_attributes(
     __name__,
     {
         "register_config_from_args": "options",
+        "chosen_preset": "options",
         "build_parser": "cli",
         "main": "cli",
         "read_poses": "cli",

@@ -25,7 +25,7 @@ from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from ..sampling import volume_center
 from .loop import registration_bone, registration_volume
-from .options import add_register_options, apply_structure_options, register_config_from_args
+from .options import add_register_options, apply_structure_options, chosen_preset, register_config_from_args
 from .poses import PoseModel
 from .pairs import pair_args, pair_folders
 from .restarts import register
@@ -338,7 +338,7 @@ def _setup(args):
         torch.set_num_threads(args.threads)
     device = _device(args.device)
     _physics_defaults(args)
-    reg_cfg = register_config_from_args(args)
+    register_config_from_args(args)  # the options' errors before any file is read
     init_dicom = getattr(args, "init_from_dicom", False)
     if args.checkpoint is None and args.init_poses is None and not init_dicom:
         raise ValueError(
@@ -357,6 +357,9 @@ def _setup(args):
         else None
     )
     cfg = _scene_config(args, ckpt)
+    fixed = cfg.sampling.mode == "fixed"
+    reg_cfg = register_config_from_args(args, fixed=fixed)
+    args.preset = chosen_preset(args, fixed)  # recorded by name in the result documents
     t0 = time.perf_counter()
     scene = build_scene_from_config(cfg, device)
     if ckpt is not None:
@@ -393,7 +396,8 @@ def _prepare(args, scene, ckpt, device, reg_cfg, cfg, volume) -> argparse.Namesp
     if reg_cfg.mode == "joint" and not fixed:
         if args.twists is None:
             raise ValueError(
-                "--mode joint for temporal views needs their known twists (--twists JSON), or --fixed-views"
+                "joint registration (--mode joint, or --preset rig) of temporal views needs their known "
+                "twists (--twists JSON), or --fixed-views"
             )
         twists = read_twists(args.twists, N)[None]
     if reg_cfg.hypotheses == "cross" and eps_hat is None:

@@ -221,7 +221,10 @@ class RegisterConfig:
 #: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal. ``global``: ``robust``'s local stage without its restarts,
 #: after a global stage of 64 candidates × 3 rounds (4°, 30 mm, scored at half the image size): on 12 views at 64²
 #: (2-core CPU) views over 10 mm 17 % against ``robust``'s 25 %, worst view 54 against 336 mm, a median of 1.94
-#: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md).
+#: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md). ``rig``: ``global``'s stages at
+#: the paper's learning rates, in the joint mode (one pose tied through the views' known relation): on 32
+#: views of a fixed PA + LAT rig from a regressor's estimates 107 mm off (128², 2-core CPU) median 0.57 mm,
+#: 62 % under 1 mm, 25 % over 10 mm, against the paper's 7.61 mm, 3 % and 44 %; the default for such views.
 _ROBUST_LOCAL: dict[str, Any] = {  # the local stage that ``robust`` and ``global`` share
     "similarity": "mncc",
     "scales": (4, 2, 1),
@@ -254,7 +257,22 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "global_trans_mm": 30.0,
         "global_scale": 2,
     },
+    "rig": {
+        **_ROBUST_LOCAL,
+        "lr_rot": 7e-3,
+        "lr_trans": 7.0,
+        "global_candidates": 64,
+        "global_keep": 1,
+        "global_rot_deg": 4.0,
+        "global_trans_mm": 30.0,
+        "global_scale": 2,
+        "mode": "joint",
+    },
 }
+
+#: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT
+#: rig, whose relation the joint mode needs, else the paper's refinement.
+AUTO_PRESET = {"fixed": "rig", "temporal": "paper"}
 
 
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
@@ -262,7 +280,7 @@ PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
     "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
     "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",
-    "hypotheses",
+    "hypotheses", "mode",
 )  # fmt: skip
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from .config import PRESET_FIELDS, REGISTER_PRESETS, RegisterConfig, register_preset
+from .config import AUTO_PRESET, PRESET_FIELDS, REGISTER_PRESETS, RegisterConfig, register_preset
 
 
 def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False) -> None:
@@ -15,11 +15,14 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     g = p.add_argument_group("fine registration (defaults: the --preset's; paper: the paper's)")
     g.add_argument(
         "--preset",
-        choices=tuple(REGISTER_PRESETS),
-        default="paper",
-        help="paper: the paper's refinement (reproducible default); diffpose: DiffPose's (mncc, StepLR, "
-        "7.5e-3 / 7.5); robust: measured best on X-rays whose physics differ from the DRRs'; global: robust's local stage after "
-        "a global search (--global-search 64) instead of restarts. Options below override single settings",
+        choices=("auto", *REGISTER_PRESETS),
+        default="auto",
+        help="auto (default): rig for fixed PA + LAT views, paper otherwise; paper: the paper's refinement "
+        "(reproducible); diffpose: DiffPose's (mncc, StepLR, 7.5e-3 / 7.5); robust: measured best on X-rays "
+        "whose physics differ from the DRRs'; global: robust's local stage after a global search "
+        "(--global-search 64) instead of restarts; rig: global's stages at the paper's learning rates, joint "
+        "through the views' known relation (measured best from a regressor's estimates on a fixed rig). "
+        "Options below override single settings",
     )
     g.add_argument(
         "--iterations", type=int, help=f"optimisation steps (over all scales; paper: {d.iterations})"
@@ -61,10 +64,9 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     g.add_argument(
         "--mode",
         choices=("independent", "joint"),
-        default=d.mode,
-        help="independent: one pose per view (the paper); joint: one shared pose tied through the views' known "
-        "relation (the rig for fixed PA + LAT views; for temporal views --twists, oracle twists: the true twists "
-        "between the views, which real pairs do not have)",
+        help="independent: one pose per view (the paper's; every preset's but rig's); joint: one shared pose "
+        "tied through the views' known relation (the rig for fixed PA + LAT views; for temporal views "
+        "--twists, oracle twists: the true twists between the views, which real pairs do not have)",
     )
     g.add_argument(
         "--drr-intensity",
@@ -179,8 +181,18 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     )
 
 
-def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
-    """The :class:`RegisterConfig` of ``--preset``, with every option given on the command line applied over it."""
+def chosen_preset(args: argparse.Namespace, fixed: bool) -> str:
+    """``--preset`` by name: as given, or for ``auto`` the users' default (:data:`AUTO_PRESET`): ``rig``
+    where the views are a fixed PA + LAT rig (``fixed``), else ``paper``."""
+    preset = getattr(args, "preset", "paper")
+    if preset != "auto":
+        return preset
+    return AUTO_PRESET["fixed" if fixed else "temporal"]
+
+
+def register_config_from_args(args: argparse.Namespace, *, fixed: bool = False) -> RegisterConfig:
+    """The :class:`RegisterConfig` of ``--preset`` (:func:`chosen_preset`; ``fixed``: the views are a fixed
+    PA + LAT rig), with every option given on the command line applied over it."""
     given = {}
     if args.scales is not None:
         try:
@@ -205,10 +217,9 @@ def register_config_from_args(args: argparse.Namespace) -> RegisterConfig:
         if name not in given and getattr(args, name, None) is not None:
             given[name] = getattr(args, name)
     return register_preset(
-        args.preset,
+        chosen_preset(args, fixed),
         **given,
         border=args.border,
-        mode=args.mode,
         # unset (no option, no simulation physics record): the paper's DRRs
         intensity=RegisterConfig.intensity if args.drr_intensity is None else args.drr_intensity,
         bone_multiplier=RegisterConfig.bone_multiplier

@@ -161,7 +161,8 @@ def test_register_cli_records_the_hypotheses(sim_dir, tiny_models, tmp_path, cap
         assert len(v["twist_regressor"]) == 6  # the regressor's own estimate, whichever start was chosen
     # a fixed PA + LAT rig in joint mode: three hypotheses per group (both views' and their mean), one choice
     out = tmp_path / "f.json"
-    fixed = ["--checkpoint", str(tiny_models["fixed"]), "--mode", "joint", "--out", str(out)]
+    fixed = ["--checkpoint", str(tiny_models["fixed"]), "--preset", "paper", "--mode", "joint",
+             "--out", str(out)]  # fmt: skip
     assert R.main(base + fixed) in (0, 1)
     views = json.loads(out.read_text())["views"]
     assert len(views[0]["hypotheses"]["scores"]) == 3

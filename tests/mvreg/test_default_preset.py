@@ -1,0 +1,71 @@
+"""The users' default registration (``--preset auto``): ``rig`` (joint through the rig) for fixed PA + LAT
+views, the paper's refinement for temporal views, each named in the result documents; ``--preset paper`` stays
+the paper's everywhere."""
+
+from __future__ import annotations
+
+import json
+
+from mvreg import register as R
+
+from .test_register import sim_dir  # noqa: F401 (a fixture)
+
+
+def _cfg(argv, fixed):
+    args = R.build_parser().parse_args(["--init-poses", "x.json", *argv])
+    return R.register_config_from_args(args, fixed=fixed)
+
+
+def test_auto_is_the_rig_preset_for_fixed_views_and_the_papers_otherwise():
+    rig = R.register_preset("rig")
+    assert (rig.mode, rig.lr_rot, rig.lr_trans, rig.similarity, rig.global_candidates) == (
+        "joint", 7e-3, 7.0, "mncc", 64)  # fmt: skip
+    assert rig.scales == (4, 2, 1) and rig.fit_bone and rig.return_best
+    physics = dict(border=0.0, intensity="diffdrr", bone_multiplier=2.5)
+    assert _cfg([], fixed=True) == R.register_preset("rig", **physics)
+    assert _cfg([], fixed=False) == R.register_preset("paper", **physics)
+    assert _cfg(["--preset", "paper"], fixed=True).mode == "independent"  # the reproducible setting
+    # options still override single fields of the chosen preset, the mode among them
+    over = _cfg(["--mode", "independent", "--iterations", "9"], fixed=True)
+    assert (over.mode, over.iterations, over.global_candidates) == ("independent", 9, 64)
+    assert _cfg(["--preset", "global", "--mode", "joint"], fixed=False).mode == "joint"
+    p = R.build_parser()
+    given = ["--init-poses", "x.json"]
+    assert R.chosen_preset(p.parse_args(given), fixed=True) == "rig"
+    assert R.chosen_preset(p.parse_args(given), fixed=False) == "paper"
+    assert R.chosen_preset(p.parse_args([*given, "--preset", "robust"]), fixed=True) == "robust"
+
+
+def test_register_cli_names_the_preset_it_chose(sim_dir, tiny_models, tmp_path, capsys):
+    base = ["--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"), "--iterations", "3",
+            "--device", "cpu"]  # fmt: skip
+    out = tmp_path / "f.json"
+    fixed, temporal = ["--checkpoint", str(tiny_models["fixed"])], ["--checkpoint", str(tiny_models["cross"])]
+    assert R.main(base + fixed + ["--out", str(out)]) in (0, 1)
+    doc = json.loads(out.read_text())
+    assert doc["preset"] == "rig" and doc["config"]["mode"] == "joint"
+    assert doc["views_relation"] == "fixed PA+LAT rig"
+    assert R.main(base + fixed + ["--preset", "paper", "--out", str(out)]) in (0, 1)
+    doc = json.loads(out.read_text())
+    assert doc["preset"] == "paper" and doc["config"]["mode"] == "independent"
+    assert R.main(base + temporal + ["--out", str(out)]) in (0, 1)
+    assert json.loads(out.read_text())["preset"] == "paper"
+    # the rig preset's joint mode needs the temporal views' relation: a clear error, naming the preset
+    assert R.main(base + temporal + ["--preset", "rig", "--out", str(out)]) == 2
+    assert "--preset rig" in capsys.readouterr().err
+
+
+def test_evaluate_chooses_per_checkpoint_and_refuses_a_mix(tiny_models, tmp_path, capsys):
+    from mvreg import evaluate as E
+
+    out = tmp_path / "ev"
+    run = ["--pairs", "1", "--iterations", "3", "--device", "cpu"]
+    assert E.main(["--cross", str(tiny_models["fixed"]), *run, "--out", str(out)]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["register_preset"] == "rig" and doc["register"]["mode"] == "joint"
+    assert doc["registration_by_method"]["cross-view"].startswith("joint through the fixed rig")
+    assert "preset rig" in (out / "tables.md").read_text()
+    mixed = ["--cross", str(tiny_models["fixed"]), str(tiny_models["cross"]), *run]
+    assert E.main([*mixed, "--out", str(tmp_path / "mix")]) == 2
+    assert "name a --preset" in capsys.readouterr().err
+
