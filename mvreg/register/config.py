@@ -257,17 +257,12 @@ REGISTER_PRESETS: dict[str, dict[str, Any]] = {
         "global_trans_mm": 30.0,
         "global_scale": 2,
     },
-    "rig": {
-        **_ROBUST_LOCAL,
-        "lr_rot": 7e-3,
-        "lr_trans": 7.0,
-        "global_candidates": 64,
-        "global_keep": 1,
-        "global_rot_deg": 4.0,
-        "global_trans_mm": 30.0,
-        "global_scale": 2,
-        "mode": "joint",
-    },
+}
+REGISTER_PRESETS["rig"] = {
+    **REGISTER_PRESETS["global"],
+    "lr_rot": RegisterConfig.lr_rot,  # the paper's rates: a tied pose travels far without being thrown off
+    "lr_trans": RegisterConfig.lr_trans,
+    "mode": "joint",
 }
 
 #: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT
