@@ -80,6 +80,12 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             if cfg.global_candidates
             else ""
         )
+        + (
+            f", up to {cfg.retries} retries below similarity {cfg.retry_below:g} "
+            f"(spread x{cfg.retry_widen:g} each)"
+            if cfg.retries
+            else ""
+        )
         + (", bone contrast fitted" if cfg.fit_bone else "")
         + (
             ", starts chosen among the cross-view hypotheses" + ("" if fixed else " (oracle twists)")

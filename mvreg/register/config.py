@@ -57,6 +57,14 @@ class RegisterConfig:
             regressor's error distribution).
         global_shrink, global_scale, global_seed: the spread's factor per round, the downsampling factor of the
             scoring render and the seed of the offsets.
+        retries: after the global and local stages, up to this many more runs of both for the groups whose
+            final full-resolution similarity (per group, the mean over its views when tied, the lowest view
+            otherwise) is below ``retry_below``: retry ``k`` starts again from the given starts, its global
+            stage re-seeded (``global_seed + k``) at ``retry_widen ** k`` × the spread; every view (every
+            group, when tied) keeps the run of highest similarity. Needs the global stage; 0 (the paper's).
+        retry_below: the similarity under which a group is run again (a converged view of these simulated
+            X-rays ends above ~0.8 in ``mncc``; a captured view rarely ends below).
+        retry_widen: the factor of the retries' spread per retry.
         hypotheses: ``"own"`` (the paper's): each view starts from its own estimate (joint: their mean);
             ``"cross"``: each view (joint: each group) starts from the best-scoring of the cross-view
             hypotheses — every view's estimate carried through the views' known relation, scored like the
@@ -116,6 +124,9 @@ class RegisterConfig:
     global_shrink: float = 0.5
     global_scale: int = 4
     global_seed: int = 0
+    retries: int = 0
+    retry_below: float = 0.85
+    retry_widen: float = 2.0
     hypotheses: str = "own"
     fail_drop: float = 0.0
     max_move_mm: float = 100.0
@@ -166,6 +177,14 @@ class RegisterConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.global_candidates > 1 and self.global_rot_deg == 0 and self.global_trans_mm == 0:
             raise ValueError("a global search with no spread would score the start only: give a global noise")
+        if not (isinstance(self.retries, int) and self.retries >= 0):
+            raise ValueError(f"retries must be a non-negative integer, got {self.retries!r}")
+        if self.retries and not self.global_candidates:
+            raise ValueError("retries run the global stage again, re-seeded: set global_candidates (> 0)")
+        if not (math.isfinite(self.retry_below) and -1 <= self.retry_below <= 1):
+            raise ValueError(f"retry_below must be a similarity in [-1, 1], got {self.retry_below}")
+        if not (math.isfinite(self.retry_widen) and self.retry_widen >= 1):
+            raise ValueError(f"retry_widen must be >= 1, got {self.retry_widen}")
         if not 0 < self.global_shrink <= 1:
             raise ValueError(f"global_shrink must be in (0, 1], got {self.global_shrink}")
         lo, hi = (float(v) for v in self.fit_bone_range)
@@ -275,7 +294,7 @@ PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
     "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
     "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",
-    "hypotheses", "mode",
+    "retries", "retry_below", "retry_widen", "hypotheses", "mode",
 )  # fmt: skip
 
 

@@ -3,6 +3,7 @@ flag a registration as failed."""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,6 +43,10 @@ class RegistrationResult:
             tracks' best candidates, those candidates' poses, the full-resolution similarity each track reached
             after the local stage, the track each view kept, the candidates scored per view and the search's time
             (s, included in ``time_s``).
+        retries: ``None`` without retries (``cfg.retries = 0``); else ``{"retried": (R, G) bool,
+            "similarity": (R + 1, G, N), "chosen": (G, N)}``: the groups each retry ran (those still below
+            ``cfg.retry_below``), every run's full-resolution similarity (run 0 the first; NaN where a retry
+            did not run) and the run each returned pose comes from.
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
         engine: what ran the iterations (``cfg.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
@@ -66,6 +71,7 @@ class RegistrationResult:
     trajectory: dict[str, torch.Tensor] = field(repr=False)
     restarts: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     global_search: dict[str, Any] | None = field(default=None, repr=False)
+    retries: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     bone_factor: torch.Tensor | None = None
     engine: str = "loop"
     engine_timing: dict | None = field(default=None, repr=False)
@@ -97,6 +103,13 @@ class RegistrationResult:
                 view["restarts"] = {
                     "chosen_run": int(self.restarts["chosen"][g, i]),
                     "similarity_per_run": self.restarts["similarity"][:, g, i].tolist(),
+                }
+        if self.retries is not None:
+            for i, view in enumerate(views):
+                sims = self.retries["similarity"][:, g, i].tolist()
+                view["retries"] = {
+                    "chosen_run": int(self.retries["chosen"][g, i]),
+                    "similarity_per_run": [None if math.isnan(x) else x for x in sims],
                 }
         if self.global_search is not None:
             gs = self.global_search

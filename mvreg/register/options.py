@@ -146,6 +146,22 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     )
     g.add_argument("--global-seed", type=int, default=d.global_seed, help="seed of the global stage's offsets")
     g.add_argument(
+        "--retries",
+        type=int,
+        metavar="R",
+        help="up to R more runs of the global and local stages for the pairs whose final similarity is "
+        "below --retry-below, each from the starts with the global stage re-seeded and its spread x "
+        "--retry-widen per retry; each keeps its best run by similarity (paper: 0)",
+    )
+    g.add_argument(
+        "--retry-below", type=float, metavar="S",
+        help=f"the similarity under which a pair is retried (default {d.retry_below:g})",
+    )  # fmt: skip
+    g.add_argument(
+        "--retry-widen", type=float, metavar="F",
+        help=f"the retries' spread factor per retry (default {d.retry_widen:g})",
+    )  # fmt: skip
+    g.add_argument(
         "--hypotheses",
         choices=("own", "cross"),
         help="where each view starts: own, its own regressor estimate (joint: the views' mean; paper); "

@@ -125,6 +125,17 @@ class PoseModel:
             return cls.tied_from_twists(eps_hat, A, refs, d)
         return cls.tied_from_poses(T0, A, refs, d)
 
+    def select(self, groups) -> PoseModel:
+        """The model of the given groups only (a list or 1-D tensor of indices, in that order)."""
+        idx = torch.as_tensor(groups, dtype=torch.long)
+        if idx.ndim != 1 or idx.numel() == 0:
+            raise ValueError(f"select needs a non-empty 1-D list of group indices, got {tuple(idx.shape)}")
+        G = self.shape[0]
+        if int(idx.min()) < 0 or int(idx.max()) >= G:
+            raise ValueError(f"group indices must be in [0, {G}), got {idx.tolist()}")
+        pick = {k: getattr(self, k)[idx.to(getattr(self, k).device)] for k in ("A", "B", "offsets", "x0")}
+        return PoseModel(**pick, center=self.center)
+
     @classmethod
     def batch(cls, models) -> PoseModel:
         """The groups of several models (same views per group, same parametrisation) as one model, in order: a

@@ -62,6 +62,10 @@ def register(
     candidate poses per view and round around the starts, scored in one batched low-resolution render; the local
     stage then runs from the ``cfg.global_keep`` best (one batch), each view keeping the best by full-resolution
     similarity (``result.global_search`` lists them). The restarts, if any, follow from that result.
+
+    With ``cfg.retries = R > 0`` the groups whose similarity is still below ``cfg.retry_below`` run both
+    stages again from the given starts, the global stage re-seeded and widened, up to ``R`` times
+    (:func:`_retry`; ``result.retries`` lists the runs).
     """
     cfg = RegisterConfig() if cfg is None else cfg
     kw = {"method": method, "progress": progress, "bone": bone}
@@ -70,6 +74,8 @@ def register(
     else:
         first = register_once(volume, affine, detector, targets, model, cfg, **kw)
     res = first if cfg.restarts == 0 else _restart(first, volume, affine, detector, targets, model, cfg, kw)
+    if cfg.retries:
+        res = _retry(res, volume, affine, detector, targets, model, cfg, kw)
     warn_implausible(
         res.status, res.reasons, res.T_initial, res.T_world_from_cam, volume.shape, affine, detector, cfg
     )
@@ -83,7 +89,7 @@ def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> Reg
     G, N = model.shape
     M = cfg.global_keep
     found = global_search(volume, affine, detector, targets, model, cfg, method=kw["method"], bone=kw["bone"])
-    once = dataclasses.replace(cfg, restarts=0, global_candidates=0)
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, retries=0)
     runs = register_once(volume, affine, detector, targets.repeat(M, 1, 1, 1, 1), found.model, once, **kw)
     labels = bone_labels(kw["bone"], volume) if cfg.fit_bone else None
     full = CandidateScorer(volume, affine, detector, targets.reshape(G * N, *targets.shape[2:]).to(volume.device).float(),
@@ -104,6 +110,90 @@ def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> Reg
         "time_s": found.time_s,
     }
     return res
+
+
+def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Tensor:
+    """``(G,)`` bool: the groups a retry runs again, from their ``(G, N)`` similarities — a tied group by the
+    mean over its views (they move together), an independent one when any view is below ``below``; a
+    non-finite similarity always counts as below."""
+    s = similarity.double()
+    score = s.mean(1) if tied else s.min(1).values
+    return ~(torch.isfinite(score) & (score >= below))
+
+
+def _retry(res, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
+    """Up to ``cfg.retries`` more global + local runs of the groups still below ``cfg.retry_below``: retry
+    ``k`` from the given starts, its global stage seeded ``global_seed + k`` at ``retry_widen ** k`` × the
+    spread; the better run by similarity is kept after each (:func:`choose_runs`). A group's retries do not
+    depend on which other groups are retried with it (the global stage shares its offsets across groups)."""
+    G, N = model.shape
+    tied = model.center is None
+    R = cfg.retries
+    sims = torch.full((R + 1, G, N), math.nan, dtype=torch.float64)
+    sims[0] = res.similarity.double().cpu()
+    chosen = torch.zeros(G, N, dtype=torch.long)
+    retried = torch.zeros(R, G, dtype=torch.bool)
+    for k in range(1, R + 1):
+        need = retry_groups(res.similarity.cpu(), tied, cfg.retry_below)
+        if not need.any():
+            break
+        idx = need.nonzero().flatten()
+        w = cfg.retry_widen**k
+        cfg_k = dataclasses.replace(
+            cfg, restarts=0, retries=0, global_seed=cfg.global_seed + k,
+            global_rot_deg=cfg.global_rot_deg * w, global_trans_mm=cfg.global_trans_mm * w,
+        )  # fmt: skip
+        sub_targets = targets[idx.to(targets.device)]
+        again = _global_then_local(volume, affine, detector, sub_targets, model.select(idx), cfg_k, kw)
+        retried[k - 1, idx] = True
+        sims[k, idx] = again.similarity.double().cpu()
+        res, won = _merge_retry(res, again, idx, tied)
+        chosen[idx] = torch.where(won, k, chosen[idx])
+    res.retries = {"retried": retried, "similarity": sims, "chosen": chosen}
+    return res
+
+
+def _merge_retry(res: RegistrationResult, again: RegistrationResult, idx: torch.Tensor, tied: bool):
+    """``res`` with the groups ``idx`` replaced, view by view (group by group when tied), by ``again``'s
+    runs where those are better (:func:`choose_runs`); returns it and the ``(len(idx), N)`` bool of the
+    views won."""
+    rows = idx.tolist()
+    cur_sim = res.similarity.double().cpu()[idx]
+    valid = torch.tensor([_pose_ok([res.reasons[g] for g in rows]), _pose_ok(again.reasons)])
+    won = choose_runs(torch.stack([cur_sim, again.similarity.double().cpu()]), valid, tied) == 1
+
+    def put(old, new):  # old (G, N, ...) with rows idx taken from new (len(idx), N, ...) where won
+        out = old.clone()
+        w = won.to(old.device).reshape(*won.shape, *([1] * (old.ndim - 2)))
+        i = idx.to(old.device)
+        out[i] = torch.where(w, new.to(old), old[i])
+        return out
+
+    status = [list(r) for r in res.status]
+    reasons = [list(r) for r in res.reasons]
+    iterations = list(res.iterations)
+    for s, g in enumerate(rows):
+        iterations[g] += again.iterations[s]
+        for i in range(won.shape[1]):
+            if won[s, i]:
+                status[g][i], reasons[g][i] = again.status[s][i], again.reasons[s][i]
+    bone = None
+    if res.bone_factor is not None and again.bone_factor is not None:
+        bone = put(res.bone_factor, again.bone_factor)
+    merged = dataclasses.replace(
+        res,
+        T_world_from_cam=put(res.T_world_from_cam, again.T_world_from_cam),
+        similarity=put(res.similarity, again.similarity),
+        similarity_last=put(res.similarity_last, again.similarity_last),
+        status=status,
+        reasons=reasons,
+        iterations=iterations,
+        time_s=res.time_s + again.time_s,
+        setup_s=res.setup_s + again.setup_s,
+        bone_factor=bone,
+        engine_timing=_add_timing(res.engine_timing, again.engine_timing),
+    )
+    return merged, won
 
 
 def _restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:
@@ -159,7 +249,7 @@ def choose_runs(similarity: torch.Tensor, valid: torch.Tensor, tied: bool = Fals
 def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
     """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
     R = cfg.restarts
-    once = dataclasses.replace(cfg, restarts=0, global_candidates=0)
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, retries=0)
     rest = register_once(
         volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once, **kw
     )  # fmt: skip

@@ -1,0 +1,101 @@
+"""Retries of fine registration (RegisterConfig.retries): the groups whose final similarity stays below
+retry_below run the global and local stages again, re-seeded and widened; the similarity alone decides."""
+
+import json
+
+import pytest
+import torch
+
+from mvreg import register as R
+from mvreg.register.restarts import retry_groups
+from mvreg.sampling import volume_center
+
+from .test_global_search import GLOBAL, LOCAL, _mtre
+from .test_register import _clean_problem
+
+# A global stage too narrow for a start 60 mm off: view 1 ends in a local optimum (similarity ~0.46).
+NARROW = {**GLOBAL, "global_candidates": 16, "global_keep": 1, "global_rot_deg": 0.5, "global_trans_mm": 2.0}
+RETRY = dict(retries=1, retry_widen=16.0, retry_below=0.99)  # the retry searches 8°, 32 mm
+
+
+@pytest.fixture(scope="module")
+def far():
+    scene, vol, _eps, T, targets = _clean_problem(1, 1)
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
+    offset = torch.tensor([0.0, 0.0, 0.0, 60.0, 0.0, 0.0], dtype=torch.float64)
+    T0 = R.PoseModel.independent(T, center).poses(offset.expand(1, 2, 6))
+    return scene, vol, T, targets, T0, center
+
+
+def _register(far, T0=None, targets=None, **cfg):
+    scene, vol, _T, tg, start, center = far
+    T0 = start if T0 is None else T0
+    model = R.PoseModel.independent(T0, center)
+    conf = R.RegisterConfig(**LOCAL, **{**NARROW, **cfg})
+    return R.register(vol, scene.affine, scene.detector, tg if targets is None else targets, model, conf)
+
+
+def test_a_retry_recovers_the_view_a_narrow_global_stage_left_in_a_local_optimum(far):
+    scene, _vol, T, _tg, T0, _c = far
+    once = _register(far)
+    err = _mtre(scene, T, once.T_world_from_cam)
+    assert err[1] > 10.0 and once.similarity[0, 1] < 0.9, (err, once.similarity)  # stuck
+    assert once.retries is None
+    res = _register(far, **RETRY)
+    after = _mtre(scene, T, res.T_world_from_cam)
+    assert after.max() < 1.5, after
+    rt = res.retries
+    assert rt["retried"].tolist() == [[True]] and rt["similarity"].shape == (2, 1, 2)
+    # run 0 is the first run, unchanged; each view keeps its better run, by similarity alone
+    torch.testing.assert_close(rt["similarity"][0], once.similarity.double(), atol=0, rtol=0)
+    torch.testing.assert_close(rt["chosen"], rt["similarity"].argmax(0))
+    torch.testing.assert_close(res.similarity.double(), rt["similarity"].amax(0))
+    torch.testing.assert_close(res.T_world_from_cam[0, 0], once.T_world_from_cam[0, 0], atol=0, rtol=0)
+    assert res.iterations == [2 * LOCAL["iterations"]] and res.status == [["ok", "ok"]]
+    torch.testing.assert_close(res.T_initial, T0)
+    doc = res.group_json(0)
+    want = {"chosen_run": 1, "similarity_per_run": rt["similarity"][:, 0, 1].tolist()}
+    assert doc["views"][1]["retries"] == want
+    json.dumps(doc)
+
+
+def test_groups_above_the_threshold_are_not_retried_and_a_batch_retries_each_as_alone(far):
+    scene, _vol, T, targets, T0, _c = far
+    # retry_below -1: nothing is below it; the result is the first run's, to the last bit
+    none = _register(far, retries=2, retry_below=-1.0)
+    once = _register(far)
+    torch.testing.assert_close(none.T_world_from_cam, once.T_world_from_cam, atol=0, rtol=0)
+    assert not none.retries["retried"].any() and none.retries["similarity"][1:].isnan().all()
+    assert (none.retries["chosen"] == 0).all()
+    # a group started at the truth (similarity ~1) beside the stuck one: only the stuck one runs again, and it
+    # ends as it does alone (the global stage shares its offsets across groups)
+    alone = _register(far, **RETRY)
+    both = _register(far, T0=torch.cat([T, T0]), targets=torch.cat([targets, targets]), **RETRY)
+    assert both.retries["retried"].tolist() == [[False, True]]
+    torch.testing.assert_close(both.T_world_from_cam[1], alone.T_world_from_cam[0], atol=1e-6, rtol=0)
+    assert _mtre(scene, T, both.T_world_from_cam[:1]).max() < 0.5
+
+
+def test_retry_groups_tied_by_the_mean_independent_by_the_worst_view():
+    s = torch.tensor([[0.95, 0.70], [0.95, 0.90], [float("nan"), 0.99]])
+    assert retry_groups(s, tied=True, below=0.85).tolist() == [True, False, True]
+    assert retry_groups(s, tied=False, below=0.85).tolist() == [True, False, True]
+    assert retry_groups(s, tied=False, below=0.92).tolist() == [True, True, True]
+    assert retry_groups(s, tied=True, below=0.8).tolist() == [False, False, True]
+
+
+def test_retry_options_and_config_errors():
+    p = R.build_parser()
+    args = p.parse_args(["--init-poses", "x.json", "--preset", "global", "--retries", "2",
+                         "--retry-below", "0.8", "--retry-widen", "3"])  # fmt: skip
+    cfg = R.register_config_from_args(args)
+    assert (cfg.retries, cfg.retry_below, cfg.retry_widen) == (2, 0.8, 3.0)
+    assert R.register_preset("paper").retries == 0
+    with pytest.raises(ValueError, match="global_candidates"):
+        R.RegisterConfig(retries=1)
+    with pytest.raises(ValueError, match="retries must be"):
+        R.RegisterConfig(global_candidates=8, retries=-1)
+    with pytest.raises(ValueError, match="retry_below"):
+        R.RegisterConfig(global_candidates=8, retries=1, retry_below=1.5)
+    with pytest.raises(ValueError, match="retry_widen"):
+        R.RegisterConfig(global_candidates=8, retries=1, retry_widen=0.5)
