@@ -28,6 +28,7 @@ from ..register import (
 from ..register.options import (
     add_register_options,
     apply_structure_options,
+    check_register_options,
     chosen_preset,
     register_config_from_args,
 )
@@ -382,7 +383,7 @@ def run(args) -> dict[str, Any]:
         args.bone_multiplier = 2.5 if args.deepfluoro else args.sim_bone
     if args.border is None:  # simulated shutters cover at most --collimation of each side
         args.border = 0.0 if (args.deepfluoro or args.clean) else float(args.collimation or 0.0)
-    if register_config_from_args(args).hypotheses == "cross" and args.init_noise is not None:
+    if check_register_options(args).hypotheses == "cross" and args.init_noise is not None:
         raise ValueError(
             "--hypotheses cross chooses among a regressor's estimates; --init-noise starts have none"
         )

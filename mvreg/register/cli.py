@@ -25,7 +25,13 @@ from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from ..sampling import volume_center
 from .loop import registration_bone, registration_volume
-from .options import add_register_options, apply_structure_options, chosen_preset, register_config_from_args
+from .options import (
+    add_register_options,
+    apply_structure_options,
+    check_register_options,
+    chosen_preset,
+    register_config_from_args,
+)
 from .poses import PoseModel
 from .pairs import pair_args, pair_folders
 from .restarts import register
@@ -338,7 +344,7 @@ def _setup(args):
         torch.set_num_threads(args.threads)
     device = _device(args.device)
     _physics_defaults(args)
-    register_config_from_args(args)  # the options' errors before any file is read
+    check_register_options(args)  # the options' errors before any file is read
     init_dicom = getattr(args, "init_from_dicom", False)
     if args.checkpoint is None and args.init_poses is None and not init_dicom:
         raise ValueError(

@@ -180,7 +180,10 @@ class RegisterConfig:
         if not (isinstance(self.retries, int) and self.retries >= 0):
             raise ValueError(f"retries must be a non-negative integer, got {self.retries!r}")
         if self.retries and not self.global_candidates:
-            raise ValueError("retries run the global stage again, re-seeded: set global_candidates (> 0)")
+            raise ValueError(
+                "retries run the global stage again, re-seeded: they need global_candidates > 0 "
+                "(--global-search K, or --preset global / rig)"
+            )
         if not (math.isfinite(self.retry_below) and -1 <= self.retry_below <= 1):
             raise ValueError(f"retry_below must be a similarity in [-1, 1], got {self.retry_below}")
         if not (math.isfinite(self.retry_widen) and self.retry_widen >= 1):

@@ -250,6 +250,18 @@ def register_config_from_args(args: argparse.Namespace, *, fixed: bool = False) 
     )
 
 
+def check_register_options(args: argparse.Namespace) -> RegisterConfig:
+    """The registration options' errors before any file is read. Under ``--preset auto`` the views' kind (a
+    fixed rig or not) is not known yet: an option is an error here only if it is one for both kinds (e.g.
+    ``--retries`` needs the global stage of ``rig``, which ``paper`` has not). Returns the config that passed."""
+    try:
+        return register_config_from_args(args, fixed=False)
+    except ValueError:
+        if getattr(args, "preset", "paper") != "auto":
+            raise
+        return register_config_from_args(args, fixed=True)
+
+
 def apply_structure_options(cfg, args) -> None:
     """``--mask SEG [--labels K,...]`` onto ``cfg.data``: the structures the DRRs render. Without ``--mask`` the
     config's own (a checkpoint's training structures) stay; ``--labels`` alone changes the labels of that mask."""

@@ -99,3 +99,16 @@ def test_retry_options_and_config_errors():
         R.RegisterConfig(global_candidates=8, retries=1, retry_below=1.5)
     with pytest.raises(ValueError, match="retry_widen"):
         R.RegisterConfig(global_candidates=8, retries=1, retry_widen=0.5)
+
+
+def test_retries_under_auto_wait_for_the_views_kind_and_fail_where_the_preset_has_no_global_stage():
+    from mvreg.register.options import check_register_options
+
+    p = R.build_parser()
+    auto = p.parse_args(["--init-poses", "x.json", "--retries", "2"])  # rig (fixed views) has the global stage
+    assert check_register_options(auto).retries == 2
+    assert R.register_config_from_args(auto, fixed=True).retries == 2
+    with pytest.raises(ValueError, match="global_candidates"):
+        R.register_config_from_args(auto, fixed=False)  # temporal views: paper, no global stage
+    with pytest.raises(ValueError, match="global_candidates"):
+        check_register_options(p.parse_args(["--init-poses", "x.json", "--preset", "paper", "--retries", "2"]))
