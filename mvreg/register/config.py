@@ -62,8 +62,9 @@ class RegisterConfig:
             otherwise) is below ``retry_below``: retry ``k`` starts again from the given starts, its global
             stage re-seeded (``global_seed + k``) at ``retry_widen ** k`` × the spread; every view (every
             group, when tied) keeps the run of highest similarity. Needs the global stage; 0 (the paper's).
-        retry_below: the similarity under which a group is run again (a converged view of these simulated
-            X-rays ends above ~0.8 in ``mncc``; a captured view rarely ends below).
+        retry_below: the similarity under which a group is run again (on the simulated X-rays of
+            docs/results.md, tied pairs that ended under 1 mm had a mean ``mncc`` of 0.81–0.99, those that
+            ended over 10 mm 0.41–0.81).
         retry_widen: the factor of the retries' spread per retry.
         hypotheses: ``"own"`` (the paper's): each view starts from its own estimate (joint: their mean);
             ``"cross"``: each view (joint: each group) starts from the best-scoring of the cross-view
