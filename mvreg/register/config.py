@@ -247,7 +247,8 @@ class RegisterConfig:
 #: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md). ``rig``: ``global``'s stages at
 #: the paper's learning rates, in the joint mode (one pose tied through the views' known relation): on 32
 #: views of a fixed PA + LAT rig from a regressor's estimates 107 mm off (128², 2-core CPU) median 0.57 mm,
-#: 62 % under 1 mm, 25 % over 10 mm, against the paper's 7.61 mm, 3 % and 44 %; the default for such views.
+#: 62 % under 1 mm, 25 % over 10 mm, against the paper's 7.61 mm, 3 % and 44 %; with up to two retries of the
+#: pairs that end below a similarity of 0.85 (``retries``): 0.31 mm, 81 % and 6 %. The default for such views.
 _ROBUST_LOCAL: dict[str, Any] = {  # the local stage that ``robust`` and ``global`` share
     "similarity": "mncc",
     "scales": (4, 2, 1),
@@ -286,6 +287,7 @@ REGISTER_PRESETS["rig"] = {
     "lr_rot": RegisterConfig.lr_rot,  # the paper's rates: a tied pose travels far without being thrown off
     "lr_trans": RegisterConfig.lr_trans,
     "mode": "joint",
+    "retries": 2,  # a tied pair that ends below 0.85 runs again: most of the gross failures end there
 }
 
 #: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT
