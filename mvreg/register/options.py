@@ -21,7 +21,8 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "(reproducible); diffpose: DiffPose's (mncc, StepLR, 7.5e-3 / 7.5); robust: measured best on X-rays "
         "whose physics differ from the DRRs'; global: robust's local stage after a global search "
         "(--global-search 64) instead of restarts; rig: global's stages at the paper's learning rates, joint "
-        "through the views' known relation (measured best from a regressor's estimates on a fixed rig). "
+        "through the views' known relation, retrying the pairs that end at a low similarity (measured best "
+        "from a regressor's estimates on a fixed rig). "
         "Options below override single settings",
     )
     g.add_argument(
@@ -151,7 +152,7 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         metavar="R",
         help="up to R more runs of the global and local stages for the pairs whose final similarity is "
         "below --retry-below, each from the starts with the global stage re-seeded and its spread x "
-        "--retry-widen per retry; each keeps its best run by similarity (paper: 0)",
+        "--retry-widen per retry; each keeps its best run by similarity (paper: 0; rig: 2)",
     )
     g.add_argument(
         "--retry-below", type=float, metavar="S",

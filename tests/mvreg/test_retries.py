@@ -8,23 +8,12 @@ import torch
 
 from mvreg import register as R
 from mvreg.register.restarts import retry_groups
-from mvreg.sampling import volume_center
 
-from .test_global_search import GLOBAL, LOCAL, _mtre
-from .test_register import _clean_problem
+from .test_global_search import GLOBAL, LOCAL, _mtre, far  # noqa: F401 (far: the fixture, 60 mm off)
 
 # A global stage too narrow for a start 60 mm off: view 1 ends in a local optimum (similarity ~0.46).
 NARROW = {**GLOBAL, "global_candidates": 16, "global_keep": 1, "global_rot_deg": 0.5, "global_trans_mm": 2.0}
 RETRY = dict(retries=1, retry_widen=16.0, retry_below=0.99)  # the retry searches 8°, 32 mm
-
-
-@pytest.fixture(scope="module")
-def far():
-    scene, vol, _eps, T, targets = _clean_problem(1, 1)
-    center = volume_center(tuple(scene.hu.shape), scene.affine)
-    offset = torch.tensor([0.0, 0.0, 0.0, 60.0, 0.0, 0.0], dtype=torch.float64)
-    T0 = R.PoseModel.independent(T, center).poses(offset.expand(1, 2, 6))
-    return scene, vol, T, targets, T0, center
 
 
 def _register(far, T0=None, targets=None, **cfg):
