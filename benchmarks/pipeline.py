@@ -138,9 +138,37 @@ def summarize(records: list[dict]) -> list[dict]:
                 "warnings": sum(r["status"] == "warning" for r in rs),
                 "pairs": len(pairs),
                 "wall_per_pair_s": rs[0].get("wall_per_pair_s"),
+                **(flag_counts(rs) if stage == "fine" else {}),
             }
         )
     return rows
+
+
+def flag_counts(records: list[dict]) -> dict:
+    """How well the low-similarity flag (views still below ``--retry-below`` after the retries) tells the gross
+    failures: views flagged, flagged over 10 mm and under 1 mm, and views over 10 mm left unflagged
+    (all ``None`` without retries)."""
+    if any(r.get("low_similarity") is None for r in records):
+        return {"flagged": None, "flagged_over_10mm": None, "flagged_under_1mm": None, "over_10mm_unflagged": None}
+    flagged = [r for r in records if r["low_similarity"]]
+    far = [r for r in records if not r["mtre_3d_mm"] <= 10]  # NaN counts as far
+    return {
+        "flagged": len(flagged),
+        "flagged_over_10mm": sum(not r["mtre_3d_mm"] <= 10 for r in flagged),
+        "flagged_under_1mm": sum(r["mtre_3d_mm"] < 1 for r in flagged),
+        "over_10mm_unflagged": sum(not r["low_similarity"] for r in far),
+    }
+
+
+def flag_line(fine: dict | None) -> str:
+    """The table's line on the low-similarity flag (:func:`flag_counts`)."""
+    if fine is None or fine.get("flagged") is None:
+        return "low-similarity flag: not raised (no retries)"
+    return (
+        f"flagged for a low final similarity after the retries: {fine['flagged']} views "
+        f"({fine['flagged_over_10mm']} over 10 mm, {fine['flagged_under_1mm']} under 1 mm); views over 10 mm "
+        f"not flagged: {fine['over_10mm_unflagged']}"
+    )
 
 
 def _f(x, spec=".2f"):
@@ -226,6 +254,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"shutters ≤ {args.collimation:g} | DRRs {args.drr_intensity}, bone {args.bone_multiplier:g}\n"
         f"fine registration (preset {args.preset}{' ' + ' '.join(extra) if extra else ''}): {setting}\n"
         + run_record.format_table(headers, body)
+        + f"\n{flag_line(fine)}"
         + f"\nwall per pair, regressor + refinement: {_f(total, '.3g')} s ({doc['machine']['device_name']}, "
         f"{doc['machine']['torch_threads']} torch threads)\n{diffdrr_note}"
         + (f"\nregressor: trained here ({trained['steps']} steps, {trained['wall_s']:.0f} s)" if trained else "")

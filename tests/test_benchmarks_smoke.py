@@ -409,6 +409,16 @@ def test_pipeline_distribution_statistics():
     assert d["p90"] == pytest.approx(14.6)  # linear between the order statistics
 
 
+def test_pipeline_flag_counts_tell_flagged_failures_from_false_alarms_and_misses():
+    pipeline = _load("pipeline")
+    rec = [(0.1, False), (0.3, True), (25.0, True), (80.0, True), (40.0, False), (float("nan"), True)]
+    got = pipeline.flag_counts([{"mtre_3d_mm": e, "low_similarity": f} for e, f in rec])
+    assert got == {"flagged": 4, "flagged_over_10mm": 3, "flagged_under_1mm": 1, "over_10mm_unflagged": 1}
+    assert "4 views (3 over 10 mm, 1 under 1 mm)" in pipeline.flag_line(got)
+    none = pipeline.flag_counts([{"mtre_3d_mm": 1.0, "low_similarity": None}])
+    assert none["flagged"] is None and "no retries" in pipeline.flag_line(none)
+
+
 def test_campaign_train_plan_uses_the_measured_rate_else_the_given_one(campaign, tmp_path):
     ctx = campaign.Context(device="cuda", rehearsal=False, work=tmp_path, python=sys.executable, pairs=2)
     assert campaign._train_plan(ctx, 100.0) == (300, 30)  # no rate known: 5 steps/s

@@ -117,12 +117,13 @@ def _fine(
 ):
     """Fine registration of every pair of a case, ``batch`` pairs per call (each pair's result the one it gets
     alone); returns (T (P, 2, 4, 4), status (P, 2), similarity (P, 2, 2): initial / final, seconds per call,
-    iterations per pair, the engine of each call)."""
+    iterations per pair, the engine of each call, the start hypotheses (or ``None``) and, per pair, whether it
+    ended below the retries' threshold (``None`` without retries))."""
     scene = case.scene
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.fit_bone else None
-    outs, status, sims, times, iters, engines, starts = [], [], [], [], [], [], []
+    outs, status, sims, times, iters, engines, starts, low = [], [], [], [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
         twists = None
@@ -158,7 +159,8 @@ def _fine(
         times.append(res.time_s)
         iters += res.iterations
         engines.append(res.engine)
-    return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None
+        low += [None] * len(res.iterations) if res.retries is None else res.retries["still_below"].tolist()
+    return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low
 
 
 def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, volume, bone, method: str):
@@ -220,7 +222,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         t0 = time.perf_counter()
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
-        T_fine, status, sims, times, iters, engines, starts = _fine(
+        T_fine, status, sims, times, iters, engines, starts, low = _fine(
             case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress
         )
         wall = time.perf_counter() - t0
@@ -256,6 +258,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
+                        "low_similarity": low[p],  # still below --retry-below after the retries
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                         **(starts[p][i] if starts else {}),

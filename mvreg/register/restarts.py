@@ -79,6 +79,8 @@ def register(
     warn_implausible(
         res.status, res.reasons, res.T_initial, res.T_world_from_cam, volume.shape, affine, detector, cfg
     )
+    if cfg.retries:
+        warn_low_similarity(res, model.center is None, cfg)
     return res
 
 
@@ -112,13 +114,38 @@ def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> Reg
     return res
 
 
-def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Tensor:
-    """``(G,)`` bool: the groups a retry runs again, from their ``(G, N)`` similarities — a tied group by the
-    mean over its views (they move together), an independent one when any view is below ``below``; a
-    non-finite similarity always counts as below."""
+def group_score(similarity: torch.Tensor, tied: bool) -> torch.Tensor:
+    """``(G,)`` float64: what a retry judges a group by, from its ``(G, N)`` similarities — the mean over its
+    views when they are tied (they move together), else its lowest view."""
     s = similarity.double()
-    score = s.mean(1) if tied else s.min(1).values
+    return s.mean(1) if tied else s.min(1).values
+
+
+def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Tensor:
+    """``(G,)`` bool: the groups a retry runs again, those whose :func:`group_score` is below ``below``; a
+    non-finite similarity always counts as below."""
+    score = group_score(similarity, tied)
     return ~(torch.isfinite(score) & (score >= below))
+
+
+def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig) -> None:
+    """After the retries: every view of a group still below ``cfg.retry_below`` that did not fail becomes a
+    ``"warning"`` whose reason starts ``"low final similarity"`` (in place; ``res.retries["still_below"]``
+    the ``(G,)`` bool). On the simulated X-rays of docs/results.md such groups were mostly gross failures,
+    which nothing else flags: their similarity did not fall below the start's."""
+    sim = res.similarity.cpu()
+    score, low = group_score(sim, tied), retry_groups(sim, tied, cfg.retry_below)
+    res.retries["still_below"] = low
+    what = "the mean of its tied views" if tied else "its lowest view"
+    for g in low.nonzero().flatten().tolist():
+        why = (
+            f"low final similarity: {float(score[g]):.3f} ({what}) is still below retry_below = "
+            f"{cfg.retry_below:g} after {cfg.retries} retries; likely a local optimum, check the overlay"
+        )
+        for i, st in enumerate(res.status[g]):
+            if st != "failed":
+                res.status[g][i] = "warning"
+                res.reasons[g][i] = f"{res.reasons[g][i]}; {why}" if res.reasons[g][i] else why
 
 
 def _retry(res, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:

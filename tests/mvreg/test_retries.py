@@ -43,7 +43,8 @@ def test_a_retry_recovers_the_view_a_narrow_global_stage_left_in_a_local_optimum
     assert res.iterations == [2 * LOCAL["iterations"]] and res.status == [["ok", "ok"]]
     torch.testing.assert_close(res.T_initial, T0)
     doc = res.group_json(0)
-    want = {"chosen_run": 1, "similarity_per_run": rt["similarity"][:, 0, 1].tolist()}
+    want = {"chosen_run": 1, "similarity_per_run": rt["similarity"][:, 0, 1].tolist(),
+            "still_below_threshold": False}  # fmt: skip
     assert doc["views"][1]["retries"] == want
     json.dumps(doc)
 
@@ -63,6 +64,26 @@ def test_groups_above_the_threshold_are_not_retried_and_a_batch_retries_each_as_
     assert both.retries["retried"].tolist() == [[False, True]]
     torch.testing.assert_close(both.T_world_from_cam[1], alone.T_world_from_cam[0], atol=1e-6, rtol=0)
     assert _mtre(scene, T, both.T_world_from_cam[:1]).max() < 0.5
+
+
+def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_says_so(far):
+    scene, _vol, T, targets, T0, _c = far
+    # a retry as narrow as the first run cannot leave the optimum: the stuck view stays below and is flagged,
+    # the group at the truth beside it is not
+    res = _register(far, T0=torch.cat([T, T0]), targets=torch.cat([targets, targets]), retries=1,
+                    retry_widen=1.0, retry_below=0.99)  # fmt: skip
+    assert _mtre(scene, T, res.T_world_from_cam[1:]).max() > 10.0
+    assert res.retries["still_below"].tolist() == [False, True]
+    assert not any("low final similarity" in why for why in res.reasons[0])
+    assert res.status[1] == ["warning", "warning"]  # independent views: the group's lowest view decides
+    worst = float(res.similarity[1].min())
+    for why in res.reasons[1]:
+        assert why.startswith("low final similarity: ") and f"{worst:.3f} (its lowest view)" in why
+        assert "retry_below = 0.99 after 1 retries" in why
+    assert res.group_json(1)["status"] == "warning"
+    assert res.group_json(1)["views"][0]["retries"]["still_below_threshold"] is True
+    # without retries nothing is flagged for its similarity
+    assert _register(far).status == [["ok", "ok"]]
 
 
 def test_retry_groups_tied_by_the_mean_independent_by_the_worst_view():
