@@ -145,11 +145,12 @@ def summarize(records: list[dict]) -> list[dict]:
 
 
 def flag_counts(records: list[dict]) -> dict:
-    """How well the low-similarity flag (views still below ``--retry-below`` after the retries) tells the gross
-    failures: views flagged, flagged over 10 mm and under 1 mm, and views over 10 mm left unflagged
+    """How well the low-similarity flag (views still below ``--retry-below`` after the retries) tells the
+    gross failures: views flagged, flagged over 10 mm and under 1 mm, and views over 10 mm left unflagged
     (all ``None`` without retries)."""
     if any(r.get("low_similarity") is None for r in records):
-        return {"flagged": None, "flagged_over_10mm": None, "flagged_under_1mm": None, "over_10mm_unflagged": None}
+        keys = ("flagged", "flagged_over_10mm", "flagged_under_1mm", "over_10mm_unflagged")
+        return dict.fromkeys(keys)
     flagged = [r for r in records if r["low_similarity"]]
     far = [r for r in records if not r["mtre_3d_mm"] <= 10]  # NaN counts as far
     return {

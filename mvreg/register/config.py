@@ -248,8 +248,8 @@ class RegisterConfig:
 #: the paper's learning rates, in the joint mode (one pose tied through the views' known relation): on 32
 #: views of a fixed PA + LAT rig from a regressor's estimates 107 mm off (128², 2-core CPU) median 0.57 mm,
 #: 62 % under 1 mm, 25 % over 10 mm, against the paper's 7.61 mm, 3 % and 44 %; with up to two retries of the
-#: pairs that end below a similarity of 0.85 (``retries``): 0.31 mm, 81 % and 6 % (DiffDRR's chest CT, 40 views:
-#: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them). The default for such views.
+#: pairs that end below a similarity of 0.85 (``retries``): 0.31 mm, 81 % and 6 % (DiffDRR's chest CT, 40
+#: views: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them). The default for such views.
 _ROBUST_LOCAL: dict[str, Any] = {  # the local stage that ``robust`` and ``global`` share
     "similarity": "mncc",
     "scales": (4, 2, 1),

@@ -65,7 +65,8 @@ def register(
 
     With ``cfg.retries = R > 0`` the groups whose similarity is still below ``cfg.retry_below`` run both
     stages again from the given starts, the global stage re-seeded and widened, up to ``R`` times
-    (:func:`_retry`; ``result.retries`` lists the runs).
+    (:func:`_retry`; ``result.retries`` lists the runs); the views of a group still below it after them are
+    warnings (:func:`warn_low_similarity`).
     """
     cfg = RegisterConfig() if cfg is None else cfg
     kw = {"method": method, "progress": progress, "bone": bone}

@@ -67,7 +67,7 @@ def test_evaluate_chooses_per_checkpoint_and_refuses_a_mix(tiny_models, tmp_path
     assert doc["registration_by_method"]["cross-view"].startswith("joint through the fixed rig")
     assert "preset rig" in (out / "tables.md").read_text()
     fine = [v for v in doc["views"] if v["stage"] == "fine"]
-    for v in fine:  # rig retries: each view says whether its pair stayed below the threshold, and is warned so
+    for v in fine:  # rig retries: each view says whether its pair stayed below the threshold, warned so
         assert isinstance(v["low_similarity"], bool)
         if v["status"] != "failed":  # a failed view keeps its failure's reason
             assert v["low_similarity"] == ("low final similarity" in v["reason"])
