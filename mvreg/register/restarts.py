@@ -130,23 +130,27 @@ def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Te
 
 
 def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig) -> None:
-    """After the retries: every view of a group still below ``cfg.retry_below`` that did not fail becomes a
-    ``"warning"`` whose reason starts ``"low final similarity"`` (in place; ``res.retries["still_below"]``
-    the ``(G,)`` bool). On the simulated X-rays of docs/results.md such groups were mostly gross failures,
-    which nothing else flags: their similarity did not fall below the start's."""
-    sim = res.similarity.cpu()
-    score, low = group_score(sim, tied), retry_groups(sim, tied, cfg.retry_below)
+    """After the retries: the views still below ``cfg.retry_below`` that did not fail become ``"warning"``s
+    whose reason starts ``"low final similarity"`` (in place) — every view of a tied group below it (they share
+    one pose), else each view below it by its own similarity; ``res.retries["still_below"]`` the ``(G,)``
+    bool of the groups below. On the simulated X-rays of docs/results.md such pairs were mostly gross failures,
+    which nothing else flags: their similarity had risen from the start."""
+    sim = res.similarity.cpu().double()
+    low = retry_groups(sim, tied, cfg.retry_below)
     res.retries["still_below"] = low
-    what = "the mean of its tied views" if tied else "its lowest view"
+    score = group_score(sim, tied)
     for g in low.nonzero().flatten().tolist():
-        why = (
-            f"low final similarity: {float(score[g]):.3f} ({what}) is still below retry_below = "
-            f"{cfg.retry_below:g} after {cfg.retries} retries; likely a local optimum, check the overlay"
-        )
         for i, st in enumerate(res.status[g]):
-            if st != "failed":
-                res.status[g][i] = "warning"
-                res.reasons[g][i] = f"{res.reasons[g][i]}; {why}" if res.reasons[g][i] else why
+            s = float(score[g]) if tied else float(sim[g, i])
+            if st == "failed" or (not tied and s >= cfg.retry_below):
+                continue
+            what = "the mean of its tied views" if tied else "this view"
+            why = (
+                f"low final similarity: {s:.3f} ({what}) is still below retry_below = {cfg.retry_below:g} "
+                f"after {cfg.retries} retries; likely a local optimum, check the overlay"
+            )
+            res.status[g][i] = "warning"
+            res.reasons[g][i] = f"{res.reasons[g][i]}; {why}" if res.reasons[g][i] else why
 
 
 def _retry(res, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:

@@ -75,11 +75,12 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     assert _mtre(scene, T, res.T_world_from_cam[1:]).max() > 10.0
     assert res.retries["still_below"].tolist() == [False, True]
     assert not any("low final similarity" in why for why in res.reasons[0])
-    assert res.status[1] == ["warning", "warning"]  # independent views: the group's lowest view decides
-    worst = float(res.similarity[1].min())
-    for why in res.reasons[1]:
-        assert why.startswith("low final similarity: ") and f"{worst:.3f} (its lowest view)" in why
-        assert "retry_below = 0.99 after 1 retries" in why
+    # independent views: each view by its own similarity (view 0 converged, view 1 stuck)
+    assert res.similarity[1, 0] >= 0.99 > res.similarity[1, 1]
+    assert res.status[1] == ["ok", "warning"] and res.reasons[1][0] == ""
+    why = res.reasons[1][1]
+    assert why.startswith("low final similarity: ") and f"{float(res.similarity[1, 1]):.3f} (this view)" in why
+    assert "retry_below = 0.99 after 1 retries" in why
     assert res.group_json(1)["status"] == "warning"
     assert res.group_json(1)["views"][0]["retries"]["still_below_threshold"] is True
     # without retries nothing is flagged for its similarity
