@@ -131,10 +131,10 @@ def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Te
 
 def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig) -> None:
     """After the retries: the views still below ``cfg.retry_below`` that did not fail become ``"warning"``s
-    whose reason starts ``"low final similarity"`` (in place) — every view of a tied group below it (they share
-    one pose), else each view below it by its own similarity; ``res.retries["still_below"]`` the ``(G,)``
-    bool of the groups below. On the simulated X-rays of docs/results.md such pairs were mostly gross failures,
-    which nothing else flags: their similarity had risen from the start."""
+    whose reason starts ``"low final similarity"`` (in place) — every view of a tied group below it (they
+    share one pose), else each view below it by its own similarity; ``res.retries["still_below"]`` the
+    ``(G,)`` bool of the groups below. On the simulated X-rays of docs/results.md such pairs were mostly gross
+    failures, which nothing else flags: their similarity had risen from the start."""
     sim = res.similarity.cpu().double()
     low = retry_groups(sim, tied, cfg.retry_below)
     res.retries["still_below"] = low

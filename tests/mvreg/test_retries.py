@@ -79,7 +79,8 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     assert res.similarity[1, 0] >= 0.99 > res.similarity[1, 1]
     assert res.status[1] == ["ok", "warning"] and res.reasons[1][0] == ""
     why = res.reasons[1][1]
-    assert why.startswith("low final similarity: ") and f"{float(res.similarity[1, 1]):.3f} (this view)" in why
+    assert why.startswith("low final similarity: ")
+    assert f"{float(res.similarity[1, 1]):.3f} (this view)" in why
     assert "retry_below = 0.99 after 1 retries" in why
     assert res.group_json(1)["status"] == "warning"
     assert res.group_json(1)["views"][0]["retries"]["still_below_threshold"] is True
