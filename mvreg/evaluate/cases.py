@@ -117,8 +117,8 @@ def _fine(
 ):
     """Fine registration of every pair of a case, ``batch`` pairs per call (each pair's result the one it gets
     alone); returns (T (P, 2, 4, 4), status (P, 2), similarity (P, 2, 2): initial / final, seconds per call,
-    iterations per pair, the engine of each call, the start hypotheses (or ``None``) and, per pair, whether it
-    ended below the retries' threshold (``None`` without retries))."""
+    iterations per pair, the engine of each call, the start hypotheses (or ``None``) and, per pair and view,
+    whether it ended below the retries' threshold (``None`` without retries))."""
     scene = case.scene
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
@@ -159,7 +159,8 @@ def _fine(
         times.append(res.time_s)
         iters += res.iterations
         engines.append(res.engine)
-        low += [None] * len(res.iterations) if res.retries is None else res.retries["still_below"].tolist()
+        G, N = res.similarity.shape
+        low += [[None] * N] * G if res.retries is None else res.retries["still_below"].tolist()
     return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low
 
 
@@ -258,7 +259,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
-                        "low_similarity": low[p],  # still below --retry-below after the retries
+                        "low_similarity": low[p][i],  # still below --retry-below after the retries
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                         **(starts[p][i] if starts else {}),

@@ -44,10 +44,11 @@ class RegistrationResult:
             after the local stage, the track each view kept, the candidates scored per view and the search's time
             (s, included in ``time_s``).
         retries: ``None`` without retries (``cfg.retries = 0``); else ``{"retried": (R, G) bool,
-            "similarity": (R + 1, G, N), "chosen": (G, N), "still_below": (G,) bool}``: the groups each retry
-            ran (those still below ``cfg.retry_below``), every run's full-resolution similarity (run 0 the
-            first; NaN where a retry did not run), the run each returned pose comes from and the groups below
-            the threshold at the end (their views are warnings: ``"low final similarity"``).
+            "similarity": (R + 1, G, N), "chosen": (G, N), "still_below": (G, N) bool}``: the groups
+            each retry ran (those still below ``cfg.retry_below``), every run's full-resolution similarity
+            (run 0 the first; NaN where a retry did not run), the run each returned pose comes from and the
+            views below the threshold at the end (tied: by their group's mean; they are warnings:
+            ``"low final similarity"``).
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
         engine: what ran the iterations (``cfg.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
@@ -111,7 +112,7 @@ class RegistrationResult:
                 view["retries"] = {
                     "chosen_run": int(self.retries["chosen"][g, i]),
                     "similarity_per_run": [None if math.isnan(x) else x for x in sims],
-                    "still_below_threshold": bool(self.retries["still_below"][g]),
+                    "still_below_threshold": bool(self.retries["still_below"][g, i]),
                 }
         if self.global_search is not None:
             gs = self.global_search

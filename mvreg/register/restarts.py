@@ -133,18 +133,17 @@ def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig
     """After the retries: the views still below ``cfg.retry_below`` that did not fail become ``"warning"``s
     whose reason starts ``"low final similarity"`` (in place) — every view of a tied group below it (they
     share one pose), else each view below it by its own similarity; ``res.retries["still_below"]`` the
-    ``(G,)`` bool of the groups below. On the simulated X-rays of docs/results.md such pairs were mostly gross
+    ``(G, N)`` bool of those views. On the simulated X-rays of docs/results.md such pairs were mostly gross
     failures, which nothing else flags: their similarity had risen from the start."""
     sim = res.similarity.cpu().double()
-    low = retry_groups(sim, tied, cfg.retry_below)
+    G, N = sim.shape
+    score = group_score(sim, tied)[:, None].expand(G, N) if tied else sim
+    low = ~(torch.isfinite(score) & (score >= cfg.retry_below))
     res.retries["still_below"] = low
-    score = group_score(sim, tied)
-    for g in low.nonzero().flatten().tolist():
-        for i, st in enumerate(res.status[g]):
-            s = float(score[g]) if tied else float(sim[g, i])
-            if st == "failed" or (not tied and s >= cfg.retry_below):
-                continue
-            what = "the mean of its tied views" if tied else "this view"
+    what = "the mean of its tied views" if tied else "this view"
+    for g, i in low.nonzero().tolist():
+        if res.status[g][i] != "failed":
+            s = float(score[g, i])
             why = (
                 f"low final similarity: {s:.3f} ({what}) is still below retry_below = {cfg.retry_below:g} "
                 f"after {cfg.retries} retries; likely a local optimum, check the overlay"

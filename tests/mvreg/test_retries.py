@@ -73,7 +73,7 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     res = _register(far, T0=torch.cat([T, T0]), targets=torch.cat([targets, targets]), retries=1,
                     retry_widen=1.0, retry_below=0.99)  # fmt: skip
     assert _mtre(scene, T, res.T_world_from_cam[1:]).max() > 10.0
-    assert res.retries["still_below"].tolist() == [False, True]
+    assert res.retries["still_below"].tolist() == [[False, False], [False, True]]
     assert not any("low final similarity" in why for why in res.reasons[0])
     # independent views: each view by its own similarity (view 0 converged, view 1 stuck)
     assert res.similarity[1, 0] >= 0.99 > res.similarity[1, 1]
@@ -83,7 +83,7 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     assert f"{float(res.similarity[1, 1]):.3f} (this view)" in why
     assert "retry_below = 0.99 after 1 retries" in why
     assert res.group_json(1)["status"] == "warning"
-    assert res.group_json(1)["views"][0]["retries"]["still_below_threshold"] is True
+    assert [v["retries"]["still_below_threshold"] for v in res.group_json(1)["views"]] == [False, True]
     # without retries nothing is flagged for its similarity
     assert _register(far).status == [["ok", "ok"]]
 
