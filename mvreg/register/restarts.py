@@ -125,7 +125,11 @@ def group_score(similarity: torch.Tensor, tied: bool) -> torch.Tensor:
 def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Tensor:
     """``(G,)`` bool: the groups a retry runs again, those whose :func:`group_score` is below ``below``; a
     non-finite similarity always counts as below."""
-    score = group_score(similarity, tied)
+    return _below(group_score(similarity, tied), below)
+
+
+def _below(score: torch.Tensor, below: float) -> torch.Tensor:
+    """Where ``score`` is below ``below`` or not finite."""
     return ~(torch.isfinite(score) & (score >= below))
 
 
@@ -138,7 +142,7 @@ def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig
     sim = res.similarity.cpu().double()
     G, N = sim.shape
     score = group_score(sim, tied)[:, None].expand(G, N) if tied else sim
-    low = ~(torch.isfinite(score) & (score >= cfg.retry_below))
+    low = _below(score, cfg.retry_below)
     res.retries["still_below"] = low
     what = "the mean of its tied views" if tied else "this view"
     for g, i in low.nonzero().tolist():
