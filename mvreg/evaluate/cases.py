@@ -66,6 +66,9 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
     if mode == "joint":
         mode = "joint through the fixed rig" if fixed else "joint, oracle twists"
     scales = ",".join(str(f) for f in cfg.scales)
+    if cfg.scale_shares is not None or cfg.scale_lr is not None:
+        its = ",".join(str(n) for n in cfg.iterations_per_scale())
+        scales += f" ({its} iterations, lr x{','.join(f'{x:g}' for x in cfg.lr_per_scale())})"
     return (
         f"{mode}, {cfg.similarity}, schedule {cfg.schedule}, scales {scales}, lr {cfg.lr_rot:g} / {cfg.lr_trans:g}, "
         f"{cfg.iterations} iterations"

@@ -30,6 +30,12 @@ class RegisterConfig:
         border: the outer fraction of each image side that the similarity ignores (e.g. where collimator
             shutters may lie; DiffPose crops 50 of 1536 px, 3.3 %); 0 counts every pixel.
         scales: coarse-to-fine downsampling factors, e.g. ``(4, 2, 1)``; ``(1,)`` registers at the image size.
+        scale_shares: the relative shares of ``iterations`` per scale (e.g. ``(5, 3, 1)``: most of them where a
+            step is cheapest); ``None``: equal shares.
+        scale_lr: a factor of both learning rates per scale (e.g. ``(1, 0.5, 0.25)``); ``None``: 1 everywhere.
+            Every scale starts a fresh Adam, whose first steps move each parameter by about its learning rate:
+            at the paper's rates (7 mm) that throws a pose converged at the coarser scale several mm off, and
+            the finer, costlier scale spends its first iterations coming back.
         mode: ``"independent"`` or ``"joint"`` (module docstring).
         intensity: what the DRRs integrate: ``"diffdrr"`` (DiffDRR's bone-weighted density, DiffPose's choice
             for real X-rays) or ``"mu"`` (linear attenuation, mm⁻¹) — see :func:`mvreg.scene.intensity_volume`.
@@ -106,6 +112,8 @@ class RegisterConfig:
     plateau_threshold: float = 1e-4
     max_plateaus: int = 3
     scales: tuple[int, ...] = (1,)
+    scale_shares: tuple[float, ...] | None = None
+    scale_lr: tuple[float, ...] | None = None
     border: float = 0.0
     mode: str = "independent"
     intensity: str = "diffdrr"
@@ -215,6 +223,19 @@ class RegisterConfig:
             raise ValueError(
                 f"{len(self.scales)} scales need at least as many iterations, got {self.iterations}"
             )
+        for name in ("scale_shares", "scale_lr"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            v = tuple(float(x) for x in v)
+            if len(v) != len(self.scales):
+                raise ValueError(
+                    f"{name} has {len(v)} entries but there are {len(self.scales)} scales {self.scales}: "
+                    f"give one per scale (or none)"
+                )
+            if not all(math.isfinite(x) and x > 0 for x in v):
+                raise ValueError(f"{name} must be positive numbers, got {v}")
+            setattr(self, name, v)
         for name in ("step_size", "plateau_patience", "max_plateaus", "check_every", "trajectory_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -229,9 +250,22 @@ class RegisterConfig:
         return "best-similarity iterate" if self.return_best else "last iterate"
 
     def iterations_per_scale(self) -> list[int]:
+        """``iterations`` split over ``scales`` by ``scale_shares`` (rounded down, at least 1 each, the
+        remainder to the last scale); equal shares without them."""
         n = len(self.scales)
-        base = self.iterations // n
-        return [base] * (n - 1) + [self.iterations - base * (n - 1)]
+        if self.scale_shares is None:
+            base = self.iterations // n
+            return [base] * (n - 1) + [self.iterations - base * (n - 1)]
+        total = sum(self.scale_shares)
+        counts = [max(1, int(self.iterations * w / total)) for w in self.scale_shares[:-1]]
+        while sum(counts) > self.iterations - 1:  # tiny budgets: leave the last scale at least one
+            k = max(range(n - 1), key=lambda i: counts[i])
+            counts[k] -= 1
+        return counts + [self.iterations - sum(counts)]
+
+    def lr_per_scale(self) -> list[float]:
+        """The factor of the learning rates at each scale (``scale_lr``, or 1)."""
+        return list(self.scale_lr or (1.0,) * len(self.scales))
 
 
 #: Named fine-registration recipes (:func:`register_preset`); every field not named is the paper's default.
@@ -289,6 +323,10 @@ REGISTER_PRESETS["rig"] = {
     "lr_trans": RegisterConfig.lr_trans,
     "mode": "joint",
     "retries": 2,  # a tied pair that ends below 0.85 runs again: most of the gross failures end there
+    # most iterations where they are cheapest (32² costs ~0.15 of a 128² step on a CPU) and where the capture
+    # happens; the finer scales only refine, at rates that do not throw the converged pose off again
+    "scale_shares": (6, 3, 1),
+    "scale_lr": (1.0, 0.3, 0.1),
 }
 
 #: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT
@@ -299,8 +337,9 @@ AUTO_PRESET = {"fixed": "rig", "temporal": "paper"}
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
 PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
-    "scales", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm", "fit_bone", "global_candidates",
-    "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm", "global_shrink", "global_scale",
+    "scales", "scale_shares", "scale_lr", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm",
+    "fit_bone", "global_candidates", "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm",
+    "global_shrink", "global_scale",
     "retries", "retry_below", "retry_widen", "hypotheses", "mode",
 )  # fmt: skip
 

@@ -277,10 +277,12 @@ def register_once(
     engine = resolve_engine(cfg.engine, device)
     ran = []  # what each scale's iterations ran as
     timing = {"capture_s": 0.0, "launch_s": 0.0, "call_s": 0.0, "device_s": None, "iterations_launched": 0}
-    for level, (drr, sim_fn, n_it, factor) in enumerate(scales.levels):
+    for level, ((drr, sim_fn, n_it, factor), lr_factor) in enumerate(zip(scales.levels, cfg.lr_per_scale())):
+        lr_level = lr * lr_factor
         if engine != "loop":
             prog = StaticLevel(
-                steps, lambda T, d=drr, f=sim_fn: scales(d, f, T)[0], cfg, lr, n_it, G, N, active, done_its
+                steps, lambda T, d=drr, f=sim_fn: scales(d, f, T)[0], cfg, lr_level, n_it, G, N, active,
+                done_its,
             )
             ran.append(prog.run(engine))
             steps.state = prog.state
@@ -291,7 +293,7 @@ def register_once(
         else:
             ran.append("loop")
             state_out = _host_level(
-                steps, drr, sim_fn, n_it, factor, scales, cfg, lr, G, N, rows, active, done_its,
+                steps, drr, sim_fn, n_it, factor, scales, cfg, lr_level, G, N, rows, active, done_its,
                 logs.lists(), global_it, total_its, progress,
             )  # fmt: skip
             active, done_its, best_score, best_state, global_it = state_out

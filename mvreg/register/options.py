@@ -60,7 +60,18 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     )
     g.add_argument(
         "--scales",
-        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (iterations split equally; paper: 1)",
+        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (paper: 1); given alone, the iterations are split "
+        "equally and the learning rates are the same at every scale",
+    )
+    g.add_argument(
+        "--scale-shares",
+        help="relative shares of --iterations per scale, e.g. 5,3,1 (one per scale; default: the preset's, "
+        "else equal)",
+    )
+    g.add_argument(
+        "--scale-lr",
+        help="a factor of both learning rates per scale, e.g. 1,0.5,0.25 (one per scale; default: the "
+        "preset's, else 1)",
     )
     g.add_argument(
         "--mode",
@@ -216,6 +227,16 @@ def register_config_from_args(args: argparse.Namespace, *, fixed: bool = False) 
             given["scales"] = tuple(int(s) for s in str(args.scales).split(",") if s.strip())
         except ValueError:
             raise ValueError(f"--scales must be comma-separated integers, got {args.scales!r}") from None
+        # the preset's per-scale shares and rates belong to its own scales
+        given["scale_shares"] = given["scale_lr"] = None
+    for opt in ("scale_shares", "scale_lr"):
+        value = getattr(args, opt, None)
+        if value is not None:
+            try:
+                given[opt] = tuple(float(s) for s in str(value).split(",") if s.strip())
+            except ValueError:
+                flag = "--" + opt.replace("_", "-")
+                raise ValueError(f"{flag} must be comma-separated numbers, got {value!r}") from None
     if getattr(args, "restart_noise", None) is not None:
         try:
             rot, trans = (float(x) for x in str(args.restart_noise).split(","))

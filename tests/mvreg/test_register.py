@@ -235,6 +235,41 @@ def test_coarse_to_fine_and_plateau_stop(problem):
     assert (after < before).sum() >= 3
 
 
+def test_scale_shares_and_learning_rates_per_scale(problem):
+    cfg = R.RegisterConfig(iterations=500, scales=(4, 2, 1), scale_shares=(5, 3, 1), scale_lr=(1, 0.5, 0.25))
+    assert cfg.iterations_per_scale() == [277, 166, 57] and cfg.lr_per_scale() == [1.0, 0.5, 0.25]
+    assert R.RegisterConfig(iterations=500, scales=(4, 2, 1)).iterations_per_scale() == [166, 166, 168]
+    assert R.RegisterConfig(iterations=3, scales=(4, 2, 1), scale_shares=(9, 9, 1)).iterations_per_scale() == [1] * 3
+    for bad, match in [({"scale_shares": (1, 1)}, "2 entries but there are 3 scales"),
+                       ({"scale_lr": (1, 0, 1)}, "positive")]:  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            R.RegisterConfig(scales=(4, 2, 1), **bad)
+    # the factor reaches the optimiser: at scale 1 (the last), Adam's first step moves each twist component
+    # by about lr x factor, so a 100-fold smaller factor moves the pose about 100-fold less in one iteration
+    scene, vol, _eps, T, targets, T0, center = problem
+    moved = []
+    for f in (1.0, 0.01):
+        cfg = R.RegisterConfig(iterations=2, scales=(2, 1), scale_shares=(1, 1), scale_lr=(1.0, f))
+        res = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
+        tr = res.trajectory["T_world_from_cam"]  # poses of iterations 0 (scale 2) and 1 (scale 1, before its step)
+        moved.append((res.T_world_from_cam[..., :3, 3] - tr[1][..., :3, 3]).norm(dim=-1).max())
+    assert 50 < moved[0] / moved[1] < 200
+
+
+def test_scale_options():
+    p = R.build_parser()
+    args = ["--init-poses", "x.json", "--preset", "rig"]
+    cfg = R.register_config_from_args(p.parse_args(args + ["--scale-shares", "4,2,1", "--scale-lr", "1,0.5,0.3"]))
+    assert cfg.scale_shares == (4.0, 2.0, 1.0) and cfg.scale_lr == (1.0, 0.5, 0.3)
+    # --scales alone: equal shares and one rate, whatever the preset's per-scale values were
+    cfg = R.register_config_from_args(p.parse_args(args + ["--scales", "2,1"]))
+    assert cfg.scales == (2, 1) and cfg.scale_shares is None and cfg.scale_lr is None
+    with pytest.raises(ValueError, match="--scale-lr must be comma-separated numbers"):
+        R.register_config_from_args(p.parse_args(args + ["--scale-lr", "1,a,2"]))
+    with pytest.raises(ValueError, match="scale_shares has 2 entries"):
+        R.register_config_from_args(p.parse_args(args + ["--scales", "4,2,1", "--scale-shares", "1,1"]))
+
+
 @pytest.mark.parametrize("fixed", [False, True])
 def test_joint_modes(fixed):
     scene, vol, eps, T, targets = _clean_problem(
