@@ -30,8 +30,8 @@ class RegisterConfig:
         border: the outer fraction of each image side that the similarity ignores (e.g. where collimator
             shutters may lie; DiffPose crops 50 of 1536 px, 3.3 %); 0 counts every pixel.
         scales: coarse-to-fine downsampling factors, e.g. ``(4, 2, 1)``; ``(1,)`` registers at the image size.
-        scale_shares: the relative shares of ``iterations`` per scale (e.g. ``(5, 3, 1)``: most of them where a
-            step is cheapest); ``None``: equal shares.
+        scale_shares: the relative shares of ``iterations`` per scale (e.g. ``(5, 3, 1)``: most of them where
+            a step is cheapest); ``None``: equal shares.
         scale_lr: a factor of both learning rates per scale (e.g. ``(1, 0.5, 0.25)``); ``None``: 1 everywhere.
             Every scale starts a fresh Adam, whose first steps move each parameter by about its learning rate:
             at the paper's rates (7 mm) that throws a pose converged at the coarser scale several mm off, and
@@ -323,10 +323,8 @@ REGISTER_PRESETS["rig"] = {
     "lr_trans": RegisterConfig.lr_trans,
     "mode": "joint",
     "retries": 2,  # a tied pair that ends below 0.85 runs again: most of the gross failures end there
-    # most iterations where they are cheapest (32² costs ~0.15 of a 128² step on a CPU) and where the capture
-    # happens; the finer scales only refine, at rates that do not throw the converged pose off again
-    "scale_shares": (6, 3, 1),
-    "scale_lr": (1.0, 0.3, 0.1),
+    # equal shares and one rate per scale: --scale-shares 6,3,1 --scale-lr 1,0.3,0.1 met the CPU wall on the
+    # chest CT (116 s per pair against 179 s) but doubled its gross failures (docs/results.md)
 }
 
 #: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT

@@ -32,8 +32,9 @@ class RegistrationResult:
         iterations: per group, the iterations run (early stopping may end a group sooner).
         time_s: optimisation wall time (device synchronised), ``setup_s`` the preparation before it.
         trajectory: ``{"iteration": (T,), "scale": (T,), "similarity": (T, G, N), "pose_iteration": (P,),
-            "T_world_from_cam": (P, G, N, 4, 4), "lr_factor": (T, G)}`` tensors on the CPU; with restarts or global tracks, the
-            first run's.
+            "T_world_from_cam": (P, G, N, 4, 4), "lr_factor": (T, G)}`` tensors on the CPU (``lr_factor``: the
+            schedule's factor, without the scale's ``scale_lr``); with restarts or global tracks, the first
+            run's.
         restarts: ``None`` without restarts; else ``{"similarity": (R + 1, G, N), "T_world_from_cam":
             (R + 1, G, N, 4, 4), "chosen": (G, N)}``: every run's full-resolution similarity and pose (run 0 the
             first, from the given starts) and the run each returned pose comes from.

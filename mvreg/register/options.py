@@ -60,8 +60,8 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     )
     g.add_argument(
         "--scales",
-        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (paper: 1); given alone, the iterations are split "
-        "equally and the learning rates are the same at every scale",
+        help="coarse-to-fine downsampling factors, e.g. 4,2,1 (paper: 1); given alone, the iterations are "
+        "split equally and the learning rates are the same at every scale",
     )
     g.add_argument(
         "--scale-shares",

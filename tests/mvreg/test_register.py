@@ -239,7 +239,8 @@ def test_scale_shares_and_learning_rates_per_scale(problem):
     cfg = R.RegisterConfig(iterations=500, scales=(4, 2, 1), scale_shares=(5, 3, 1), scale_lr=(1, 0.5, 0.25))
     assert cfg.iterations_per_scale() == [277, 166, 57] and cfg.lr_per_scale() == [1.0, 0.5, 0.25]
     assert R.RegisterConfig(iterations=500, scales=(4, 2, 1)).iterations_per_scale() == [166, 166, 168]
-    assert R.RegisterConfig(iterations=3, scales=(4, 2, 1), scale_shares=(9, 9, 1)).iterations_per_scale() == [1] * 3
+    tiny = R.RegisterConfig(iterations=3, scales=(4, 2, 1), scale_shares=(9, 9, 1))
+    assert tiny.iterations_per_scale() == [1] * 3
     for bad, match in [({"scale_shares": (1, 1)}, "2 entries but there are 3 scales"),
                        ({"scale_lr": (1, 0, 1)}, "positive")]:  # fmt: skip
         with pytest.raises(ValueError, match=match):
@@ -251,7 +252,7 @@ def test_scale_shares_and_learning_rates_per_scale(problem):
     for f in (1.0, 0.01):
         cfg = R.RegisterConfig(iterations=2, scales=(2, 1), scale_shares=(1, 1), scale_lr=(1.0, f))
         res = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
-        tr = res.trajectory["T_world_from_cam"]  # poses of iterations 0 (scale 2) and 1 (scale 1, before its step)
+        tr = res.trajectory["T_world_from_cam"]  # iteration 0 (scale 2), 1 (scale 1, before its step)
         moved.append((res.T_world_from_cam[..., :3, 3] - tr[1][..., :3, 3]).norm(dim=-1).max())
     assert 50 < moved[0] / moved[1] < 200
 
@@ -259,7 +260,8 @@ def test_scale_shares_and_learning_rates_per_scale(problem):
 def test_scale_options():
     p = R.build_parser()
     args = ["--init-poses", "x.json", "--preset", "rig"]
-    cfg = R.register_config_from_args(p.parse_args(args + ["--scale-shares", "4,2,1", "--scale-lr", "1,0.5,0.3"]))
+    given = ["--scale-shares", "4,2,1", "--scale-lr", "1,0.5,0.3"]
+    cfg = R.register_config_from_args(p.parse_args(args + given))
     assert cfg.scale_shares == (4.0, 2.0, 1.0) and cfg.scale_lr == (1.0, 0.5, 0.3)
     # --scales alone: equal shares and one rate, whatever the preset's per-scale values were
     cfg = R.register_config_from_args(p.parse_args(args + ["--scales", "2,1"]))
