@@ -247,14 +247,19 @@ def test_scale_shares_and_learning_rates_per_scale(problem):
             R.RegisterConfig(scales=(4, 2, 1), **bad)
     # the factor reaches the optimiser: at scale 1 (the last), Adam's first step moves each twist component
     # by about lr x factor, so a 100-fold smaller factor moves the pose about 100-fold less in one iteration
+    # (both engines that run on a CPU)
     scene, vol, _eps, T, targets, T0, center = problem
-    moved = []
-    for f in (1.0, 0.01):
-        cfg = R.RegisterConfig(iterations=2, scales=(2, 1), scale_shares=(1, 1), scale_lr=(1.0, f))
-        res = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
-        tr = res.trajectory["T_world_from_cam"]  # iteration 0 (scale 2), 1 (scale 1, before its step)
-        moved.append((res.T_world_from_cam[..., :3, 3] - tr[1][..., :3, 3]).norm(dim=-1).max())
-    assert 50 < moved[0] / moved[1] < 200
+    for engine in ("loop", "static"):
+        moved = []
+        for f in (1.0, 0.01):
+            cfg = R.RegisterConfig(
+                iterations=2, scales=(2, 1), scale_shares=(1, 1), scale_lr=(1.0, f), engine=engine
+            )
+            pm = R.PoseModel.independent(T0, center)
+            res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
+            tr = res.trajectory["T_world_from_cam"]  # iteration 0 (scale 2), 1 (scale 1, before its step)
+            moved.append((res.T_world_from_cam[..., :3, 3] - tr[1][..., :3, 3]).norm(dim=-1).max())
+        assert 50 < moved[0] / moved[1] < 200, engine
 
 
 def test_scale_options():
