@@ -218,25 +218,27 @@ def chosen_preset(args: argparse.Namespace, fixed: bool) -> str:
     return AUTO_PRESET["fixed" if fixed else "temporal"]
 
 
+def _comma_list(value, name: str, kind) -> tuple:
+    """``"4,2,1"`` → ``(4, 2, 1)`` of ``kind`` (``int`` or ``float``) for the option ``--name``; an error names it."""
+    try:
+        return tuple(kind(s) for s in str(value).split(",") if s.strip())
+    except ValueError:
+        what = "integers" if kind is int else "numbers"
+        flag = "--" + name.replace("_", "-")
+        raise ValueError(f"{flag} must be comma-separated {what}, got {value!r}") from None
+
+
 def register_config_from_args(args: argparse.Namespace, *, fixed: bool = False) -> RegisterConfig:
     """The :class:`RegisterConfig` of ``--preset`` (:func:`chosen_preset`; ``fixed``: the views are a fixed
     PA + LAT rig), with every option given on the command line applied over it."""
     given = {}
     if args.scales is not None:
-        try:
-            given["scales"] = tuple(int(s) for s in str(args.scales).split(",") if s.strip())
-        except ValueError:
-            raise ValueError(f"--scales must be comma-separated integers, got {args.scales!r}") from None
+        given["scales"] = _comma_list(args.scales, "scales", int)
         # the preset's per-scale shares and rates belong to its own scales
         given["scale_shares"] = given["scale_lr"] = None
     for opt in ("scale_shares", "scale_lr"):
-        value = getattr(args, opt, None)
-        if value is not None:
-            try:
-                given[opt] = tuple(float(s) for s in str(value).split(",") if s.strip())
-            except ValueError:
-                flag = "--" + opt.replace("_", "-")
-                raise ValueError(f"{flag} must be comma-separated numbers, got {value!r}") from None
+        if getattr(args, opt, None) is not None:
+            given[opt] = _comma_list(getattr(args, opt), opt, float)
     if getattr(args, "restart_noise", None) is not None:
         try:
             rot, trans = (float(x) for x in str(args.restart_noise).split(","))
