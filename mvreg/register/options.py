@@ -219,7 +219,8 @@ def chosen_preset(args: argparse.Namespace, fixed: bool) -> str:
 
 
 def _comma_list(value, name: str, kind) -> tuple:
-    """``"4,2,1"`` → ``(4, 2, 1)`` of ``kind`` (``int`` or ``float``) for the option ``--name``; an error names it."""
+    """``"4,2,1"`` → ``(4, 2, 1)`` of ``kind`` (``int`` or ``float``) for the option ``--name``; an error
+    names it."""
     try:
         return tuple(kind(s) for s in str(value).split(",") if s.strip())
     except ValueError:
