@@ -69,6 +69,8 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
     if cfg.scale_shares is not None or cfg.scale_lr is not None:
         its = ",".join(str(n) for n in cfg.iterations_per_scale())
         scales += f" ({its} iterations, lr x{','.join(f'{x:g}' for x in cfg.lr_per_scale())})"
+    if cfg.carry_moments and len(cfg.scales) > 1:
+        scales += " (Adam carried over)"
     return (
         f"{mode}, {cfg.similarity}, schedule {cfg.schedule}, scales {scales}, lr {cfg.lr_rot:g} / {cfg.lr_trans:g}, "
         f"{cfg.iterations} iterations"

@@ -36,6 +36,10 @@ class RegisterConfig:
             Every scale starts a fresh Adam, whose first steps move each parameter by about its learning rate:
             at the paper's rates (7 mm) that throws a pose converged at the coarser scale several mm off, and
             the finer, costlier scale spends its first iterations coming back.
+        carry_moments: one Adam over all the scales: its moments and step count carry over from one scale to the
+            next (the schedule still restarts per scale). ``False`` (xvr's): a fresh Adam per scale, whose first
+            steps, normalised by a second moment of one gradient, move every parameter by about its learning
+            rate; carried over, that moment remembers the coarser scales' gradients and a converged pose stays.
         mode: ``"independent"`` or ``"joint"`` (module docstring).
         intensity: what the DRRs integrate: ``"diffdrr"`` (DiffDRR's bone-weighted density, DiffPose's choice
             for real X-rays) or ``"mu"`` (linear attenuation, mm⁻¹) — see :func:`mvreg.scene.intensity_volume`.
@@ -114,6 +118,7 @@ class RegisterConfig:
     scales: tuple[int, ...] = (1,)
     scale_shares: tuple[float, ...] | None = None
     scale_lr: tuple[float, ...] | None = None
+    carry_moments: bool = False
     border: float = 0.0
     mode: str = "independent"
     intensity: str = "diffdrr"
@@ -335,7 +340,8 @@ AUTO_PRESET = {"fixed": "rig", "temporal": "paper"}
 #: The :class:`RegisterConfig` fields a preset may set (the command-line options that default to the preset's).
 PRESET_FIELDS = (
     "iterations", "lr_rot", "lr_trans", "similarity", "patch_size", "weighting", "worst_weight", "schedule",
-    "scales", "scale_shares", "scale_lr", "return_best", "restarts", "restart_rot_deg", "restart_trans_mm",
+    "scales", "scale_shares", "scale_lr", "carry_moments", "return_best", "restarts", "restart_rot_deg",
+    "restart_trans_mm",
     "fit_bone", "global_candidates", "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm",
     "global_shrink", "global_scale",
     "retries", "retry_below", "retry_widen", "hypotheses", "mode",

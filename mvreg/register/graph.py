@@ -45,9 +45,10 @@ class StaticLevel:
         n_it: the scale's iterations.
         G, N: groups and views; ``active`` ``(G,)`` bool and ``done_its`` ``(G,)`` long: the groups that run and
             the iterations done so far (both carried over from the previous scale).
+        moments: Adam's ``(m, v, steps taken)`` to continue from (``cfg.carry_moments``); ``None``: a fresh Adam.
     """
 
-    def __init__(self, steps, similarity, cfg, lr, n_it: int, G: int, N: int, active, done_its):
+    def __init__(self, steps, similarity, cfg, lr, n_it: int, G: int, N: int, active, done_its, moments=None):
         self.steps, self.similarity, self.cfg, self.n_it, self.G, self.N = steps, similarity, cfg, n_it, G, N
         device = steps.state.device
         self.rows = steps.shape[1]
@@ -58,6 +59,8 @@ class StaticLevel:
         self.best_state = torch.empty_like(self.state0)
         self.m = torch.empty(steps.shape, dtype=torch.float64, device=device)
         self.v = torch.empty_like(self.m)
+        self.moments0 = None if moments is None else (moments[0].clone(), moments[1].clone())
+        self.t0 = 0 if moments is None else int(moments[2])  # Adam's steps before this scale (a constant)
         self.it = torch.empty((), dtype=torch.long, device=device)
         self.running = torch.empty((), dtype=torch.bool, device=device)
         self.active = torch.empty(G, dtype=torch.bool, device=device)
@@ -78,8 +81,12 @@ class StaticLevel:
         """Back to the scale's start (after warm-up iterations, or to run it again)."""
         self.state.copy_(self.state0)
         self.best_state.copy_(self.state0)
-        self.m.zero_()
-        self.v.zero_()
+        if self.moments0 is None:
+            self.m.zero_()
+            self.v.zero_()
+        else:
+            self.m.copy_(self.moments0[0])
+            self.v.copy_(self.moments0[1])
         self.it.zero_()
         self.running.fill_(True)
         self.active.copy_(self.active0)
@@ -122,8 +129,8 @@ class StaticLevel:
             self.lr_log.index_copy_(0, idx, factor_it[None])
             self.pose_log.index_copy_(0, idx, T.detach().float()[None])
             delta = torch.zeros_like(self.m)
-            adam_update(delta, grad.double(), self.m, self.v, it_f + 1, self.lr * factor_it.view(G, 1, 1),
-                        active=active.view(G, 1, 1))  # fmt: skip
+            adam_update(delta, grad.double(), self.m, self.v, it_f + (self.t0 + 1),
+                        self.lr * factor_it.view(G, 1, 1), active=active.view(G, 1, 1))  # fmt: skip
             steps.apply(delta)
             new_state = steps.state
             self.done_its.add_(active.long())

@@ -278,16 +278,19 @@ def register_once(
     engine = resolve_engine(cfg.engine, device)
     ran = []  # what each scale's iterations ran as
     timing = {"capture_s": 0.0, "launch_s": 0.0, "call_s": 0.0, "device_s": None, "iterations_launched": 0}
+    moments = None  # Adam's (m, v, steps taken) carried from one scale to the next with cfg.carry_moments
     for level, ((drr, sim_fn, n_it, factor), lr_factor) in enumerate(zip(scales.levels, cfg.lr_per_scale())):
         lr_level = lr * lr_factor
+        carried = moments if cfg.carry_moments else None
         if engine != "loop":
             prog = StaticLevel(
                 steps, lambda T, d=drr, f=sim_fn: scales(d, f, T)[0], cfg, lr_level, n_it, G, N, active,
-                done_its,
+                done_its, moments=carried,
             )
             ran.append(prog.run(engine))
             steps.state = prog.state
             active, done_its, best_score, best_state = prog.active, prog.done_its, prog.best_score, prog.best_state
+            moments = (prog.m, prog.v, prog.t0 + prog.executed())
             global_it = _static_level(prog, factor, logs, timing, global_it, cfg, device)
             if progress is not None and prog.executed():
                 progress(global_it, total_its, logs.sims[-1])
@@ -295,9 +298,9 @@ def register_once(
             ran.append("loop")
             state_out = _host_level(
                 steps, drr, sim_fn, n_it, factor, scales, cfg, lr_level, G, N, rows, active, done_its,
-                logs.lists(), global_it, total_its, progress,
+                logs.lists(), global_it, total_its, progress, carried,
             )  # fmt: skip
-            active, done_its, best_score, best_state, global_it = state_out
+            active, done_its, best_score, best_state, global_it, moments = state_out
         if cfg.return_best and level == len(scales.levels) - 1:
             # the last iterate has not been scored: score it and keep the better of it and the best
             with torch.no_grad():
@@ -338,16 +341,22 @@ def register_once(
 
 def _host_level(
     steps, drr, sim_fn, n_it, factor, similarity, cfg, lr, G, N, rows, active, done_its, logs, global_it,
-    total_its, progress,
+    total_its, progress, moments=None,
 ):
     """One scale's iterations driven by the host (``engine="loop"``): returns ``(active, done_its, best_score,
-    best_state, global_it)`` and appends to the trajectory ``logs`` (sims, lr factors, iterations, scales, poses,
-    pose iterations)."""
+    best_state, global_it, moments)`` and appends to the trajectory ``logs`` (sims, lr factors, iterations,
+    scales, poses, pose iterations). ``moments``: Adam's ``(m, v, steps taken)`` to continue from (``None``: a
+    fresh Adam); the returned ones are this scale's at its end."""
     sims, lr_log, its, scale_log, pose_log, pose_its = logs
     device = steps.state.device
-    # Every scale starts a fresh optimiser (moments, schedule, plateau counters), as xvr does.
-    m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
-    v = torch.zeros_like(m)
+    # Every scale starts a fresh schedule and plateau counters, as xvr does, and, unless its moments are carried
+    # over (cfg.carry_moments), a fresh Adam.
+    if moments is None:
+        m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
+        v, t0 = torch.zeros_like(m), 0
+    else:
+        m, v, t0 = moments[0].clone(), moments[1].clone(), int(moments[2])
+    taken = 0
     lr_scale = torch.ones(G, dtype=torch.float64, device=device)
     plateau_best = torch.full((G,), float("inf"), device=device)
     plateau_bad = torch.zeros(G, device=device)
@@ -376,11 +385,12 @@ def _host_level(
                 grad.double(),
                 m,
                 v,
-                it + 1,
+                t0 + it + 1,
                 lr * factor_it.view(G, 1, 1),
                 active=active.view(G, 1, 1),
             )
             steps.apply(delta)  # delta = −lr · m̂ / (√v̂ + eps): the descent step
+            taken = it + 1
             done_its += active.long()
             held = ~active  # groups that no longer move (they took a zero step)
             if cfg.schedule == "plateau":
@@ -415,7 +425,7 @@ def _host_level(
                 active = active & finite
             if not bool(active.any()):
                 break
-    return active, done_its, best_score, best_state, global_it
+    return active, done_its, best_score, best_state, global_it, (m, v, t0 + taken)
 
 
 def registration_bone(scene) -> torch.Tensor:

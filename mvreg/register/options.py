@@ -74,6 +74,14 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "preset's, else 1)",
     )
     g.add_argument(
+        "--carry-moments",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="one Adam over all the scales: its moments carry over to the next scale instead of a fresh Adam "
+        "per scale, whose first steps move a converged pose by about the learning rate (default: the preset's, "
+        "else off)",
+    )
+    g.add_argument(
         "--mode",
         choices=("independent", "joint"),
         help="independent: one pose per view (the paper's; every preset's but rig's); joint: one shared pose "

@@ -262,12 +262,38 @@ def test_scale_shares_and_learning_rates_per_scale(problem):
         assert 50 < moved[0] / moved[1] < 200, engine
 
 
+def test_carried_moments_make_one_adam_over_the_scales(problem):
+    scene, vol, _eps, T, targets, T0, center = problem
+    for engine in ("loop", "static"):
+
+        def run(**kw):
+            cfg = R.RegisterConfig(engine=engine, **kw)
+            return R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
+
+        # two scales of the same size with Adam carried over are one run of their iterations
+        one = run(iterations=10).T_world_from_cam
+        carried = run(iterations=10, scales=(1, 1), carry_moments=True).T_world_from_cam
+        fresh = run(iterations=10, scales=(1, 1)).T_world_from_cam
+        torch.testing.assert_close(carried, one, rtol=0, atol=1e-4)
+        assert (fresh - one)[..., :3, 3].norm(dim=-1).max() > 0.1, engine
+        # at a new scale a fresh Adam's first step moves every twist component by about its learning rate; the
+        # carried moments remember the coarser scale's gradients and move the pose several times less
+        moved = {}
+        for carry in (False, True):
+            res = run(iterations=80, scales=(2, 1), scale_shares=(79, 1), carry_moments=carry, schedule="step",
+                      step_size=10)  # fmt: skip
+            before = res.trajectory["T_world_from_cam"][79]  # the last scale's single iteration, before its step
+            moved[carry] = (res.T_world_from_cam[..., :3, 3] - before[..., :3, 3]).norm(dim=-1)
+        assert (moved[False] > 4 * moved[True]).all(), (engine, moved)
+
+
 def test_scale_options():
     p = R.build_parser()
     args = ["--init-poses", "x.json", "--preset", "rig"]
     given = ["--scale-shares", "4,2,1", "--scale-lr", "1,0.5,0.3"]
     cfg = R.register_config_from_args(p.parse_args(args + given))
-    assert cfg.scale_shares == (4.0, 2.0, 1.0) and cfg.scale_lr == (1.0, 0.5, 0.3)
+    assert cfg.scale_shares == (4.0, 2.0, 1.0) and cfg.scale_lr == (1.0, 0.5, 0.3) and not cfg.carry_moments
+    assert R.register_config_from_args(p.parse_args(args + ["--carry-moments"])).carry_moments
     # --scales alone: equal shares and one rate, whatever the preset's per-scale values were
     cfg = R.register_config_from_args(p.parse_args(args + ["--scales", "2,1"]))
     assert cfg.scales == (2, 1) and cfg.scale_shares is None and cfg.scale_lr is None

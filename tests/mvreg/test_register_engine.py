@@ -55,6 +55,9 @@ CONFIGS = {
                      "plateau_threshold": 0.5},
     "gc-bone-trajectory": {"similarity": "gc", "fit_bone": True, "trajectory_every": 4, "border": 0.1},
     "joint": {"mode": "joint", "schedule": "step", "step_size": 3},
+    # Adam carried over the scales, the first scale stopped early (the carried step count is the executed one)
+    "carried-moments": {"scales": (2, 1), "carry_moments": True, "schedule": "plateau", "plateau_patience": 1,
+                        "max_plateaus": 1, "check_every": 2, "plateau_threshold": 0.5},
 }  # fmt: skip
 
 
