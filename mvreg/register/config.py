@@ -36,11 +36,12 @@ class RegisterConfig:
             Every scale starts a fresh Adam, whose first steps move each parameter by about its learning rate:
             at the paper's rates (7 mm) that throws a pose converged at the coarser scale several mm off, and
             the finer, costlier scale spends its first iterations coming back.
-        carry_moments: one Adam over all the scales: its moments and step count carry over from one scale to the
-            next (the schedule still restarts per scale). ``False`` (xvr's): a fresh Adam per scale, whose first
-            steps, normalised by a second moment of one gradient, move every parameter by about its learning
-            rate; carried over, that moment remembers the coarser scales' gradients and those steps are smaller
-            (on the chest CT of docs/results.md this did not end the pairs closer: no preset uses it).
+        carry_moments: one Adam over all the scales: its moments and step count carry over from one scale to
+            the next (the schedule still restarts per scale). ``False`` (xvr's): a fresh Adam per scale, whose
+            first steps, normalised by a second moment of one gradient, move every parameter by about its
+            learning rate; carried over, that moment remembers the coarser scales' gradients and those steps
+            are smaller (on the chest CT of docs/results.md this did not end the pairs closer: no preset uses
+            it).
         mode: ``"independent"`` or ``"joint"`` (module docstring).
         intensity: what the DRRs integrate: ``"diffdrr"`` (DiffDRR's bone-weighted density, DiffPose's choice
             for real X-rays) or ``"mu"`` (linear attenuation, mm⁻¹) — see :func:`mvreg.scene.intensity_volume`.
@@ -329,8 +330,8 @@ REGISTER_PRESETS["rig"] = {
     "lr_trans": RegisterConfig.lr_trans,
     "mode": "joint",
     "retries": 2,  # a tied pair that ends below 0.85 runs again: most of the gross failures end there
-    # equal shares and one rate per scale: on the chest CT --scale-shares 6,3,1 --scale-lr 1,0.3,0.1 (116 s per
-    # pair against 179 s) and a short finest scale (--iterations 382 --scale-shares 166,166,50 --scale-lr
+    # equal shares and one rate per scale: on the chest CT --scale-shares 6,3,1 --scale-lr 1,0.3,0.1 (116 s
+    # per pair against 179 s) and a short finest scale (--iterations 382 --scale-shares 166,166,50 --scale-lr
     # 1,1,0.1: 104 s) met the CPU wall but lost two pairs and one that the default recovers (docs/results.md)
 }
 

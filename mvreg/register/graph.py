@@ -45,7 +45,8 @@ class StaticLevel:
         n_it: the scale's iterations.
         G, N: groups and views; ``active`` ``(G,)`` bool and ``done_its`` ``(G,)`` long: the groups that run and
             the iterations done so far (both carried over from the previous scale).
-        moments: Adam's ``(m, v, steps taken)`` to continue from (``cfg.carry_moments``); ``None``: a fresh Adam.
+        moments: Adam's ``(m, v, steps taken)`` to continue from (``cfg.carry_moments``); ``None``: a fresh
+            Adam.
     """
 
     def __init__(self, steps, similarity, cfg, lr, n_it: int, G: int, N: int, active, done_its, moments=None):

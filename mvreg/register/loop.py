@@ -349,8 +349,8 @@ def _host_level(
     fresh Adam); the returned ones are this scale's at its end."""
     sims, lr_log, its, scale_log, pose_log, pose_its = logs
     device = steps.state.device
-    # Every scale starts a fresh schedule and plateau counters, as xvr does, and, unless its moments are carried
-    # over (cfg.carry_moments), a fresh Adam.
+    # Every scale starts a fresh schedule and plateau counters, as xvr does, and, unless its moments are
+    # carried over (cfg.carry_moments), a fresh Adam.
     if moments is None:
         m = torch.zeros(steps.shape, dtype=torch.float64, device=device)
         v, t0 = torch.zeros_like(m), 0

@@ -78,8 +78,8 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         action=argparse.BooleanOptionalAction,
         default=None,
         help="one Adam over all the scales: its moments carry over to the next scale instead of a fresh Adam "
-        "per scale, whose first steps move a converged pose by about the learning rate (default: the preset's, "
-        "else off)",
+        "per scale, whose first steps move a converged pose by about the learning rate (default: the "
+        "preset's, else off)",
     )
     g.add_argument(
         "--mode",

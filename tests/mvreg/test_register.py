@@ -267,8 +267,8 @@ def test_carried_moments_make_one_adam_over_the_scales(problem):
     for engine in ("loop", "static"):
 
         def run(**kw):
-            cfg = R.RegisterConfig(engine=engine, **kw)
-            return R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
+            model, cfg = R.PoseModel.independent(T0, center), R.RegisterConfig(engine=engine, **kw)
+            return R.register(vol, scene.affine, scene.detector, targets, model, cfg)
 
         # two scales of the same size with Adam carried over are one run of their iterations
         one = run(iterations=10).T_world_from_cam
@@ -280,9 +280,9 @@ def test_carried_moments_make_one_adam_over_the_scales(problem):
         # carried moments remember the coarser scale's gradients and move the pose several times less
         moved = {}
         for carry in (False, True):
-            res = run(iterations=80, scales=(2, 1), scale_shares=(79, 1), carry_moments=carry, schedule="step",
-                      step_size=10)  # fmt: skip
-            before = res.trajectory["T_world_from_cam"][79]  # the last scale's single iteration, before its step
+            res = run(iterations=80, scales=(2, 1), scale_shares=(79, 1), carry_moments=carry,
+                      schedule="step", step_size=10)  # fmt: skip
+            before = res.trajectory["T_world_from_cam"][79]  # the last scale's one iteration, before its step
             moved[carry] = (res.T_world_from_cam[..., :3, 3] - before[..., :3, 3]).norm(dim=-1)
         assert (moved[False] > 4 * moved[True]).all(), (engine, moved)
 
