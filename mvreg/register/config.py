@@ -332,7 +332,7 @@ REGISTER_PRESETS["rig"] = {
     "retries": 2,  # a tied pair that ends below 0.85 runs again: most of the gross failures end there
     # equal shares and one rate per scale: on the chest CT --scale-shares 6,3,1 --scale-lr 1,0.3,0.1 (116 s
     # per pair against 179 s) and a short finest scale (--iterations 382 --scale-shares 166,166,50 --scale-lr
-    # 1,1,0.1: 104 s) met the CPU wall but lost two pairs and one that the default recovers (docs/results.md)
+    # 1,1,0.1: 104 s) met the CPU wall but lost pairs the default recovers (two and one) (docs/results.md)
 }
 
 #: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT

@@ -290,9 +290,10 @@ def register_once(
             ran.append(prog.run(engine))
             steps.state = prog.state
             active, done_its, best_score, best_state = prog.active, prog.done_its, prog.best_score, prog.best_state
-            moments = (prog.m, prog.v, prog.t0 + prog.executed())
+            start_it = global_it
             global_it = _static_level(prog, factor, logs, timing, global_it, cfg, device)
-            if progress is not None and prog.executed():
+            moments = (prog.m, prog.v, prog.t0 + global_it - start_it)  # the steps the scale executed
+            if progress is not None and global_it > start_it:
                 progress(global_it, total_its, logs.sims[-1])
         else:
             ran.append("loop")
@@ -356,7 +357,6 @@ def _host_level(
         v, t0 = torch.zeros_like(m), 0
     else:
         m, v, t0 = moments[0].clone(), moments[1].clone(), int(moments[2])
-    taken = 0
     lr_scale = torch.ones(G, dtype=torch.float64, device=device)
     plateau_best = torch.full((G,), float("inf"), device=device)
     plateau_bad = torch.zeros(G, device=device)
@@ -390,7 +390,6 @@ def _host_level(
                 active=active.view(G, 1, 1),
             )
             steps.apply(delta)  # delta = −lr · m̂ / (√v̂ + eps): the descent step
-            taken = it + 1
             done_its += active.long()
             held = ~active  # groups that no longer move (they took a zero step)
             if cfg.schedule == "plateau":
@@ -425,7 +424,8 @@ def _host_level(
                 active = active & finite
             if not bool(active.any()):
                 break
-    return active, done_its, best_score, best_state, global_it, (m, v, t0 + taken)
+    # every scale has at least one iteration (RegisterConfig checks), so ``it`` is the last one executed
+    return active, done_its, best_score, best_state, global_it, (m, v, t0 + it + 1)
 
 
 def registration_bone(scene) -> torch.Tensor:
