@@ -22,14 +22,20 @@ GLOBAL = dict(global_candidates=32, global_keep=3, global_rounds=3, global_rot_d
               global_scale=2)  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def far():
-    """One pair of clean 32² targets, both views started 60 mm off along the camera's column axis."""
+def far_start(mm: float):
+    """One pair of clean 32² targets, both views started ``mm`` off along the camera's column axis."""
     scene, vol, _eps, T, targets = _clean_problem(1, 1)
     center = volume_center(tuple(scene.hu.shape), scene.affine)
-    offset = torch.tensor([0.0, 0.0, 0.0, 60.0, 0.0, 0.0], dtype=torch.float64)
+    offset = torch.tensor([0.0, 0.0, 0.0, mm, 0.0, 0.0], dtype=torch.float64)
     T0 = R.PoseModel.independent(T, center).poses(offset.expand(1, 2, 6))
     return scene, vol, T, targets, T0, center
+
+
+@pytest.fixture(scope="module")
+def far():
+    """70 mm off (at 60 mm the local stage alone recovers one machine's float rounding and not another's: too
+    close to its capture range)."""
+    return far_start(70.0)
 
 
 def _mtre(scene, T, T_hat):
@@ -40,11 +46,11 @@ def _mtre(scene, T, T_hat):
 
 def test_global_stage_recovers_a_start_the_local_stage_alone_cannot(far):
     scene, vol, T, targets, T0, center = far
-    assert (_mtre(scene, T, T0) > 59).all()
+    assert (_mtre(scene, T, T0) > 69).all()
     local = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center),
                        R.RegisterConfig(**LOCAL))  # fmt: skip
     alone = _mtre(scene, T, local.T_world_from_cam)
-    assert alone.max() > 5.0, alone  # a local optimum: outside the local stage's capture range
+    assert alone.max() > 20.0, alone  # a local optimum: outside the local stage's capture range
     cfg = R.RegisterConfig(**LOCAL, **GLOBAL)
     res = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
     both = _mtre(scene, T, res.T_world_from_cam)

@@ -9,7 +9,14 @@ import torch
 from mvreg import register as R
 from mvreg.register.restarts import retry_groups
 
-from .test_global_search import GLOBAL, LOCAL, _mtre, far  # noqa: F401 (far: the fixture, 60 mm off)
+from .test_global_search import GLOBAL, LOCAL, _mtre, far_start
+
+
+@pytest.fixture(scope="module")
+def far():
+    """Both views 60 mm off: with the narrow global stage below, view 1 ends in a local optimum."""
+    return far_start(60.0)
+
 
 # A global stage too narrow for a start 60 mm off: view 1 ends in a local optimum (similarity ~0.46).
 NARROW = {**GLOBAL, "global_candidates": 16, "global_keep": 1, "global_rot_deg": 0.5, "global_trans_mm": 2.0}
