@@ -69,6 +69,11 @@ class RegisterConfig:
             regressor's error distribution).
         global_shrink, global_scale, global_seed: the spread's factor per round, the downsampling factor of the
             scoring render and the seed of the offsets.
+        global_grid: a translation grid before the global stage's rounds: ``n`` (odd, ≥ 3) points per
+            translation component, ``n³`` candidates around the start at ``global_grid_mm`` apart, scored at the
+            image size / ``global_grid_scale``; the rounds search around its best (0: no grid). Retries
+            score the same grid (it does not widen).
+        global_grid_mm, global_grid_scale: the grid's spacing (mm) and the downsampling factor of its render.
         retries: after the global and local stages, up to this many more runs of both for the groups whose
             final full-resolution similarity (per group, the mean over its views when tied, the lowest view
             otherwise) is below ``retry_below``: retry ``k`` starts again from the given starts, its global
@@ -140,6 +145,9 @@ class RegisterConfig:
     global_shrink: float = 0.5
     global_scale: int = 4
     global_seed: int = 0
+    global_grid: int = 0
+    global_grid_mm: float = 50.0
+    global_grid_scale: int = 4
     retries: int = 0
     retry_below: float = 0.85
     retry_widen: float = 2.0
@@ -193,6 +201,21 @@ class RegisterConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.global_candidates > 1 and self.global_rot_deg == 0 and self.global_trans_mm == 0:
             raise ValueError("a global search with no spread would score the start only: give a global noise")
+        if not (isinstance(self.global_grid, int) and (self.global_grid == 0 or (
+                self.global_grid >= 3 and self.global_grid % 2 == 1))):
+            raise ValueError(
+                f"global_grid must be 0 (no grid) or an odd integer >= 3 (points per translation axis, the start "
+                f"at the centre), got {self.global_grid!r}"
+            )
+        if self.global_grid and not self.global_candidates:
+            raise ValueError(
+                "the translation grid is the global stage's first round: it needs global_candidates > 0 "
+                "(--global-search K, or --preset global / rig)"
+            )
+        if not (math.isfinite(self.global_grid_mm) and self.global_grid_mm > 0):
+            raise ValueError(f"global_grid_mm must be a positive spacing in mm, got {self.global_grid_mm}")
+        if not (isinstance(self.global_grid_scale, int) and self.global_grid_scale >= 1):
+            raise ValueError(f"global_grid_scale must be an integer >= 1, got {self.global_grid_scale!r}")
         if not (isinstance(self.retries, int) and self.retries >= 0):
             raise ValueError(f"retries must be a non-negative integer, got {self.retries!r}")
         if self.retries and not self.global_candidates:
@@ -346,7 +369,7 @@ PRESET_FIELDS = (
     "scales", "scale_shares", "scale_lr", "carry_moments", "return_best", "restarts", "restart_rot_deg",
     "restart_trans_mm",
     "fit_bone", "global_candidates", "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm",
-    "global_shrink", "global_scale",
+    "global_shrink", "global_scale", "global_grid", "global_grid_mm", "global_grid_scale",
     "retries", "retry_below", "retry_widen", "hypotheses", "mode",
 )  # fmt: skip
 

@@ -13,6 +13,12 @@ mm), ``T = C · Exp(δ) · C⁻¹ · T_start`` for independent views and ``x = x
 - rounds 1 … ``global_rounds − 1``: around each track's best so far, the track itself and ``K − 1`` new offsets
   at the spread × ``global_shrink`` per round (elitist: a track's score never falls).
 
+With ``global_grid = n`` (odd) a round comes first: the start and the offsets of a centred ``n × n × n``
+grid of translations at ``global_grid_mm`` (no rotation), scored at the image size / ``global_grid_scale``;
+the rounds above then search around its best. The regressor's error on a patient CT can be a translation far
+outside the rounds' spread (100-300 mm, the rotation within a few degrees): random offsets in six dimensions
+rarely land there, a grid over the three translations does.
+
 Every view of every group shares one set of offsets per round, so a group searched in a batch ends exactly as it
 would alone, and the whole search is deterministic under ``global_seed``. The scores are the local stage's
 similarity (``cfg.similarity`` with the patch window scaled, the ``border`` mask and, with ``fit_bone``, the
@@ -57,6 +63,19 @@ class GlobalSearchResult:
     time_s: float
 
 
+def translation_grid(points: int, spacing_mm: float) -> torch.Tensor:
+    """The translation grid's offsets: ``(points³, 6)`` float64, no rotation, the translation components on a
+    centred cubic grid of ``points`` per axis (odd, so that the start itself is row ``points³ // 2``) at
+    ``spacing_mm`` (mm)."""
+    if points < 3 or points % 2 == 0:
+        raise ValueError(f"the translation grid needs an odd number >= 3 of points per axis, got {points}")
+    axis = (torch.arange(points, dtype=torch.float64) - (points - 1) / 2) * float(spacing_mm)
+    tx, ty, tz = torch.meshgrid(axis, axis, axis, indexing="ij")
+    out = torch.zeros(points**3, 6, dtype=torch.float64)
+    out[:, 3:] = torch.stack([tx.flatten(), ty.flatten(), tz.flatten()], dim=1)
+    return out
+
+
 def candidate_offsets(k: int, rot_deg: float, trans_mm: float, seed: int, rounds: int = 1) -> list[torch.Tensor]:
     """The search's offsets: per round a ``(k, 6)`` float64 tensor, row 0 zero (the round's centre) and ``k − 1``
     rows ``σ ⊙ Φ⁻¹(u)`` of a scrambled Sobol sequence ``u`` seeded by ``seed``, unscaled by the rounds' shrink
@@ -70,6 +89,10 @@ def candidate_offsets(k: int, rot_deg: float, trans_mm: float, seed: int, rounds
         u = sobol.draw(k - 1, dtype=torch.float64).clamp(1e-6, 1 - 1e-6)
         out.append(torch.cat([torch.zeros(1, 6, dtype=torch.float64), torch.special.ndtri(u) * sigma]))
     return out
+
+
+#: Pixels rendered at once by the translation grid (its candidates are scored in chunks of this size).
+GRID_PIXELS_PER_RENDER = 1 << 22
 
 
 class CandidateScorer:
@@ -169,8 +192,8 @@ def global_search(
         def candidates(centre, delta):  # centre (T, G, 1, 6), delta (k, 6) → (T, k, G, 1, 6)
             return centre[:, None] + delta[None, :, None, None]
 
-        def score_of(T):  # (C, G, N, 4, 4) → (C, G, N): a group's mean score, per view
-            s = score_fn(T.reshape(T.shape[0], G * N, 4, 4)).view(-1, G, N)
+        def score_of(T, fn=score_fn):  # (C, G, N, 4, 4) → (C, G, N): a group's mean score, per view
+            s = fn(T.reshape(T.shape[0], G * N, 4, 4)).view(-1, G, N)
             return s.mean(2, keepdim=True).expand(-1, G, N)
 
         centre = x_start[None]  # (1, G, 1, 6)
@@ -185,8 +208,8 @@ def global_search(
             local = se3.inverse(frame) @ centre
             return frame[:, None] @ se3.se3_exp(delta)[None, :, None, None] @ local[:, None]
 
-        def score_of(T):
-            return score_fn(T.reshape(T.shape[0], G * N, 4, 4)).view(-1, G, N)
+        def score_of(T, fn=score_fn):
+            return fn(T.reshape(T.shape[0], G * N, 4, 4)).view(-1, G, N)
 
         centre = model.initial_poses().double().cpu()[None]  # (1, G, N, 4, 4)
 
@@ -196,7 +219,21 @@ def global_search(
         return values.gather(0, index[..., None, None].expand(-1, -1, -1, 4, 4))
 
     counted = 0
-    best_score = None
+    best_score = score_initial = None
+    if cfg.global_grid:
+        # A dense translation grid first, at a coarser render: a start whose translation is far outside the
+        # random rounds' spread (a regressor's estimate can be 100-300 mm off while its rotation is close) is
+        # moved next to the right one; the rounds below then search around the grid's best.
+        score_initial = score_of(poses_of(centre))[0].clone()
+        grid_fn = score_fn
+        if cfg.global_grid_scale != cfg.global_scale:
+            grid_fn = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_grid_scale, method, labels)
+        cand = candidates(centre, translation_grid(cfg.global_grid, cfg.global_grid_mm))[0]  # (k, G, ·, ·)
+        h, w = grid_fn.targets.shape[-2:]
+        chunk = max(1, GRID_PIXELS_PER_RENDER // (G * N * h * w))
+        s = torch.cat([score_of(poses_of(c), grid_fn) for c in cand.split(chunk)])  # (k, G, N)
+        centre = pick(cand, s.nan_to_num(-math.inf).argmax(0, keepdim=True))  # (1, G, ·, ·)
+        counted += cand.shape[0]
     for r, delta in enumerate(offsets):
         delta = delta * cfg.global_shrink**r
         cand = candidates(centre, delta)  # (tracks, K, G, ·, ·)
@@ -205,7 +242,8 @@ def global_search(
         s = score_of(poses_of(flat_cand)).view(tracks, K, G, N)
         counted += tracks * K
         if r == 0:
-            score_initial = s[0, 0].clone()
+            if score_initial is None:
+                score_initial = s[0, 0].clone()
             top = s[0].nan_to_num(-math.inf).topk(M, dim=0)  # (M, G, N): the M best of round 0 per view
             best_score = top.values
             centre = pick(cand[0], top.indices)

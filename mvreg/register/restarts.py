@@ -92,7 +92,7 @@ def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> Reg
     G, N = model.shape
     M = cfg.global_keep
     found = global_search(volume, affine, detector, targets, model, cfg, method=kw["method"], bone=kw["bone"])
-    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, retries=0)
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, global_grid=0, retries=0)
     runs = register_once(volume, affine, detector, targets.repeat(M, 1, 1, 1, 1), found.model, once, **kw)
     labels = bone_labels(kw["bone"], volume) if cfg.fit_bone else None
     full = CandidateScorer(volume, affine, detector, targets.reshape(G * N, *targets.shape[2:]).to(volume.device).float(),
@@ -284,7 +284,7 @@ def choose_runs(similarity: torch.Tensor, valid: torch.Tensor, tied: bool = Fals
 def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
     """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
     R = cfg.restarts
-    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, retries=0)
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, global_grid=0, retries=0)
     rest = register_once(
         volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once, **kw
     )  # fmt: skip

@@ -9,7 +9,8 @@ import torch
 
 from mvreg import metrics as M
 from mvreg import register as R
-from mvreg.register.global_search import CandidateScorer, candidate_offsets, global_search
+from mvreg.register import global_search as GS
+from mvreg.register.global_search import CandidateScorer, candidate_offsets, global_search, translation_grid
 from mvreg.sampling import volume_center
 
 from .test_register import _clean_problem
@@ -159,3 +160,80 @@ def test_global_options_and_config_errors():
         R.RegisterConfig(global_candidates=8, global_rot_deg=0.0, global_trans_mm=0.0)
     with pytest.raises(ValueError, match="global_shrink"):
         R.RegisterConfig(global_shrink=0.0)
+
+
+# A start 90 mm and -60 mm off along the camera's column and row axes: far outside the random rounds' spread.
+GRID = dict(global_grid=5, global_grid_mm=50.0, global_grid_scale=2)
+FEW = dict(global_candidates=16, global_keep=1, global_rounds=2, global_rot_deg=3.0, global_trans_mm=10.0,
+           global_scale=2)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def very_far():
+    scene, vol, _eps, T, targets = _clean_problem(1, 1)
+    center = volume_center(tuple(scene.hu.shape), scene.affine)
+    offset = torch.tensor([0.0, 0.0, 0.0, 90.0, -60.0, 0.0], dtype=torch.float64)
+    T0 = R.PoseModel.independent(T, center).poses(offset.expand(1, 2, 6))
+    return scene, vol, T, targets, T0, center
+
+
+def test_translation_grid_recovers_a_start_the_random_rounds_cannot(very_far):
+    scene, vol, T, targets, T0, center = very_far
+    assert (_mtre(scene, T, T0) > 100).all()
+    rounds = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center),
+                        R.RegisterConfig(**LOCAL, **FEW))  # fmt: skip
+    assert _mtre(scene, T, rounds.T_world_from_cam).max() > 10.0  # no random offset of 10 mm gets there
+    cfg = R.RegisterConfig(**LOCAL, **FEW, **GRID)
+    res = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
+    assert _mtre(scene, T, res.T_world_from_cam).max() < 1.5
+    assert res.global_search["candidates"] == 125 + 16 * 2
+    # the start's own score is reported, not the grid's best
+    assert (res.global_search["score"][0] > res.global_search["score_initial"]).all()
+    again = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
+    torch.testing.assert_close(again.T_world_from_cam, res.T_world_from_cam, atol=0, rtol=0)
+
+
+def test_translation_grid_is_chunk_and_batch_invariant_and_keeps_a_group_tied(very_far, monkeypatch):
+    scene, vol, T, targets, T0, center = very_far
+    cfg = R.RegisterConfig(**LOCAL, **FEW, **GRID)
+    args = (vol, scene.affine, scene.detector)
+    one = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    monkeypatch.setattr(GS, "GRID_PIXELS_PER_RENDER", 3 * 2 * 16 * 16)  # 3 candidates per render
+    chunked = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    torch.testing.assert_close(chunked.T_world_from_cam, one.T_world_from_cam, atol=1e-9, rtol=0)
+    T2 = torch.cat([T0, T0.flip(1)])
+    pair = global_search(*args, torch.cat([targets, targets.flip(1)]), R.PoseModel.independent(T2, center), cfg)
+    torch.testing.assert_close(pair.T_world_from_cam[:, :1], one.T_world_from_cam, atol=1e-9, rtol=0)
+    # a tied pair (the joint mode): one translation for both views, its score their mean; recovered with the
+    # grid, lost without it
+    s2, vol2, eps, _T, tgt2 = _clean_problem(1, 3)
+    d = eps - eps[:, :1]
+    pm = R.PoseModel.tied_from_twists(eps + torch.tensor([0.0, 0.0, 0.0, 80.0, 0.0, -70.0], dtype=torch.float64),
+                                      s2.T_world_from_iso, s2.view_references(2), d)  # fmt: skip
+    found = global_search(vol2, s2.affine, s2.detector, tgt2, pm, cfg)
+    assert torch.equal(found.score[..., 0], found.score[..., 1])
+    truth = s2.poses(eps)
+    for grid, worst in ((False, 50.0), (True, 1.5)):
+        joint = dataclasses.replace(cfg, mode="joint", global_grid=5 if grid else 0)
+        res = R.register(vol2, s2.affine, s2.detector, tgt2, pm, joint)
+        err = _mtre(s2, truth, res.T_world_from_cam)
+        assert (err < worst).all() if grid else (err > worst).all(), (grid, err)
+
+
+def test_translation_grid_offsets_options_and_errors():
+    g = translation_grid(3, 20.0)
+    assert g.shape == (27, 6) and g[:, :3].abs().max() == 0 and g[13].abs().max() == 0
+    assert sorted(set(g[:, 3].tolist())) == [-20.0, 0.0, 20.0] and len({tuple(r) for r in g.tolist()}) == 27
+    with pytest.raises(ValueError, match="odd"):
+        translation_grid(4, 20.0)
+    p = R.build_parser()
+    cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--preset", "rig", "--global-grid",
+                                                    "7", "--global-grid-mm", "40", "--global-grid-scale", "8"]))  # fmt: skip
+    assert (cfg.global_grid, cfg.global_grid_mm, cfg.global_grid_scale) == (7, 40.0, 8)
+    assert R.register_preset("rig").global_grid == 0 and R.register_preset("paper").global_grid == 0
+    for bad, match in (({"global_grid": 4}, "odd"), ({"global_grid": 1}, "odd"), ({"global_grid_mm": 0.0}, "spacing"),
+                       ({"global_grid_scale": 0}, "global_grid_scale")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            R.RegisterConfig(global_candidates=8, **bad)
+    with pytest.raises(ValueError, match="needs global_candidates"):
+        R.RegisterConfig(global_grid=5)
