@@ -83,7 +83,8 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             f", global stage {cfg.global_candidates} x {cfg.global_rounds} rounds ({cfg.global_rot_deg:g}°, "
             f"{cfg.global_trans_mm:g} mm, 1/{cfg.global_scale}, keep {cfg.global_keep})"
             + (
-                f" after a {cfg.global_grid}³ translation grid ({cfg.global_grid_mm:g} mm, 1/{cfg.global_grid_scale})"
+                f" after a {cfg.global_grid}³ translation grid ({cfg.global_grid_mm:g} mm, "
+                f"1/{cfg.global_grid_scale})"
                 if cfg.global_grid
                 else ""
             )

@@ -70,8 +70,8 @@ class RegisterConfig:
         global_shrink, global_scale, global_seed: the spread's factor per round, the downsampling factor of the
             scoring render and the seed of the offsets.
         global_grid: a translation grid before the global stage's rounds: ``n`` (odd, ≥ 3) points per
-            translation component, ``n³`` candidates around the start at ``global_grid_mm`` apart, scored at the
-            image size / ``global_grid_scale``; the rounds search around its best (0: no grid). Retries
+            translation component, ``n³`` candidates around the start at ``global_grid_mm`` apart, scored at
+            the image size / ``global_grid_scale``; the rounds search around its best (0: no grid). Retries
             score the same grid (it does not widen).
         global_grid_mm, global_grid_scale: the grid's spacing (mm) and the downsampling factor of its render.
         retries: after the global and local stages, up to this many more runs of both for the groups whose
@@ -204,8 +204,8 @@ class RegisterConfig:
         if not (isinstance(self.global_grid, int) and (self.global_grid == 0 or (
                 self.global_grid >= 3 and self.global_grid % 2 == 1))):
             raise ValueError(
-                f"global_grid must be 0 (no grid) or an odd integer >= 3 (points per translation axis, the start "
-                f"at the centre), got {self.global_grid!r}"
+                f"global_grid must be 0 (no grid) or an odd integer >= 3 (points per translation axis, the "
+                f"start at the centre), got {self.global_grid!r}"
             )
         if self.global_grid and not self.global_candidates:
             raise ValueError(

@@ -227,7 +227,8 @@ def global_search(
         score_initial = score_of(poses_of(centre))[0].clone()
         grid_fn = score_fn
         if cfg.global_grid_scale != cfg.global_scale:
-            grid_fn = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_grid_scale, method, labels)
+            grid_fn = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_grid_scale, method,
+                                      labels)
         cand = candidates(centre, translation_grid(cfg.global_grid, cfg.global_grid_mm))[0]  # (k, G, ·, ·)
         h, w = grid_fn.targets.shape[-2:]
         chunk = max(1, GRID_PIXELS_PER_RENDER // (G * N * h * w))

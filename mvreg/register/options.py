@@ -167,9 +167,9 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     g.add_argument("--global-seed", type=int, default=d.global_seed, help="seed of the global stage's offsets")
     g.add_argument(
         "--global-grid", type=int, metavar="N",
-        help="before the global stage's rounds, score a grid of N x N x N translations around the start (N odd; "
-        "--global-grid-mm apart, rendered at 1/--global-grid-scale): for estimates whose translation is far off "
-        "(0: none, the default)",
+        help="before the global stage's rounds, score a grid of N x N x N translations around the start (N "
+        "odd; --global-grid-mm apart, rendered at 1/--global-grid-scale): for estimates whose translation is "
+        "far off (0: none, the default)",
     )  # fmt: skip
     g.add_argument(
         "--global-grid-mm", type=float, metavar="MM",

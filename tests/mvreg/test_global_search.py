@@ -202,14 +202,15 @@ def test_translation_grid_is_chunk_and_batch_invariant_and_keeps_a_group_tied(ve
     chunked = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
     torch.testing.assert_close(chunked.T_world_from_cam, one.T_world_from_cam, atol=1e-9, rtol=0)
     T2 = torch.cat([T0, T0.flip(1)])
-    pair = global_search(*args, torch.cat([targets, targets.flip(1)]), R.PoseModel.independent(T2, center), cfg)
+    pair = global_search(*args, torch.cat([targets, targets.flip(1)]), R.PoseModel.independent(T2, center),
+                         cfg)
     torch.testing.assert_close(pair.T_world_from_cam[:, :1], one.T_world_from_cam, atol=1e-9, rtol=0)
     # a tied pair (the joint mode): one translation for both views, its score their mean; recovered with the
     # grid, lost without it
     s2, vol2, eps, _T, tgt2 = _clean_problem(1, 3)
     d = eps - eps[:, :1]
-    pm = R.PoseModel.tied_from_twists(eps + torch.tensor([0.0, 0.0, 0.0, 80.0, 0.0, -70.0], dtype=torch.float64),
-                                      s2.T_world_from_iso, s2.view_references(2), d)  # fmt: skip
+    start = eps + torch.tensor([0.0, 0.0, 0.0, 80.0, 0.0, -70.0], dtype=torch.float64)
+    pm = R.PoseModel.tied_from_twists(start, s2.T_world_from_iso, s2.view_references(2), d)
     found = global_search(vol2, s2.affine, s2.detector, tgt2, pm, cfg)
     assert torch.equal(found.score[..., 0], found.score[..., 1])
     truth = s2.poses(eps)
@@ -227,12 +228,14 @@ def test_translation_grid_offsets_options_and_errors():
     with pytest.raises(ValueError, match="odd"):
         translation_grid(4, 20.0)
     p = R.build_parser()
-    cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--preset", "rig", "--global-grid",
-                                                    "7", "--global-grid-mm", "40", "--global-grid-scale", "8"]))  # fmt: skip
+    argv = ["--init-poses", "x.json", "--preset", "rig", "--global-grid", "7", "--global-grid-mm", "40",
+            "--global-grid-scale", "8"]
+    cfg = R.register_config_from_args(p.parse_args(argv))
     assert (cfg.global_grid, cfg.global_grid_mm, cfg.global_grid_scale) == (7, 40.0, 8)
     assert R.register_preset("rig").global_grid == 0 and R.register_preset("paper").global_grid == 0
-    for bad, match in (({"global_grid": 4}, "odd"), ({"global_grid": 1}, "odd"), ({"global_grid_mm": 0.0}, "spacing"),
-                       ({"global_grid_scale": 0}, "global_grid_scale")):  # fmt: skip
+    bad_configs = (({"global_grid": 4}, "odd"), ({"global_grid": 1}, "odd"),
+                   ({"global_grid_mm": 0.0}, "spacing"), ({"global_grid_scale": 0}, "global_grid_scale"))
+    for bad, match in bad_configs:
         with pytest.raises(ValueError, match=match):
             R.RegisterConfig(global_candidates=8, **bad)
     with pytest.raises(ValueError, match="needs global_candidates"):
