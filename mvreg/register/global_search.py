@@ -17,7 +17,8 @@ With ``global_grid = n`` (odd) a round comes first: the start and the offsets of
 grid of translations at ``global_grid_mm`` (no rotation), scored at the image size / ``global_grid_scale``;
 the rounds above then search around its best. The regressor's error on a patient CT can be a translation far
 outside the rounds' spread (100-300 mm, the rotation within a few degrees): random offsets in six dimensions
-rarely land there, a grid over the three translations does.
+rarely land there, a grid over the three translations covers them. (On the chest CT of docs/results.md its
+single best at a coarse render did not reduce the gross failures: off in every preset.)
 
 Every view of every group shares one set of offsets per round, so a group searched in a batch ends exactly as it
 would alone, and the whole search is deterministic under ``global_seed``. The scores are the local stage's
