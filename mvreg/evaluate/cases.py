@@ -84,7 +84,7 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             f"{cfg.global_trans_mm:g} mm, 1/{cfg.global_scale}, keep {cfg.global_keep})"
             + (
                 f" after a {cfg.global_grid}³ translation grid ({cfg.global_grid_mm:g} mm, "
-                f"1/{cfg.global_grid_scale})"
+                f"1/{cfg.global_grid_scale}, {cfg.global_grid_keep} maxima)"
                 if cfg.global_grid
                 else ""
             )
@@ -93,7 +93,14 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
         )
         + (
             f", up to {cfg.retries} retries below similarity {cfg.retry_below:g} "
-            f"(spread x{cfg.retry_widen:g} each)"
+            f"(spread x{cfg.retry_widen:g} each"
+            + (
+                f", a {cfg.retry_grid}³ translation grid ({cfg.global_grid_mm:g} mm, "
+                f"1/{cfg.global_grid_scale}, {cfg.global_grid_keep} maxima)"
+                if cfg.retry_grid
+                else ""
+            )
+            + ")"
             if cfg.retries
             else ""
         )

@@ -74,6 +74,12 @@ class RegisterConfig:
             the image size / ``global_grid_scale``; the rounds search around its best (0: no grid). Retries
             score the same grid (it does not widen).
         global_grid_mm, global_grid_scale: the grid's spacing (mm) and the downsampling factor of its render.
+        global_grid_keep: the grid's best local maxima (per view; per group, tied) the rounds search around,
+            each with its ``global_keep`` tracks; every track is refined and the full-resolution similarity
+            chooses, not the grid's coarse score.
+        retry_grid: the retries' translation grid (as ``global_grid``; 0: the first run's ``global_grid``):
+            only the groups still below ``retry_below`` pay for it, and a retry replaces a run only where it
+            ends at a higher similarity.
         retries: after the global and local stages, up to this many more runs of both for the groups whose
             final full-resolution similarity (per group, the mean over its views when tied, the lowest view
             otherwise) is below ``retry_below``: retry ``k`` starts again from the given starts, its global
@@ -148,6 +154,8 @@ class RegisterConfig:
     global_grid: int = 0
     global_grid_mm: float = 50.0
     global_grid_scale: int = 4
+    global_grid_keep: int = 1
+    retry_grid: int = 0
     retries: int = 0
     retry_below: float = 0.85
     retry_widen: float = 2.0
@@ -201,16 +209,27 @@ class RegisterConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.global_candidates > 1 and self.global_rot_deg == 0 and self.global_trans_mm == 0:
             raise ValueError("a global search with no spread would score the start only: give a global noise")
-        if not (isinstance(self.global_grid, int) and (self.global_grid == 0 or (
-                self.global_grid >= 3 and self.global_grid % 2 == 1))):
-            raise ValueError(
-                f"global_grid must be 0 (no grid) or an odd integer >= 3 (points per translation axis, the "
-                f"start at the centre), got {self.global_grid!r}"
-            )
+        for name in ("global_grid", "retry_grid"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and (v == 0 or (v >= 3 and v % 2 == 1))):
+                raise ValueError(
+                    f"{name} must be 0 (no grid) or an odd integer >= 3 (points per translation axis, the "
+                    f"start at the centre), got {v!r}"
+                )
         if self.global_grid and not self.global_candidates:
             raise ValueError(
                 "the translation grid is the global stage's first round: it needs global_candidates > 0 "
                 "(--global-search K, or --preset global / rig)"
+            )
+        if self.retry_grid and not self.retries:
+            raise ValueError("retry_grid is the retries' translation grid: it needs retries > 0 (--retries)")
+        if not (isinstance(self.global_grid_keep, int) and self.global_grid_keep >= 1):
+            raise ValueError(f"global_grid_keep must be an integer >= 1, got {self.global_grid_keep!r}")
+        grids = [n for n in (self.global_grid, self.retry_grid) if n]
+        if grids and self.global_grid_keep > min(grids) ** 3:
+            raise ValueError(
+                f"global_grid_keep ({self.global_grid_keep}) exceeds the translation grid's "
+                f"{min(grids) ** 3} points"
             )
         if not (math.isfinite(self.global_grid_mm) and self.global_grid_mm > 0):
             raise ValueError(f"global_grid_mm must be a positive spacing in mm, got {self.global_grid_mm}")
@@ -369,7 +388,8 @@ PRESET_FIELDS = (
     "scales", "scale_shares", "scale_lr", "carry_moments", "return_best", "restarts", "restart_rot_deg",
     "restart_trans_mm",
     "fit_bone", "global_candidates", "global_rounds", "global_keep", "global_rot_deg", "global_trans_mm",
-    "global_shrink", "global_scale", "global_grid", "global_grid_mm", "global_grid_scale",
+    "global_shrink", "global_scale", "global_grid", "global_grid_mm", "global_grid_scale", "global_grid_keep",
+    "retry_grid",
     "retries", "retry_below", "retry_widen", "hypotheses", "mode",
 )  # fmt: skip
 

@@ -15,7 +15,8 @@ mm), ``T = C · Exp(δ) · C⁻¹ · T_start`` for independent views and ``x = x
 
 With ``global_grid = n`` (odd) a round comes first: the start and the offsets of a centred ``n × n × n``
 grid of translations at ``global_grid_mm`` (no rotation), scored at the image size / ``global_grid_scale``;
-the rounds above then search around its best. The regressor's error on a patient CT can be a translation far
+the rounds above then search around each of its ``global_grid_keep`` best local maxima (:func:`grid_maxima`),
+round 0 keeping ``M`` tracks per maximum. The regressor's error on a patient CT can be a translation far
 outside the rounds' spread (100-300 mm, the rotation within a few degrees): random offsets in six dimensions
 rarely land there, a grid over the three translations covers them. (On the chest CT of docs/results.md its
 single best at a coarse render did not reduce the gross failures: off in every preset.)
@@ -43,7 +44,8 @@ from .similarity import bone_fit, similarity_target
 
 @dataclass
 class GlobalSearchResult:
-    """What :func:`global_search` found for ``G`` groups of ``N`` views and ``M = cfg.global_keep`` tracks.
+    """What :func:`global_search` found for ``G`` groups of ``N`` views and ``M`` tracks (``cfg.global_keep``,
+    times ``cfg.global_grid_keep`` with the translation grid).
 
     Attributes:
         model: a :class:`PoseModel` of ``M · G`` groups (track-major: group ``m · G + g``), the ``M`` tracks'
@@ -90,6 +92,23 @@ def candidate_offsets(k: int, rot_deg: float, trans_mm: float, seed: int, rounds
         u = sobol.draw(k - 1, dtype=torch.float64).clamp(1e-6, 1 - 1e-6)
         out.append(torch.cat([torch.zeros(1, 6, dtype=torch.float64), torch.special.ndtri(u) * sigma]))
     return out
+
+
+def grid_maxima(score: torch.Tensor, points: int, keep: int) -> torch.Tensor:
+    """The translation grid's ``keep`` best local maxima per view: ``score`` ``(points³, G, N)`` (the order of
+    :func:`translation_grid`) → ``(keep, G, N)`` row indices, best first. A local maximum is at least its 26
+    neighbours' score; where a view has fewer than ``keep``, its best other points follow. NaN scores rank
+    last. Separate maxima rather than the ``keep`` best points: those mostly crowd one basin."""
+    if not 1 <= keep <= points**3:
+        raise ValueError(f"the grid keeps 1 to {points ** 3} centres, got {keep}")
+    s = score.nan_to_num(-math.inf)
+    k, G, N = s.shape
+    cube = s.permute(1, 2, 0).reshape(G * N, 1, points, points, points)
+    peak = torch.nn.functional.max_pool3d(cube, 3, stride=1, padding=1)  # pads with -inf
+    is_max = ((cube >= peak) & torch.isfinite(cube)).reshape(G * N, k).T.reshape(k, G, N)
+    order = torch.sort(s, dim=0, descending=True, stable=True).indices
+    first = torch.sort((~is_max).gather(0, order).byte(), dim=0, stable=True).indices  # maxima first
+    return order.gather(0, first)[:keep]
 
 
 #: Pixels rendered at once by the translation grid (its candidates are scored in chunks of this size).
@@ -234,7 +253,8 @@ def global_search(
         h, w = grid_fn.targets.shape[-2:]
         chunk = max(1, GRID_PIXELS_PER_RENDER // (G * N * h * w))
         s = torch.cat([score_of(poses_of(c), grid_fn) for c in cand.split(chunk)])  # (k, G, N)
-        centre = pick(cand, s.nan_to_num(-math.inf).argmax(0, keepdim=True))  # (1, G, ·, ·)
+        best = grid_maxima(s, cfg.global_grid, cfg.global_grid_keep)  # (Mg, G, N)
+        centre = torch.stack([pick(cand, best[m : m + 1])[0] for m in range(best.shape[0])])  # (Mg, G, ·, ·)
         counted += cand.shape[0]
     for r, delta in enumerate(offsets):
         delta = delta * cfg.global_shrink**r
@@ -246,14 +266,16 @@ def global_search(
         if r == 0:
             if score_initial is None:
                 score_initial = s[0, 0].clone()
-            top = s[0].nan_to_num(-math.inf).topk(M, dim=0)  # (M, G, N): the M best of round 0 per view
-            best_score = top.values
-            centre = pick(cand[0], top.indices)
+            # the M best of round 0 per view around each centre (one centre, or the grid's maxima)
+            top = s.nan_to_num(-math.inf).topk(M, dim=1)  # (centres, M, G, N)
+            best_score = top.values.flatten(0, 1)
+            centre = torch.cat([pick(cand[t], top.indices[t]) for t in range(tracks)])  # (centres · M, G, …)
         else:
             order = s.nan_to_num(-math.inf).argmax(1)  # (M, G, N): each track's best (index 0: itself)
             best_score = s.gather(1, order[:, None]).squeeze(1)
             centre = torch.stack([pick(cand[m], order[m : m + 1])[0] for m in range(tracks)])
-    # best track first (the tracks of round 0 came out of topk ordered; later rounds may reorder them)
+    # best track first (later rounds, and the grid's several centres, may reorder them)
+    M = best_score.shape[0]
     order = torch.sort(best_score, dim=0, descending=True, stable=True).indices
     best_score = best_score.gather(0, order)
     centre = torch.stack([pick(centre, order[m : m + 1])[0] for m in range(M)])

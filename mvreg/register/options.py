@@ -180,6 +180,16 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         help=f"downsampling factor of the translation grid's render (default {d.global_grid_scale})",
     )  # fmt: skip
     g.add_argument(
+        "--global-grid-keep", type=int, metavar="M",
+        help="the translation grid's M best local maxima are each searched on and refined; each pair keeps "
+        f"the one of highest similarity (default {d.global_grid_keep})",
+    )  # fmt: skip
+    g.add_argument(
+        "--retry-grid", type=int, metavar="N",
+        help="the retries' translation grid (as --global-grid) for the pairs still below --retry-below "
+        "(0: --global-grid's)",
+    )  # fmt: skip
+    g.add_argument(
         "--retries",
         type=int,
         metavar="R",

@@ -60,8 +60,9 @@ def register(
 
     With ``cfg.global_candidates = K > 0`` a global stage comes first (:mod:`mvreg.register.global_search`): ``K``
     candidate poses per view and round around the starts, scored in one batched low-resolution render; the local
-    stage then runs from the ``cfg.global_keep`` best (one batch), each view keeping the best by full-resolution
-    similarity (``result.global_search`` lists them). The restarts, if any, follow from that result.
+    stage then runs from its tracks' best (``cfg.global_keep``, times ``cfg.global_grid_keep`` with a
+    translation grid; one batch), each view keeping the best by full-resolution similarity
+    (``result.global_search`` lists them). The restarts, if any, follow from that result.
 
     With ``cfg.retries = R > 0`` the groups whose similarity is still below ``cfg.retry_below`` run both
     stages again from the given starts, the global stage re-seeded and widened, up to ``R`` times
@@ -90,9 +91,9 @@ def _global_then_local(volume, affine, detector, targets, model, cfg, kw) -> Reg
     ``M · G`` groups in one batch), each view keeping the track of highest full-resolution similarity; the result
     is reported against the given starts (``T_initial``, ``similarity_initial``)."""
     G, N = model.shape
-    M = cfg.global_keep
     found = global_search(volume, affine, detector, targets, model, cfg, method=kw["method"], bone=kw["bone"])
-    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, global_grid=0, retries=0)
+    M = found.score.shape[0]  # the tracks: global_keep, times global_grid_keep with the grid
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, global_grid=0, retries=0, retry_grid=0)
     runs = register_once(volume, affine, detector, targets.repeat(M, 1, 1, 1, 1), found.model, once, **kw)
     labels = bone_labels(kw["bone"], volume) if cfg.fit_bone else None
     full = CandidateScorer(volume, affine, detector, targets.reshape(G * N, *targets.shape[2:]).to(volume.device).float(),
@@ -159,7 +160,8 @@ def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig
 def _retry(res, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
     """Up to ``cfg.retries`` more global + local runs of the groups still below ``cfg.retry_below``: retry
     ``k`` from the given starts, its global stage seeded ``global_seed + k`` at ``retry_widen ** k`` × the
-    spread; the better run by similarity is kept after each (:func:`choose_runs`). A group's retries do not
+    spread (after ``cfg.retry_grid``'s translation grid where one is set); the better run by similarity is
+    kept after each (:func:`choose_runs`). A group's retries do not
     depend on which other groups are retried with it (the global stage shares its offsets across groups)."""
     G, N = model.shape
     tied = model.center is None
@@ -177,6 +179,7 @@ def _retry(res, volume, affine, detector, targets, model, cfg, kw) -> Registrati
         cfg_k = dataclasses.replace(
             cfg, restarts=0, retries=0, global_seed=cfg.global_seed + k,
             global_rot_deg=cfg.global_rot_deg * w, global_trans_mm=cfg.global_trans_mm * w,
+            global_grid=cfg.retry_grid or cfg.global_grid, retry_grid=0,
         )  # fmt: skip
         sub_targets = targets[idx.to(targets.device)]
         again = _global_then_local(volume, affine, detector, sub_targets, model.select(idx), cfg_k, kw)
@@ -284,7 +287,7 @@ def choose_runs(similarity: torch.Tensor, valid: torch.Tensor, tied: bool = Fals
 def _restart(first, volume, affine, detector, targets, model, cfg, kw) -> RegistrationResult:
     """Run the restarts of :func:`register` and keep, per view (per group when tied), the best run."""
     R = cfg.restarts
-    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, global_grid=0, retries=0)
+    once = dataclasses.replace(cfg, restarts=0, global_candidates=0, global_grid=0, retries=0, retry_grid=0)
     rest = register_once(
         volume, affine, detector, targets.repeat(R, 1, 1, 1, 1), _restart_model(first, model, cfg), once, **kw
     )  # fmt: skip

@@ -240,3 +240,58 @@ def test_translation_grid_offsets_options_and_errors():
             R.RegisterConfig(global_candidates=8, **bad)
     with pytest.raises(ValueError, match="needs global_candidates"):
         R.RegisterConfig(global_grid=5)
+
+
+def test_grid_maxima_are_separate_peaks_best_first_then_the_best_other_points():
+    n = 5
+    axis = torch.arange(n, dtype=torch.float64)
+    x = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+
+    def bump(at, height):
+        return height * torch.exp(-((x - torch.tensor(at, dtype=torch.float64)) ** 2).sum(1))
+
+    one = bump((0, 0, 0), 1.0) + bump((3, 3, 3), 2.0)  # two peaks; (3, 3, 3) the higher
+    two = bump((4, 0, 2), 1.0)  # one peak: its best neighbours follow it
+    score = torch.stack([one, two], 1)[..., None]  # (125, G=2, N=1)
+    score[7, 1, 0] = float("nan")
+    idx = GS.grid_maxima(score, n, 3)
+    assert idx.shape == (3, 2, 1)
+    assert [tuple(x[i].tolist()) for i in idx[:2, 0, 0]] == [(3, 3, 3), (0, 0, 0)]
+    assert tuple(x[idx[0, 1, 0]].tolist()) == (4, 0, 2)
+    assert abs(float((x[idx[1, 1, 0]] - x[idx[0, 1, 0]]).abs().sum()) - 1) < 1e-9  # a neighbour, not a peak
+    assert int(GS.grid_maxima(score, n, 125)[-1, 1, 0]) == 7  # NaN last
+    with pytest.raises(ValueError, match="centres"):
+        GS.grid_maxima(score, n, 0)
+
+
+def test_grid_keep_refines_every_maximum_and_the_retry_grid_only_runs_for_pairs_below(very_far):
+    scene, vol, T, targets, T0, center = very_far
+    start = R.PoseModel.independent(T0, center)
+    cfg = R.RegisterConfig(**LOCAL, **FEW, **GRID, global_grid_keep=2)
+    res = R.register(vol, scene.affine, scene.detector, targets, start, cfg)
+    assert _mtre(scene, T, res.T_world_from_cam).max() < 1.5
+    assert res.global_search["candidates"] == 125 + 2 * 16 * 2  # both maxima searched by both rounds
+    assert res.global_search["similarity"].shape == (2, 1, 2)
+    assert res.global_search["score"].shape == (2, 1, 2)
+    # the retry grid: the first run (no grid) is lost, the retry with the grid recovers it
+    retry = R.RegisterConfig(**LOCAL, **FEW, global_grid_mm=50.0, global_grid_scale=2, retries=1,
+                             retry_below=0.999, retry_widen=1.0, retry_grid=5)  # fmt: skip
+    res = R.register(vol, scene.affine, scene.detector, targets, start, retry)
+    assert _mtre(scene, T, res.T_world_from_cam).max() < 1.5
+    assert res.retries["retried"].tolist() == [[True]] and res.retries["chosen"].tolist() == [[1, 1]]
+    first = res.retries["similarity"][0]
+    assert (res.similarity.double().cpu() > first).all()
+
+
+def test_grid_keep_and_retry_grid_options_and_errors():
+    p = R.build_parser()
+    argv = ["--init-poses", "x.json", "--preset", "rig", "--global-grid-keep", "3", "--retry-grid", "9"]
+    cfg = R.register_config_from_args(p.parse_args(argv))
+    assert (cfg.global_grid_keep, cfg.retry_grid, cfg.global_grid) == (3, 9, 0)
+    bad_configs = (({"global_grid_keep": 0}, "global_grid_keep must"),
+                   ({"global_grid": 3, "global_grid_keep": 28}, "27 points"),
+                   ({"retries": 1, "retry_grid": 4}, "retry_grid must"),
+                   ({"retry_grid": 5}, "needs retries"))  # fmt: skip
+    for bad, match in bad_configs:
+        with pytest.raises(ValueError, match=match):
+            R.RegisterConfig(global_candidates=8, **bad)
