@@ -332,7 +332,9 @@ class RegisterConfig:
 #: views of a fixed PA + LAT rig from a regressor's estimates 107 mm off (128², 2-core CPU) median 0.57 mm,
 #: 62 % under 1 mm, 25 % over 10 mm, against the paper's 7.61 mm, 3 % and 44 %; with up to two retries of the
 #: pairs that end below a similarity of 0.85 (``retries``): 0.31 mm, 81 % and 6 % (DiffDRR's chest CT, 40
-#: views: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them). The default for such views.
+#: views: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them); the retries starting with an 11³
+#: translation grid (``retry_grid``, its 4 best maxima refined): on the chest CT 0.10 mm, 100 % under 1 mm,
+#: 0 % over 10 mm. The default for such views.
 _ROBUST_LOCAL: dict[str, Any] = {  # the local stage that ``robust`` and ``global`` share
     "similarity": "mncc",
     "scales": (4, 2, 1),
@@ -372,6 +374,11 @@ REGISTER_PRESETS["rig"] = {
     "lr_trans": RegisterConfig.lr_trans,
     "mode": "joint",
     "retries": 2,  # a tied pair that ends below 0.85 runs again: most of the gross failures end there
+    # the retries start with an 11³ translation grid (±250 mm) whose 4 best maxima are each refined: on
+    # the chest CT it recovered the one gross failure left (an estimate 200-280 mm off, its rotation 7°),
+    # +38 s per pair on a 2-core CPU (docs/results.md)
+    "retry_grid": 11,
+    "global_grid_keep": 4,
     # equal shares and one rate per scale: on the chest CT --scale-shares 6,3,1 --scale-lr 1,0.3,0.1 (116 s
     # per pair against 179 s) and a short finest scale (--iterations 382 --scale-shares 166,166,50 --scale-lr
     # 1,1,0.1: 104 s) met the CPU wall but lost pairs the default recovers (two and one) (docs/results.md)

@@ -19,7 +19,8 @@ the rounds above then search around each of its ``global_grid_keep`` best local 
 round 0 keeping ``M`` tracks per maximum. The regressor's error on a patient CT can be a translation far
 outside the rounds' spread (100-300 mm, the rotation within a few degrees): random offsets in six dimensions
 rarely land there, a grid over the three translations covers them. (On the chest CT of docs/results.md its
-single best at a coarse render did not reduce the gross failures: off in every preset.)
+single best at a coarse render did not reduce the gross failures; four maxima refined in the retries only,
+``retry_grid`` of the ``rig`` preset, recovered the one left.)
 
 Every view of every group shares one set of offsets per round, so a group searched in a batch ends exactly as it
 would alone, and the whole search is deterministic under ``global_seed``. The scores are the local stage's

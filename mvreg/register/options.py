@@ -182,12 +182,12 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
     g.add_argument(
         "--global-grid-keep", type=int, metavar="M",
         help="the translation grid's M best local maxima are each searched on and refined; each pair keeps "
-        f"the one of highest similarity (default {d.global_grid_keep})",
+        f"the one of highest similarity (default {d.global_grid_keep}; rig: 4)",
     )  # fmt: skip
     g.add_argument(
         "--retry-grid", type=int, metavar="N",
         help="the retries' translation grid (as --global-grid) for the pairs still below --retry-below "
-        "(0: --global-grid's)",
+        "(0: --global-grid's; rig: 11)",
     )  # fmt: skip
     g.add_argument(
         "--retries",

@@ -22,6 +22,7 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_papers_otherwise():
         "joint", 7e-3, 7.0, "mncc", 64)  # fmt: skip
     assert rig.scales == (4, 2, 1) and rig.fit_bone and rig.return_best
     assert (rig.retries, rig.retry_below, rig.retry_widen) == (2, 0.85, 2.0)
+    assert (rig.global_grid, rig.retry_grid, rig.global_grid_keep, rig.global_grid_mm) == (0, 11, 4, 50.0)
     physics = dict(border=0.0, intensity="diffdrr", bone_multiplier=2.5)
     assert _cfg([], fixed=True) == R.register_preset("rig", **physics)
     assert _cfg([], fixed=False) == R.register_preset("paper", **physics)

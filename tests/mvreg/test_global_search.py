@@ -281,6 +281,11 @@ def test_grid_keep_refines_every_maximum_and_the_retry_grid_only_runs_for_pairs_
     assert res.retries["retried"].tolist() == [[True]] and res.retries["chosen"].tolist() == [[1, 1]]
     first = res.retries["similarity"][0]
     assert (res.similarity.double().cpu() > first).all()
+    # beside a group started at the truth (above the threshold: not retried) it ends as it does alone
+    both = R.register(vol, scene.affine, scene.detector, torch.cat([targets, targets]),
+                      R.PoseModel.independent(torch.cat([T, T0]), center), retry)  # fmt: skip
+    assert both.retries["retried"].tolist() == [[False, True]]
+    torch.testing.assert_close(both.T_world_from_cam[1], res.T_world_from_cam[0], atol=1e-6, rtol=0)
 
 
 def test_grid_keep_and_retry_grid_options_and_errors():
