@@ -83,7 +83,7 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             f", global stage {cfg.global_candidates} x {cfg.global_rounds} rounds ({cfg.global_rot_deg:g}°, "
             f"{cfg.global_trans_mm:g} mm, 1/{cfg.global_scale}, keep {cfg.global_keep})"
             + (
-                f" after a {cfg.global_grid}³ translation grid ({cfg.global_grid_mm:g} mm, "
+                f" after a translation grid of {cfg.global_grid}³ ({cfg.global_grid_mm:g} mm, "
                 f"1/{cfg.global_grid_scale}, {cfg.global_grid_keep} maxima)"
                 if cfg.global_grid
                 else ""
@@ -95,7 +95,7 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
             f", up to {cfg.retries} retries below similarity {cfg.retry_below:g} "
             f"(spread x{cfg.retry_widen:g} each"
             + (
-                f", a {cfg.retry_grid}³ translation grid ({cfg.global_grid_mm:g} mm, "
+                f", a translation grid of {cfg.retry_grid}³ ({cfg.global_grid_mm:g} mm, "
                 f"1/{cfg.global_grid_scale}, {cfg.global_grid_keep} maxima)"
                 if cfg.retry_grid
                 else ""

@@ -71,15 +71,15 @@ class RegisterConfig:
             scoring render and the seed of the offsets.
         global_grid: a translation grid before the global stage's rounds: ``n`` (odd, ≥ 3) points per
             translation component, ``n³`` candidates around the start at ``global_grid_mm`` apart, scored at
-            the image size / ``global_grid_scale``; the rounds search around its best (0: no grid). Retries
-            score the same grid (it does not widen).
+            the image size / ``global_grid_scale``; the rounds search around its ``global_grid_keep`` best
+            maxima (0: no grid). Retries score the same grid (it does not widen).
         global_grid_mm, global_grid_scale: the grid's spacing (mm) and the downsampling factor of its render.
         global_grid_keep: the grid's best local maxima (per view; per group, tied) the rounds search around,
             each with its ``global_keep`` tracks; every track is refined and the full-resolution similarity
             chooses, not the grid's coarse score.
         retry_grid: the retries' translation grid (as ``global_grid``; 0: the first run's ``global_grid``):
             only the groups still below ``retry_below`` pay for it, and a retry replaces a run only where it
-            ends at a higher similarity.
+            ends at a higher similarity. Unused without ``retries`` (as ``retry_below``).
         retries: after the global and local stages, up to this many more runs of both for the groups whose
             final full-resolution similarity (per group, the mean over its views when tied, the lowest view
             otherwise) is below ``retry_below``: retry ``k`` starts again from the given starts, its global
@@ -221,8 +221,6 @@ class RegisterConfig:
                 "the translation grid is the global stage's first round: it needs global_candidates > 0 "
                 "(--global-search K, or --preset global / rig)"
             )
-        if self.retry_grid and not self.retries:
-            raise ValueError("retry_grid is the retries' translation grid: it needs retries > 0 (--retries)")
         if not (isinstance(self.global_grid_keep, int) and self.global_grid_keep >= 1):
             raise ValueError(f"global_grid_keep must be an integer >= 1, got {self.global_grid_keep!r}")
         grids = [n for n in (self.global_grid, self.retry_grid) if n]

@@ -10,6 +10,7 @@ import torch
 from mvreg import metrics as M
 from mvreg import register as R
 from mvreg.register import global_search as GS
+from mvreg.evaluate import registration_label
 from mvreg.register.global_search import CandidateScorer, candidate_offsets, global_search, translation_grid
 from mvreg.sampling import volume_center
 
@@ -296,7 +297,13 @@ def test_grid_keep_and_retry_grid_options_and_errors():
     bad_configs = (({"global_grid_keep": 0}, "global_grid_keep must"),
                    ({"global_grid": 3, "global_grid_keep": 28}, "27 points"),
                    ({"retries": 1, "retry_grid": 4}, "retry_grid must"),
-                   ({"retry_grid": 5}, "needs retries"))  # fmt: skip
+                   ({"retries": 1, "retry_grid": 3, "global_grid_keep": 28}, "27 points"))  # fmt: skip
     for bad, match in bad_configs:
         with pytest.raises(ValueError, match=match):
             R.RegisterConfig(global_candidates=8, **bad)
+    # --retries 0 turns rig's retries off, its retry grid with them
+    argv = ["--init-poses", "x.json", "--preset", "rig", "--retries", "0"]
+    off = R.register_config_from_args(p.parse_args(argv))
+    assert (off.retries, off.retry_grid) == (0, 11)
+    assert "translation grid" not in registration_label(off, True)
+    assert "a translation grid of 11³" in registration_label(R.register_preset("rig"), True)
