@@ -59,6 +59,14 @@ def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConf
     )
 
 
+def _grid_label(cfg: RegisterConfig, points: int) -> str:
+    """The translation grid of ``points`` per axis, as :func:`registration_label` names it."""
+    return (
+        f"a translation grid of {points}³ ({cfg.global_grid_mm:g} mm, 1/{cfg.global_grid_scale}, "
+        f"{cfg.global_grid_keep} maxima)"
+    )
+
+
 def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
     """One line naming a fine-registration setting; the joint mode of temporal views is marked "oracle twists"
     (it is given the true twists between the views, which real pairs do not have)."""
@@ -82,24 +90,14 @@ def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
         + (
             f", global stage {cfg.global_candidates} x {cfg.global_rounds} rounds ({cfg.global_rot_deg:g}°, "
             f"{cfg.global_trans_mm:g} mm, 1/{cfg.global_scale}, keep {cfg.global_keep})"
-            + (
-                f" after a translation grid of {cfg.global_grid}³ ({cfg.global_grid_mm:g} mm, "
-                f"1/{cfg.global_grid_scale}, {cfg.global_grid_keep} maxima)"
-                if cfg.global_grid
-                else ""
-            )
+            + (f" after {_grid_label(cfg, cfg.global_grid)}" if cfg.global_grid else "")
             if cfg.global_candidates
             else ""
         )
         + (
             f", up to {cfg.retries} retries below similarity {cfg.retry_below:g} "
             f"(spread x{cfg.retry_widen:g} each"
-            + (
-                f", a translation grid of {cfg.retry_grid}³ ({cfg.global_grid_mm:g} mm, "
-                f"1/{cfg.global_grid_scale}, {cfg.global_grid_keep} maxima)"
-                if cfg.retry_grid
-                else ""
-            )
+            + (f", {_grid_label(cfg, cfg.retry_grid)}" if cfg.retry_grid else "")
             + ")"
             if cfg.retries
             else ""

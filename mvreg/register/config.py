@@ -72,7 +72,7 @@ class RegisterConfig:
         global_grid: a translation grid before the global stage's rounds: ``n`` (odd, ≥ 3) points per
             translation component, ``n³`` candidates around the start at ``global_grid_mm`` apart, scored at
             the image size / ``global_grid_scale``; the rounds search around its ``global_grid_keep`` best
-            maxima (0: no grid). Retries score the same grid (it does not widen).
+            maxima (0: no grid). Retries score the same grid, or ``retry_grid``'s (it does not widen).
         global_grid_mm, global_grid_scale: the grid's spacing (mm) and the downsampling factor of its render.
         global_grid_keep: the grid's best local maxima (per view; per group, tied) the rounds search around,
             each with its ``global_keep`` tracks; every track is refined and the full-resolution similarity

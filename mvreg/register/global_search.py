@@ -244,7 +244,7 @@ def global_search(
     if cfg.global_grid:
         # A dense translation grid first, at a coarser render: a start whose translation is far outside the
         # random rounds' spread (a regressor's estimate can be 100-300 mm off while its rotation is close) is
-        # moved next to the right one; the rounds below then search around the grid's best.
+        # moved next to the right one; the rounds below then search around the grid's best maxima.
         score_initial = score_of(poses_of(centre))[0].clone()
         grid_fn = score_fn
         if cfg.global_grid_scale != cfg.global_scale:
