@@ -29,20 +29,25 @@ A registration whose similarity falls below its start, whose pose is not finite,
 volume (the CT centre projects outside the detector, the source lies inside the CT, or the DRR is empty) is
 reported with ``status = "failed"`` and the reason; the pose is still written, flagged.
 
-The package, by concern: :mod:`.config` (:class:`RegisterConfig`, presets), :mod:`.similarity` (NCC, multiscale
-NCC, view weights), :mod:`.optim` (Adam, the tangent-space steps), :mod:`.poses` (:class:`PoseModel`), :mod:`.loop`
-(one optimisation, :class:`RegistrationResult`), :mod:`.restarts` (:func:`register`: that optimisation and its
-restarts), :mod:`.coarse` (the regressor stage and its checks) and the
-command line (:mod:`.options`, :mod:`.cli`), which loads only when asked for.
+The package, by concern: :mod:`.config` (:class:`RegisterConfig`, presets), :mod:`.problem`
+(:class:`RegistrationProblem`: the volume, affine, detector and targets, and the one place a DRR is built),
+:mod:`.pipeline` (:func:`register`: the stages in order, then the checks), :mod:`.stages` (the local and global
+stages, restarts, retries), :mod:`.selection` (which run each view keeps), :mod:`.local` (one coarse-to-fine
+optimisation) and :mod:`.static_level` (its iteration as a static-state program, capturable as a CUDA graph),
+:mod:`.global_search`, :mod:`.result` (:class:`RegistrationResult`, the failure checks), :mod:`.checks` (the
+plausibility warnings), :mod:`.similarity` (NCC, multiscale NCC, view weights), :mod:`.optim` (Adam, the
+tangent-space steps), :mod:`.poses` (:class:`PoseModel`), :mod:`.coarse` (the regressor stage and its checks)
+and the command line (:mod:`.options`, :mod:`.cli`), which loads only when asked for.
 """
 
 from .._lazy import lazy_attributes
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import REGISTER_PRESETS, RESULT_FORMAT, RegisterConfig, register_preset
-from .loop import RegistrationResult, registration_bone, registration_volume
 from .optim import adam_update, exp_step
+from .pipeline import register
 from .poses import PoseModel
-from .restarts import register
+from .problem import RegistrationProblem, registration_bone, registration_volume
+from .result import RegistrationResult
 from .similarity import bone_fit, similarity_target, view_weights
 
 __all__ = [
@@ -50,6 +55,7 @@ __all__ = [
     "RegisterConfig",
     "REGISTER_PRESETS",
     "RESULT_FORMAT",
+    "RegistrationProblem",
     "RegistrationResult",
     "adam_update",
     "bone_fit",

@@ -24,7 +24,7 @@ from ..files.geometry import detector_dict, detector_from_dict, read_json, read_
 from .coarse import check_ct, check_geometry, predict_twists
 from .config import RESULT_FORMAT, RegisterConfig
 from ..sampling import volume_center
-from .loop import registration_bone, registration_volume
+from .problem import registration_bone, registration_volume
 from .options import (
     add_register_options,
     apply_structure_options,
@@ -34,7 +34,7 @@ from .options import (
 )
 from .poses import PoseModel
 from .pairs import pair_args, pair_folders
-from .restarts import register
+from .pipeline import register
 
 __all__ = ["build_parser", "main", "read_poses", "run", "simulation_physics"]
 

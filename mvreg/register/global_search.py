@@ -1,7 +1,7 @@
 """The global stage before the local optimisation: a seeded search over pose offsets around the starting poses,
 every candidate scored in one batched low-resolution render by the similarity the local stage ascends.
 
-The local stage (Adam on the similarity, :mod:`.loop`) converges only from starts inside the basin of the true
+The local stage (Adam on the similarity, :mod:`.local`) converges only from starts inside the basin of the true
 pose; a regressor's estimate may lie outside it. The search samples candidate offsets ``δ`` in the same tangent
 coordinates the local stage uses (rotation about the CT centre in the camera's axes, rad; translation along them,
 mm), ``T = C · Exp(δ) · C⁻¹ · T_start`` for independent views and ``x = x_start + δ`` for a group's shared twist
@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import se3
-from ..preprocess import border_mask, check_image, resize, resize_detector
+from ..preprocess import border_mask, resize, resize_detector
 from .config import RegisterConfig
 from .poses import PoseModel
 from .similarity import bone_fit, similarity_target
@@ -120,17 +120,18 @@ class CandidateScorer:
     """The similarity of candidate poses at one resolution: ``score(T (C, G·N, 4, 4)) → (C, G·N)``, all ``C · G ·
     N`` DRRs in one render, candidate ``c`` of view ``j`` against target ``j``."""
 
-    def __init__(self, volume, affine, detector, targets, cfg: RegisterConfig, factor: int, method: str, labels):
-        import warp_drr
-
+    def __init__(self, problem, targets, cfg: RegisterConfig, factor: int, labels):
+        """``problem``: the :class:`~.problem.RegistrationProblem`; ``targets`` ``(G · N, 1, H, W)`` its checked
+        targets (or any others on its detector); ``factor`` the downsampling of the render; ``labels`` the bone
+        labels with ``cfg.fit_bone``, else ``None``."""
+        detector = problem.detector
         self.GN, _, H, W = targets.shape
         h, w = (H, W) if factor == 1 else (max(2, round(H / factor)), max(2, round(W / factor)))
         det = detector if factor == 1 else resize_detector(detector, h, w)
         self.targets = targets if factor == 1 else resize(targets, (h, w))
         self.patch = max(3, min(round(cfg.patch_size / factor), h, w))
-        self.mask = border_mask(h, w, cfg.border, volume.device) if cfg.border > 0 else None
-        label_kw = {} if labels is None else {"labels": labels, "channels": (0, 1)}
-        self.drr = warp_drr.DRR(volume, affine, det, method=method, check=False, **label_kw)
+        self.mask = border_mask(h, w, cfg.border, problem.device) if cfg.border > 0 else None
+        self.drr = problem.drr(det, labels)
         self.cfg = cfg
         self.fit = labels is not None
         self._sims: dict[int, object] = {}
@@ -153,52 +154,30 @@ class CandidateScorer:
         return self._similarity(C)(img).view(C, self.GN).double().cpu()
 
 
-def global_search(
-    volume: torch.Tensor,
-    affine: torch.Tensor,
-    detector,
-    targets: torch.Tensor,
-    model: PoseModel,
-    cfg: RegisterConfig,
-    *,
-    method: str = "siddon",
-    bone: torch.Tensor | None = None,
-) -> GlobalSearchResult:
+def global_search(problem, model: PoseModel, cfg: RegisterConfig) -> GlobalSearchResult:
     """Search around ``model``'s starts for better ones (module docstring); ``cfg.global_candidates`` must be ≥ 1.
 
     Args:
-        volume: ``(X, Y, Z)`` what the DRRs integrate, on the device the search runs on.
-        affine: ``(4, 4)`` voxel → world (mm).
-        detector: the ``warp_drr.Detector`` of the target images.
-        targets: ``(G, N, 1, H, W)`` X-rays in the line-integral domain.
+        problem: the :class:`~.problem.RegistrationProblem` (volume, affine, detector, ``(G, N, 1, H, W)``
+            targets, renderer, bone voxels).
         model: the starts: an independent :class:`PoseModel` (one twist per view, searched per view) or a tied one
             (one shared twist per group, searched per group by the mean score of its views).
         cfg: the registration's settings; the search reads ``global_*``, ``similarity``, ``patch_size``,
             ``patch_weight``, ``border``, ``fit_bone`` and ``fit_bone_range``.
-        method: renderer, ``"siddon"`` or ``"trilinear"``.
-        bone: ``(X, Y, Z)`` bool bone voxels, needed with ``cfg.fit_bone``.
 
     Returns:
         :class:`GlobalSearchResult`.
     """
-    from .scales import bone_labels
-
     t0 = time.perf_counter()
     K, M, rounds = cfg.global_candidates, cfg.global_keep, cfg.global_rounds
     if K < 1:
         raise ValueError("global_search needs cfg.global_candidates >= 1")
-    if targets.ndim != 5 or targets.shape[2] != 1:
-        raise ValueError(f"targets must be (G, N, 1, H, W), got {tuple(targets.shape)}")
-    G, N, _, H, W = targets.shape
-    if model.shape != (G, N):
-        raise ValueError(f"the pose model has {model.shape} groups x views, the targets {(G, N)}")
-    if (H, W) != (detector.height, detector.width):
-        raise ValueError(f"the images are {H}x{W} pixels but their detector is {detector.height}x{detector.width}")
     if M > K:
         raise ValueError(f"global_keep ({M}) cannot exceed global_candidates ({K})")
-    flat = check_image(targets.to(volume.device).float(), "X-ray").reshape(G * N, 1, H, W)
-    labels = bone_labels(bone, volume) if cfg.fit_bone else None
-    score_fn = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_scale, method, labels)
+    flat = problem.checked_targets(model)
+    G, N = problem.shape
+    labels = problem.bone_labels() if cfg.fit_bone else None
+    score_fn = CandidateScorer(problem, flat, cfg, cfg.global_scale, labels)
     offsets = candidate_offsets(K, cfg.global_rot_deg, cfg.global_trans_mm, cfg.global_seed, rounds)
     tied = model.center is None
 
@@ -248,8 +227,7 @@ def global_search(
         score_initial = score_of(poses_of(centre))[0].clone()
         grid_fn = score_fn
         if cfg.global_grid_scale != cfg.global_scale:
-            grid_fn = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_grid_scale, method,
-                                      labels)
+            grid_fn = CandidateScorer(problem, flat, cfg, cfg.global_grid_scale, labels)
         cand = candidates(centre, translation_grid(cfg.global_grid, cfg.global_grid_mm))[0]  # (k, G, ·, ·)
         h, w = grid_fn.targets.shape[-2:]
         chunk = max(1, GRID_PIXELS_PER_RENDER // (G * N * h * w))

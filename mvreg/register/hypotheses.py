@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import torch
 
-from ..preprocess import check_image
 from .config import RegisterConfig
 from .global_search import CandidateScorer
+from .problem import RegistrationProblem, bone_labels
 
 _F64 = torch.float64
 
@@ -143,7 +143,7 @@ def choose_twists(
         raise ValueError(f"mode must be 'independent' or 'joint', got {mode!r}")
     if targets.ndim != 5 or targets.shape[2] != 1:
         raise ValueError(f"targets must be (G, N, 1, H, W), got {tuple(targets.shape)}")
-    G, N, _, H, W = targets.shape
+    G, N = targets.shape[:2]
     eps = torch.as_tensor(eps_hat, dtype=_F64).cpu()
     if eps.shape[:2] != (G, N):
         raise ValueError(f"eps_hat is {tuple(eps.shape)} but the targets hold {G} groups of {N} views")
@@ -157,8 +157,8 @@ def choose_twists(
     T = torch.as_tensor(poses_of(hyp), dtype=_F64).cpu()  # (G, N, J, 4, 4)
     if T.shape != (G, N, J, 4, 4):
         raise ValueError(f"poses_of gave {tuple(T.shape)}, expected {(G, N, J, 4, 4)}")
-    flat = check_image(targets.to(volume.device).float(), "X-ray").reshape(G * N, 1, H, W)
-    scorer = CandidateScorer(volume, affine, detector, flat, cfg, cfg.global_scale, method, labels)
+    problem = RegistrationProblem(volume, affine, detector, targets, method)
+    scorer = CandidateScorer(problem, problem.checked_targets(), cfg, cfg.global_scale, labels)
     score = scorer(T.permute(2, 0, 1, 3, 4).reshape(J, G * N, 4, 4)).view(J, G, N).permute(1, 2, 0)
     score = score.nan_to_num(-math.inf)
     if mode == "joint":
@@ -179,8 +179,6 @@ def choose_for_scene(scene, volume, detector, targets, eps_hat, cfg: RegisterCon
     """:func:`choose_twists` for the views of a :class:`mvreg.scene.Scene` (its poses, its CT's landmarks),
     with the bone labels ``cfg.fit_bone`` needs made from ``bone``. Returns the :class:`HypothesisChoice` and the
     ``(G, N, N)`` :func:`disagreement_mm` of the estimates — the one path the command lines share."""
-    from .scales import bone_labels
-
     def poses_of(e):
         return scene.poses(e.to(scene.device)).cpu().double()
 

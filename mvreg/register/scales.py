@@ -11,35 +11,23 @@ from ..preprocess import border_mask, resize, resize_detector
 from .similarity import bone_fit, similarity_target
 
 
-def bone_labels(bone, volume) -> torch.Tensor:
-    """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``--fit-bone``, checked against the volume."""
-    if bone is None:
-        raise ValueError("fit_bone needs the bone voxels: pass bone= (e.g. registration_bone(scene))")
-    bone = torch.as_tensor(bone)
-    if tuple(bone.shape) != tuple(volume.shape):
-        raise ValueError(f"the bone mask is {tuple(bone.shape)} but the volume {tuple(volume.shape)}")
-    if not bool(bone.any()):
-        raise ValueError(
-            "fit_bone: the CT has no bone voxel (none above 350 HU); register without --fit-bone"
-        )
-    return bone.to(device=volume.device, dtype=torch.uint8)
-
-
 class Scales:
     """The renders and similarities of one registration: full resolution and every coarser scale of
     ``cfg.scales`` (a DRR on the resized detector, the resized targets, the patch window scaled with the image),
     and, with ``--fit-bone``, the bone factors of the last similarity evaluated (``fitted["factor"]``)."""
 
-    def __init__(self, volume, affine, detector, targets, cfg, method: str, bone, G: int, N: int):
-        import warp_drr
-
-        device = volume.device
+    def __init__(self, problem, targets, cfg):
+        """``problem``: the :class:`~.problem.RegistrationProblem`; ``targets`` its checked ``(G · N, 1, H, W)``
+        targets; ``cfg`` the :class:`RegisterConfig`."""
+        device = problem.device
+        detector = problem.detector
         H, W = detector.height, detector.width
-        self.G, self.N, self.cfg, self.fitted = G, N, cfg, {}
-        label_kw = {"labels": bone_labels(bone, volume), "channels": (0, 1)} if cfg.fit_bone else {}
+        self.G, self.N = problem.shape
+        self.cfg, self.fitted = cfg, {}
+        labels = problem.bone_labels() if cfg.fit_bone else None
 
         def make_drr(det):
-            return warp_drr.DRR(volume, affine, det, method=method, check=False, **label_kw)
+            return problem.drr(det, labels)
 
         def mask(h, w):
             return border_mask(h, w, cfg.border, device) if cfg.border > 0 else None

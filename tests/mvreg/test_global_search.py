@@ -11,6 +11,7 @@ from mvreg import metrics as M
 from mvreg import register as R
 from mvreg.register import global_search as GS
 from mvreg.evaluate import registration_label
+from mvreg.register import RegistrationProblem
 from mvreg.register.global_search import CandidateScorer, candidate_offsets, global_search, translation_grid
 from mvreg.sampling import volume_center
 
@@ -76,15 +77,15 @@ def test_global_search_is_deterministic_under_its_seed_and_batch_invariant(far):
     scene, vol, T, targets, T0, center = far
     cfg = R.RegisterConfig(**LOCAL, **{**GLOBAL, "global_candidates": 16, "global_rounds": 2})
     args = (vol, scene.affine, scene.detector)
-    one = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
-    again = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    one = global_search(RegistrationProblem(*args, targets), R.PoseModel.independent(T0, center), cfg)
+    again = global_search(RegistrationProblem(*args, targets), R.PoseModel.independent(T0, center), cfg)
     torch.testing.assert_close(one.T_world_from_cam, again.T_world_from_cam, atol=0, rtol=0)
     torch.testing.assert_close(one.score, again.score, atol=0, rtol=0)
-    other = global_search(*args, targets, R.PoseModel.independent(T0, center), dataclasses.replace(cfg, global_seed=1))
+    other = global_search(RegistrationProblem(*args, targets), R.PoseModel.independent(T0, center), dataclasses.replace(cfg, global_seed=1))
     assert not torch.equal(other.T_world_from_cam, one.T_world_from_cam)
     # a group searched beside another ends as it does alone (the offsets are shared by every group)
     T2 = torch.cat([T0, T0.flip(1)])
-    pair = global_search(*args, torch.cat([targets, targets.flip(1)]), R.PoseModel.independent(T2, center), cfg)
+    pair = global_search(RegistrationProblem(*args, torch.cat([targets, targets.flip(1)])), R.PoseModel.independent(T2, center), cfg)
     torch.testing.assert_close(pair.T_world_from_cam[:, :1], one.T_world_from_cam, atol=1e-9, rtol=0)
     torch.testing.assert_close(pair.score[:, :1], one.score, atol=1e-6, rtol=0)
     # the offsets: zero first, then the seeded Sobol set at the asked spread, a new set per round
@@ -108,7 +109,7 @@ def test_batched_candidate_scores_equal_single_renders(far, fit_bone):
     flat = targets.reshape(2, 1, 32, 32)
     bone = R.registration_bone(scene) if fit_bone else None
     labels = bone.to(torch.uint8) if fit_bone else None
-    batched = CandidateScorer(vol, scene.affine, scene.detector, flat, cfg, 2, "siddon", labels)(cands)  # (5, 2)
+    batched = CandidateScorer(RegistrationProblem(vol, scene.affine, scene.detector, targets), flat, cfg, 2, labels)(cands)  # (5, 2)
     det = resize_detector(scene.detector, 16, 16)
     kw = {"labels": labels, "channels": (0, 1)} if fit_bone else {}
     drr = warp_drr.DRR(vol, scene.affine, det, method="siddon", check=False, **kw)
@@ -131,7 +132,7 @@ def test_global_search_of_a_tied_group_moves_its_views_together():
     A, B = scene.T_world_from_iso, scene.view_references(2)
     pm = R.PoseModel.tied_from_twists(eps_hat, A, B, d)
     cfg = R.RegisterConfig(global_candidates=12, global_keep=2, global_rounds=2, global_scale=2)
-    found = global_search(vol, scene.affine, scene.detector, targets, pm, cfg)
+    found = global_search(RegistrationProblem(vol, scene.affine, scene.detector, targets), pm, cfg)
     assert found.model.tied and found.model.shape == (2, 2)
     # a group's score is its views' mean; the views stay tied through the known twists
     assert torch.equal(found.score[..., 0], found.score[..., 1])
@@ -198,12 +199,12 @@ def test_translation_grid_is_chunk_and_batch_invariant_and_keeps_a_group_tied(ve
     scene, vol, T, targets, T0, center = very_far
     cfg = R.RegisterConfig(**LOCAL, **FEW, **GRID)
     args = (vol, scene.affine, scene.detector)
-    one = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    one = global_search(RegistrationProblem(*args, targets), R.PoseModel.independent(T0, center), cfg)
     monkeypatch.setattr(GS, "GRID_PIXELS_PER_RENDER", 3 * 2 * 16 * 16)  # 3 candidates per render
-    chunked = global_search(*args, targets, R.PoseModel.independent(T0, center), cfg)
+    chunked = global_search(RegistrationProblem(*args, targets), R.PoseModel.independent(T0, center), cfg)
     torch.testing.assert_close(chunked.T_world_from_cam, one.T_world_from_cam, atol=1e-9, rtol=0)
     T2 = torch.cat([T0, T0.flip(1)])
-    pair = global_search(*args, torch.cat([targets, targets.flip(1)]), R.PoseModel.independent(T2, center),
+    pair = global_search(RegistrationProblem(*args, torch.cat([targets, targets.flip(1)])), R.PoseModel.independent(T2, center),
                          cfg)
     torch.testing.assert_close(pair.T_world_from_cam[:, :1], one.T_world_from_cam, atol=1e-9, rtol=0)
     # a tied pair (the joint mode): one translation for both views, its score their mean; recovered with the
@@ -212,7 +213,7 @@ def test_translation_grid_is_chunk_and_batch_invariant_and_keeps_a_group_tied(ve
     d = eps - eps[:, :1]
     start = eps + torch.tensor([0.0, 0.0, 0.0, 80.0, 0.0, -70.0], dtype=torch.float64)
     pm = R.PoseModel.tied_from_twists(start, s2.T_world_from_iso, s2.view_references(2), d)
-    found = global_search(vol2, s2.affine, s2.detector, tgt2, pm, cfg)
+    found = global_search(RegistrationProblem(vol2, s2.affine, s2.detector, tgt2), pm, cfg)
     assert torch.equal(found.score[..., 0], found.score[..., 1])
     truth = s2.poses(eps)
     for grid, worst in ((False, 50.0), (True, 1.5)):

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from mvreg import metrics as M
 from mvreg import register as R
-from mvreg.register.loop import pose_problems
+from mvreg.register.result import pose_problems
 from mvreg.register.optim import LocalSteps
 from mvreg import se3
 from mvreg.losses import ncc
@@ -735,7 +735,7 @@ def test_gradient_correlation_registers(problem):
 
 def test_restart_perturbations_have_the_asked_spread(problem):
     _scene_, _vol, _eps, T, _targets, _T0, center = problem
-    from mvreg.register.restarts import _restart_model
+    from mvreg.register.stages import restart_model as _restart_model
 
     first = T[:1, :1]  # one view, 4000 restarts of it
     res = type("First", (), {"T_world_from_cam": first})()
@@ -784,7 +784,7 @@ def test_restarts_keep_each_views_best_run(problem):
 
 
 def test_restart_choice_skips_unusable_runs():
-    from mvreg.register.restarts import _pose_ok, choose_runs
+    from mvreg.register.selection import choose_runs, pose_usable as _pose_ok
 
     nan = float("nan")
     sim = torch.tensor([[[0.5, 0.2]], [[0.7, nan]], [[0.9, 0.9]]])  # 3 runs, 1 group, 2 views

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mvreg import register as R
-from mvreg.register import graph as RG
+from mvreg.register import static_level as RG
 from mvreg.sampling import volume_center
 from tests.mvreg.test_register import _clean_problem, _simulate
 
@@ -193,7 +193,7 @@ def test_engine_choice_and_a_failed_capture_falls_back(pairs, monkeypatch, caplo
     args = p.parse_args(["--init-poses", "x.json", "--engine", "static"])
     assert R.register_config_from_args(args).engine == "static"
     # a capture that fails (here on purpose) falls back to the eager step, says why, and changes no result
-    monkeypatch.setattr(R.loop, "resolve_engine", lambda engine, device: "graph")
+    monkeypatch.setattr(R.local, "resolve_engine", lambda engine, device: "graph")
     monkeypatch.setattr(RG.StaticLevel, "_capture", lambda self: (None, "RuntimeError: no capture here"))
     model = R.PoseModel.independent(T0[:1], center)
     cfg = R.RegisterConfig(iterations=5, engine="graph")

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mvreg import register as R
-from mvreg.register.restarts import retry_groups
+from mvreg.register.selection import retry_groups
 
 from .test_global_search import GLOBAL, LOCAL, _mtre, far_start
 

@@ -4,7 +4,7 @@ every view of every group, the similarity, its gradient, the tangent-space step,
 best-iterate bookkeeping, the divergence check and the trajectory record) without reading anything back to the
 host. That makes the iteration capturable as a CUDA graph (``engine="graph"``): the host then launches one graph
 per iteration and touches the data only between scales. ``engine="static"`` runs the same step eagerly (any
-device); :mod:`.loop`'s host loop (``engine="loop"``) is the reference both are tested against.
+device); :mod:`.local`'s host loop (``engine="loop"``) is the reference both are tested against.
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ class StaticLevel:
         self.stop_log.zero_()
 
     def step(self) -> None:
-        """One iteration, the host loop's (:func:`.loop.register_once`) operation for operation, on the static
+        """One iteration, the host loop's (:func:`.local.run_local`) operation for operation, on the static
         tensors: no host synchronisation, no Python branch on a tensor value."""
         cfg, steps, G, N, rows = self.cfg, self.steps, self.G, self.N, self.rows
         steps.state = self.state

@@ -1,0 +1,98 @@
+"""The public :func:`register`: a registration as a pipeline of stages (:mod:`.stages`) run on one
+:class:`~.problem.RegistrationProblem`, then the checks that flag implausible views (:mod:`.checks`)."""
+
+from __future__ import annotations
+
+import torch
+
+from .checks import warn_implausible
+from .config import RegisterConfig
+from .poses import PoseModel
+from .problem import RegistrationProblem
+from .result import RegistrationResult
+from .stages import GlobalStage, LocalStage, Restarts, Retries, Stage
+
+
+def stages_of(cfg: RegisterConfig) -> list[Stage]:
+    """The stages ``cfg`` asks for, in the order they run: the global stage (``global_candidates``) or the
+    local stage alone, then the restarts (``restarts``) and the retries (``retries``)."""
+    first = GlobalStage(cfg) if cfg.global_candidates else LocalStage(cfg)
+    stages: list[Stage] = [first]
+    if cfg.restarts:
+        stages.append(Restarts(cfg))
+    if cfg.retries:
+        stages.append(Retries(cfg, GlobalStage(cfg)))
+    return stages
+
+
+def register(
+    volume: torch.Tensor,
+    affine: torch.Tensor,
+    detector,
+    targets: torch.Tensor,
+    model: PoseModel,
+    cfg: RegisterConfig | None = None,
+    *,
+    method: str = "siddon",
+    progress=None,
+    bone: torch.Tensor | None = None,
+) -> RegistrationResult:
+    """Fine registration of ``G`` groups of ``N`` views.
+
+    Args:
+        volume: ``(X, Y, Z)`` what the DRR integrates (e.g. ``ContrastVolume(hu, "diffdrr")(2.5)``), on the device
+            the optimisation runs on.
+        affine: ``(4, 4)`` voxel → world (mm).
+        detector: the ``warp_drr.Detector`` of every target image (all views share it).
+        targets: ``(G, N, 1, H, W)`` fixed X-rays in the line-integral domain (any scale: NCC is affine-invariant).
+        model: the :class:`PoseModel` (initial poses and parametrisation). An independent model
+            (:meth:`PoseModel.independent`) is optimised by the analytic tangent-space step (``LocalSteps``);
+            tied models by autograd.
+        cfg: :class:`RegisterConfig` (default: the paper's).
+        method: renderer, ``"siddon"`` or ``"trilinear"``.
+        progress: ``None``, or a callable ``progress(done, total, similarity)`` called after every iteration
+            with the iterations done, their planned total and the ``(G, N)`` similarities of that iteration
+            (e.g. :class:`mvreg._cli.Progress`, which prints a line now and then on a terminal).
+        bone: ``(X, Y, Z)`` bool, the bone voxels (:func:`registration_bone`); needed by ``cfg.fit_bone`` only.
+
+    Returns:
+        :class:`RegistrationResult`.
+
+    Raises:
+        ValueError: targets of the wrong shape, with NaN / Inf or constant images, or a size that disagrees with
+            the detector.
+
+    With ``cfg.restarts = R > 0`` the first run is followed by ``R`` more from its result perturbed by
+    ``N(0, restart_rot_deg²)`` / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one
+    batch), and each view (each group, for tied models) keeps the run with the highest full-resolution
+    similarity: the similarity alone decides, never the truth.
+
+    With ``cfg.global_candidates = K > 0`` a global stage comes first (:mod:`mvreg.register.global_search`): ``K``
+    candidate poses per view and round around the starts, scored in one batched low-resolution render; the local
+    stage then runs from its tracks' best (``cfg.global_keep``, times ``cfg.global_grid_keep`` with a
+    translation grid; one batch), each view keeping the best by full-resolution similarity
+    (``result.global_search`` lists them). The restarts, if any, follow from that result.
+
+    With ``cfg.retries = R > 0`` the groups whose similarity is still below ``cfg.retry_below`` run both
+    stages again from the given starts, the global stage re-seeded and widened, up to ``R`` times
+    (:class:`~.stages.Retries`; ``result.retries`` lists the runs); the views of a group still below it after them are
+    warnings (:func:`warn_low_similarity`).
+    """
+    problem = RegistrationProblem(volume, affine, detector, targets, method, bone)
+    return run_stages(problem, model, stages_of(RegisterConfig() if cfg is None else cfg), progress)
+
+
+def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stage], progress=None):
+    """Run ``stages`` (:func:`stages_of`) on ``problem`` from ``model``'s starts, then flag the implausible
+    views (:func:`~.checks.warn_implausible`, with the first stage's config) and let every stage flag its own."""
+    first, *later = stages
+    res = first.run(problem, model, progress)
+    for stage in later:
+        res = stage.run(problem, model, res, progress)
+    warn_implausible(
+        res.status, res.reasons, res.T_initial, res.T_world_from_cam, problem.volume.shape, problem.affine,
+        problem.detector, first.cfg,
+    )  # fmt: skip
+    for stage in stages:
+        stage.flag(res, model)
+    return res

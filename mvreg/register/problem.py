@@ -1,0 +1,115 @@
+"""What one registration registers: :class:`RegistrationProblem` — the CT's DRR volume with its affine, the
+detector, the ``G × N`` target X-rays, the renderer and the bone voxels — and the one place its DRRs are
+built. Every stage (:mod:`.stages`) takes a problem instead of these six values."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from ..preprocess import check_image
+
+
+@dataclass(frozen=True)
+class RegistrationProblem:
+    """The fixed data of a registration of ``G`` groups of ``N`` views.
+
+    Attributes:
+        volume: ``(X, Y, Z)`` what the DRRs integrate (e.g. ``ContrastVolume(hu, "diffdrr")(2.5)``), on the
+            device the registration runs on.
+        affine: ``(4, 4)`` voxel → world (mm).
+        detector: the ``warp_drr.Detector`` of every target image (all views share it).
+        targets: ``(G, N, 1, H, W)`` X-rays in the line-integral domain (any scale: NCC is affine-invariant).
+        method: the renderer, ``"siddon"`` or ``"trilinear"``.
+        bone: ``(X, Y, Z)`` bool bone voxels, or ``None``; needed by ``fit_bone`` only.
+    """
+
+    volume: torch.Tensor
+    affine: torch.Tensor
+    detector: object
+    targets: torch.Tensor
+    method: str = "siddon"
+    bone: torch.Tensor | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(G, N)``: groups and views per group."""
+        return tuple(self.targets.shape[:2])
+
+    @property
+    def device(self) -> torch.device:
+        return self.volume.device
+
+    def select(self, groups: torch.Tensor) -> RegistrationProblem:
+        """The problem of the groups ``groups`` (``(k,)`` indices) alone."""
+        return replace(self, targets=self.targets[groups.to(self.targets.device)])
+
+    def repeat(self, runs: int) -> RegistrationProblem:
+        """``runs`` copies of every group, run-major (group ``r · G + g``): the targets of a batch of runs."""
+        return replace(self, targets=self.targets.repeat(runs, 1, 1, 1, 1))
+
+    def checked_targets(self, model=None) -> torch.Tensor:
+        """The targets checked against their detector (and ``model``'s ``(G, N)`` when given), as ``(G · N, 1,
+        H, W)`` float32 on the volume's device.
+
+        Raises:
+            ValueError: targets of the wrong shape, a size that disagrees with the detector or the pose model,
+                NaN / Inf or constant images.
+        """
+        targets, det = self.targets, self.detector
+        if targets.ndim != 5 or targets.shape[2] != 1:
+            raise ValueError(f"targets must be (G, N, 1, H, W), got {tuple(targets.shape)}")
+        G, N, _, H, W = targets.shape
+        if (H, W) != (det.height, det.width):
+            raise ValueError(f"the images are {H}x{W} pixels but their detector is {det.height}x{det.width}")
+        if model is not None and model.shape != (G, N):
+            raise ValueError(f"the pose model has {model.shape} groups x views, the targets {(G, N)}")
+        return check_image(targets.to(self.device).float(), "X-ray").reshape(G * N, 1, H, W)
+
+    def bone_labels(self) -> torch.Tensor:
+        """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``fit_bone``, checked against the volume."""
+        return bone_labels(self.bone, self.volume)
+
+    def drr(self, detector=None, labels: torch.Tensor | None = None):
+        """A ``warp_drr.DRR`` of the volume on ``detector`` (default: the problem's); with ``labels`` (the
+        :meth:`bone_labels`) it renders bone and the rest as two channels."""
+        import warp_drr
+
+        label_kw = {} if labels is None else {"labels": labels, "channels": (0, 1)}
+        det = self.detector if detector is None else detector
+        return warp_drr.DRR(self.volume, self.affine, det, method=self.method, check=False, **label_kw)
+
+
+def bone_labels(bone, volume) -> torch.Tensor:
+    """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``fit_bone`` from the bool ``bone``, checked against
+    ``volume``."""
+    if bone is None:
+        raise ValueError("fit_bone needs the bone voxels: pass bone= (e.g. registration_bone(scene))")
+    bone = torch.as_tensor(bone)
+    if tuple(bone.shape) != tuple(volume.shape):
+        raise ValueError(f"the bone mask is {tuple(bone.shape)} but the volume {tuple(volume.shape)}")
+    if not bool(bone.any()):
+        raise ValueError(
+            "fit_bone: the CT has no bone voxel (none above 350 HU); register without --fit-bone"
+        )
+    return bone.to(device=volume.device, dtype=torch.uint8)
+
+
+def registration_bone(scene) -> torch.Tensor:
+    """``(X, Y, Z)`` bool: the voxels ``--fit-bone`` treats as bone (above 350 HU, the threshold of both
+    intensity models)."""
+    from ..scene import BONE_HU
+
+    return scene.hu > BONE_HU
+
+
+def registration_volume(scene, cfg) -> torch.Tensor:
+    """The ``(X, Y, Z)`` volume the registration DRRs integrate: the scene's CT (HU) converted by
+    ``cfg.intensity`` with ``cfg.bone_multiplier``, on the scene's device; zero outside the scene's structure
+    mask when it has one (``--mask`` / ``--labels``)."""
+    from ..scene import intensity_volume
+
+    volume = intensity_volume(scene.hu, cfg.intensity, cfg.bone_multiplier)
+    structure = scene.contrast.structure
+    return volume if structure is None else volume * structure
