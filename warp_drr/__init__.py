@@ -1,7 +1,8 @@
 """warp_drr: exact, differentiable digitally reconstructed radiographs on NVIDIA Warp kernels.
 
 Public API: ``project`` (line integrals along arbitrary segments), ``Detector`` (pinhole X-ray camera),
-``DRR`` (nn.Module rendering batches of poses), HU conversions, ``warp_drr.io`` (NIfTI loading) and
+``DRR`` (nn.Module rendering batches of poses), HU conversions, ``warp_drr.pose`` (poses from look-at points,
+C-arm angles, se(3) twists and Euler angles, and back), ``warp_drr.io`` (NIfTI loading) and
 ``warp_drr.interop`` (DiffDRR 0.6 geometry and poses). Conventions (frames, units, pixel origin, the voxel-centre
 rule): docs/conventions.md.
 
@@ -10,7 +11,7 @@ renderer's own kernels are silenced only around the renderer's Warp initialisati
 ``_autograd.quiet_warp``).
 """
 
-from . import interop, io
+from . import interop, io, pose
 from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu_to_mu
 from .camera import Detector
 from .functional import METHODS, project
@@ -29,4 +30,5 @@ __all__ = [
     "MU_WATER_70KEV",
     "io",
     "interop",
+    "pose",
 ]

@@ -18,6 +18,13 @@ def _same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
+def _batched(T):
+    """``(T (B, 4, 4), True)`` for one unbatched ``(4, 4)`` pose (as ``(1, 4, 4)``), else ``(T, False)``."""
+    if isinstance(T, torch.Tensor) and T.shape == (4, 4):
+        return T[None], True
+    return T, False
+
+
 class DRR(nn.Module):
     """Digitally reconstructed radiographs of one volume seen by one detector.
 
@@ -36,10 +43,11 @@ class DRR(nn.Module):
         channels: the labels to render, in output-channel order; default every label present in ``labels``,
             background 0 included, ascending — so the channels add up to the unlabelled render. At most 256.
 
-    ``forward(T_world_from_cam)`` renders ``(B, 1, H, W)`` line integrals (volume units × mm), or with ``labels``
-    ``(B, C, H, W)``: channel ``i`` is the render of ``volume * (labels == channels[i])`` (siddon; trilinear:
-    the trilinear interpolant of that masked volume), all channels in one traversal per pixel and differentiable
-    like the single-channel render. Labels not in ``channels`` are not rendered.
+    ``forward(T_world_from_cam)`` renders ``(B, 1, H, W)`` line integrals (volume units × mm) of
+    ``(B, 4, 4)`` poses (one ``(4, 4)`` pose: one ``(1, H, W)`` image), or with ``labels`` ``(B, C, H, W)``:
+    channel ``i`` is the render of ``volume * (labels == channels[i])`` (siddon; trilinear: the trilinear
+    interpolant of that masked volume), all channels in one traversal per pixel and differentiable like the
+    single-channel render. Labels not in ``channels`` are not rendered.
 
     State: ``affine`` and ``volume`` are buffers (in ``state_dict``); the inverse affine and the intrinsics are
     derived from ``affine`` and ``detector`` where used and recomputed whenever either changes, so
@@ -150,9 +158,10 @@ class DRR(nn.Module):
 
     def _check_pose(self, T: torch.Tensor, name: str = "T_world_from_cam") -> None:
         if not isinstance(T, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor of shape (B, 4, 4), got {type(T).__name__}")
+            kind = type(T).__name__
+            raise TypeError(f"{name} must be a torch.Tensor of shape (B, 4, 4) or (4, 4), got {kind}")
         if T.ndim != 3 or T.shape[-2:] != (4, 4):
-            raise ValueError(f"{name} must have shape (B, 4, 4), got {tuple(T.shape)}")
+            raise ValueError(f"{name} must have shape (B, 4, 4) or (4, 4) (one pose), got {tuple(T.shape)}")
         if T.shape[0] == 0:
             raise ValueError(f"{name} holds no poses (batch of 0)")
         if T.dtype not in _checks.FLOAT_DTYPES:
@@ -188,13 +197,17 @@ class DRR(nn.Module):
 
     def rays(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None):
         """World-frame sources ``(B, 1, 1, 3)`` and pixel targets ``(B, H, W, 3)`` (mm) for a batch of poses:
-        the rays ``forward`` traces (it makes them in the kernel instead)."""
-        T = T_world_from_cam
+        the rays ``forward`` traces (it makes them in the kernel instead). One ``(4, 4)`` pose (with ``K``
+        ``(3, 3)``): sources ``(1, 1, 3)`` and targets ``(H, W, 3)``."""
+        T, single = _batched(T_world_from_cam)
+        if single and K is not None:
+            K = K[None]
         R, origin = T[:, :3, :3], T[:, :3, 3]
         det = self.detector
         pixels = camera_points(self._intrinsics(T.dtype, K), det.height, det.width, det.sdd)  # (1|B, H*W, 3)
         targets = pixels @ R.transpose(-1, -2) + origin[:, None, :]
-        return origin[:, None, None, :], targets.reshape(T.shape[0], det.height, det.width, 3)
+        sources, targets = origin[:, None, None, :], targets.reshape(T.shape[0], det.height, det.width, 3)
+        return (sources[0], targets[0]) if single else (sources, targets)
 
     def _intrinsics(self, dtype: torch.dtype, K: torch.Tensor | None) -> torch.Tensor:
         """``[fx, fy, cx, cy]`` rows, ``(1, 4)`` for the detector or ``(B, 4)`` from per-pose ``K``."""
@@ -210,13 +223,18 @@ class DRR(nn.Module):
 
     def forward(self, T_world_from_cam: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
         """Render ``(B, 1, H, W)`` DRRs (``(B, C, H, W)`` with labels) for poses ``T_world_from_cam``
-        ``(B, 4, 4)`` (mm), in one launch.
+        ``(B, 4, 4)`` (mm), in one launch; one unbatched ``(4, 4)`` pose renders one unbatched ``(1, H, W)``
+        (``(C, H, W)``) image.
 
-        ``K`` ``(B, 3, 3)``: optional per-pose intrinsics (pixels); the detector plane stays at ``z = sdd``.
-        Differentiable w.r.t. the poses and the volume (not ``K``). Rays are made in the kernel: a render
-        allocates its image and nothing else.
+        ``K`` ``(B, 3, 3)`` (``(3, 3)`` with an unbatched pose): optional per-pose intrinsics (pixels); the
+        detector plane stays at ``z = sdd``. Differentiable w.r.t. the poses and the volume (not ``K``). Rays
+        are made in the kernel: a render allocates its image and nothing else.
         """
-        T = T_world_from_cam
+        T, single = _batched(T_world_from_cam)
+        if single:
+            if K is not None and isinstance(K, torch.Tensor) and K.shape == (3, 3):
+                K = K[None]
+            return self.forward(T, K)[0]
         self._check_pose(T)
         dtype = T.dtype
         if K is not None:
@@ -244,12 +262,19 @@ class DRR(nn.Module):
     def project_points(
         self, T_world_from_cam: torch.Tensor, points: torch.Tensor, K: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Pixel coordinates ``(B, N, 2)`` as ``(u, v)`` = (column, row) of world points ``(N, 3)`` or ``(B, N, 3)``.
+        """Pixel coordinates ``(B, N, 2)`` as ``(u, v)`` = (column, row) of world points ``(N, 3)`` or
+        ``(B, N, 3)``; one unbatched ``(4, 4)`` pose (``K`` ``(3, 3)``) and points ``(N, 3)`` give ``(N, 2)``.
 
         Consistent with ``forward``: a point on the ray of pixel ``(row, col)`` maps to ``(col, row)``, with
         ``(0, 0)`` the centre of the top-left pixel. Points at or behind the source (camera z <= 0) have no
         image; their coordinates are meaningless.
         """
+        T_world_from_cam, single = _batched(T_world_from_cam)
+        if single:
+            if K is not None and isinstance(K, torch.Tensor) and K.shape == (3, 3):
+                K = K[None]
+            uv = self.project_points(T_world_from_cam, points, K)
+            return uv[0] if isinstance(points, torch.Tensor) and points.ndim == 2 else uv
         self._check_pose(T_world_from_cam)
         points = _checks.check_points(points, "points")
         if points.ndim not in (2, 3):

@@ -72,7 +72,7 @@ def test_drr_rejects_bad_poses():
         (reflected, "reflection"),
         (bad_row, "last row"),
         (nan, "NaN or Inf"),
-        (P[0], r"\(B, 4, 4\)"),
+        (P[None], r"\(B, 4, 4\)"),
         (P[:0], "no poses"),
         (P.int(), "float32 or float64"),
     ]:
