@@ -4,7 +4,8 @@ every view of every group, the similarity, its gradient, the tangent-space step,
 best-iterate bookkeeping, the divergence check and the trajectory record) without reading anything back to the
 host. That makes the iteration capturable as a CUDA graph (``engine="graph"``): the host then launches one graph
 per iteration and touches the data only between scales. ``engine="static"`` runs the same step eagerly (any
-device); :mod:`.local`'s host loop (``engine="loop"``) is the reference both are tested against.
+device), and the host loop (``engine="loop"``) too, ending a scale early on the host once no group runs: one
+iteration body for the three engines.
 """
 
 from __future__ import annotations
@@ -103,8 +104,7 @@ class StaticLevel:
         self.stop_log.zero_()
 
     def step(self) -> None:
-        """One iteration, the host loop's (:func:`.local.run_local`) operation for operation, on the static
-        tensors: no host synchronisation, no Python branch on a tensor value."""
+        """One iteration, on the static tensors: no host synchronisation, no Python branch on a tensor value."""
         cfg, steps, G, N, rows = self.cfg, self.steps, self.G, self.N, self.rows
         steps.state = self.state
         T, leaf = steps.poses()
@@ -164,10 +164,12 @@ class StaticLevel:
             it.add_(1)
         steps.state = self.state
 
-    def run(self, engine: str) -> str:
-        """All the scale's iterations: replayed as a CUDA graph (``"graph"``) or called eagerly (``"static"``).
-        Returns what ran: ``"graph"``, ``"static"``, or ``"static (...)"`` naming why the graph could not be
-        captured (logged as a warning).
+    def run(self, engine: str, on_iteration=None) -> str:
+        """All the scale's iterations: replayed as a CUDA graph (``"graph"``), called eagerly (``"static"``), or
+        called eagerly by the host loop (``"loop"``), which reads on the host at every check whether a group
+        still runs and ends the scale when none does, calling ``on_iteration(k)`` after iteration ``k``.
+        Returns what ran: ``"graph"``, ``"static"``, ``"loop"``, or ``"static (...)"`` naming why the graph
+        could not be captured (logged as a warning).
 
         Timing, for the benchmarks: ``capture_s`` (warm-up and capture), ``launch_s`` (host time spent issuing
         the iterations, measured without synchronising), ``call_s`` (the median host time of one of the first
@@ -195,6 +197,11 @@ class StaticLevel:
                 self.step()
             if k < _TIMED_CALLS:
                 calls.append(time.perf_counter() - t)
+            if engine == "loop":
+                if on_iteration is not None:
+                    on_iteration(k)
+                if ((k + 1) % self.cfg.check_every == 0 or k == self.n_it - 1) and not bool(self.running):
+                    break
         self.launch_s = time.perf_counter() - t1
         # the host's own cost of one iteration: the median of the first calls, before a GPU slower than the host
         # fills the launch queue and the host waits in it (the total above then tends to the device time)
