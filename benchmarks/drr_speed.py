@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 import textwrap
 import time
@@ -220,7 +221,12 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-    p.add_argument("--methods", type=_csv(str), default=list(METHODS), help="comma list of siddon,trilinear")
+    p.add_argument(
+        "--methods",
+        type=_csv(str),
+        default=list(METHODS),
+        help=f"comma list of {','.join(METHODS)} (default: both)",
+    )
     p.add_argument(
         "--sizes",
         type=_csv(int),
@@ -233,41 +239,65 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="batch sizes (poses per call), comma list (default: cuda 1,8,32; cpu 1)",
     )
-    p.add_argument("--modes", type=_csv(str), default=list(MODES), help="forward,forward+backward")
+    p.add_argument(
+        "--modes",
+        type=_csv(str),
+        default=list(MODES),
+        help=f"comma list of {','.join(MODES)} (default: both)",
+    )
     p.add_argument(
         "--renderers",
         type=_csv(str),
         default=list(RENDERERS),
-        help="warp_drr (the DRR module), warp_drr.project (project() on explicit rays, check=False), "
-        "warp_drr.project+check (project() with its defaults), diffdrr",
+        help="comma list of warp_drr (the DRR module), warp_drr.project (project() on explicit rays, "
+        "check=False), warp_drr.project+check (project() with check=True), diffdrr (default: all four)",
     )
     p.add_argument(
         "--dtypes",
         type=_csv(str),
         default=["float32"],
-        help="warp_drr volume storage dtypes (float32,float16,bfloat16; accumulation is float32). DiffDRR: float32",
+        help="warp_drr volume storage dtypes (float32,float16,bfloat16; accumulation is float32; default: "
+        "float32). DiffDRR: float32",
     )
     p.add_argument("--ct", default=None, help="NIfTI CT in HU (loaded with nibabel)")
     p.add_argument(
         "--synthetic", action="store_true", help="use the synthetic phantom even if DiffDRR's CT is there"
     )
     p.add_argument(
-        "--volume-shape", type=_csv(int), default=[512, 512, 133], help="synthetic phantom shape X,Y,Z"
+        "--volume-shape",
+        type=_csv(int),
+        default=[512, 512, 133],
+        help="synthetic phantom shape X,Y,Z (default: 512,512,133)",
     )
     p.add_argument(
         "--volume-spacing",
         type=_csv(float),
         default=[0.703125, 0.703125, 2.5],
-        help="synthetic phantom voxel spacing in mm",
+        help="synthetic phantom voxel spacing in mm (default: 0.703125,0.703125,2.5)",
     )
-    p.add_argument("--sdd", type=float, default=1020.0, help="source-to-detector distance, mm")
     p.add_argument(
-        "--sdr", type=float, default=510.0, help="source to volume centre, mm (volume lies between)"
+        "--sdd", type=float, default=1020.0, help="source-to-detector distance, mm (default: 1020)"
     )
-    p.add_argument("--fov", type=float, default=512.0, help="detector side length, mm (same at every size)")
-    p.add_argument("--samples-per-voxel", type=float, default=2.0, help="warp_drr trilinear sampling density")
     p.add_argument(
-        "--diffdrr-n-points", type=int, default=500, help="DiffDRR trilinear samples per ray (its default)"
+        "--sdr",
+        type=float,
+        default=510.0,
+        help="source to volume centre, mm (volume lies between; default: 510)",
+    )
+    p.add_argument(
+        "--fov", type=float, default=512.0, help="detector side length, mm (same at every size; default: 512)"
+    )
+    p.add_argument(
+        "--samples-per-voxel",
+        type=float,
+        default=2.0,
+        help="warp_drr trilinear sampling density (default: 2)",
+    )
+    p.add_argument(
+        "--diffdrr-n-points",
+        type=int,
+        default=500,
+        help="DiffDRR trilinear samples per ray (default: 500, its own)",
     )
     p.add_argument(
         "--repeats",
@@ -285,25 +315,32 @@ def build_parser() -> argparse.ArgumentParser:
         "--floor",
         choices=("auto", "on", "off"),
         default="auto",
-        help="measure copy bandwidth and print the floor fraction (auto: on for cuda only)",
+        help="measure copy bandwidth and print the floor fraction (default auto: on for cuda only)",
     )
     p.add_argument(
         "--pipeline-calls",
         type=int,
         default=20,
         help="GPU: also time this many back-to-back warp_drr forward calls with one sync, for rows "
-        "under 5 ms (0: off)",
+        "under 5 ms (0: off; default: 20)",
     )
     p.add_argument(
         "--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)"
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the synthetic phantom and the poses (default: 0)"
+    )
     p.add_argument(
         "--jitter-deg", type=float, default=20.0,
         help="batch elements 1..: rotation about the volume centre, each rotation-vector component within "
-        "±this, degrees (0: one pose repeated)",
+        "±this, degrees (0: one pose repeated; default: 20)",
     )
-    p.add_argument("--jitter-mm", type=float, default=10.0, help="batch elements 1..: shift within ±this, mm")
+    p.add_argument(
+        "--jitter-mm",
+        type=float,
+        default=10.0,
+        help="batch elements 1..: shift within ±this, mm (default: 10)",
+    )
     p.add_argument(
         "--tiles", type=_csv(int), default=[None],
         help="CUDA pixel tiles to time the DRR module under, comma list (0: rows; 8, 16: square tiles; default: "
@@ -373,9 +410,12 @@ def _print_context(device, gpu, machine, versions, git, wl, args, status) -> Non
     if "warp_drr" in args.renderers and not have_warp:
         print(f"  warp_drr rows skipped: warp_drr is not importable ({warp_ver})")
     if "diffdrr" in args.renderers and not have_dd:
-        print(
-            f"  DiffDRR rows skipped: diffdrr is not importable ({dd_ver}); install it with pip install -e .[bench]"
-        )
+        # diffdrr_status imports torchio first: name diffdrr itself when it is the package missing
+        installed = importlib.util.find_spec("diffdrr") is not None
+        reason = "diffdrr is not installed"
+        if installed:
+            reason = f"diffdrr is installed but fails to import ({dd_ver})"
+        print(f"  DiffDRR rows skipped: {reason}; pip install -e .[bench] brings DiffDRR 0.6.1 and its needs")
     elif "diffdrr" in args.renderers and not str(dd_ver).startswith("0.6.1"):
         print(f"  warning: DiffDRR {dd_ver} is not the 0.6.1 this benchmark was written against")
     if args.repeats < 5:

@@ -47,6 +47,12 @@ _CLI_FIELDS = {
 }
 
 
+def _per_preset(section: str, key: str) -> str:
+    """A field's value under each preset, e.g. ``"cpu 800, gpu 25,000"`` (the defaults --help states)."""
+    values = {name: getattr(getattr(C.preset(name), section), key) for name in sorted(C.PRESETS)}
+    return ", ".join(f"{name} {value:,}" for name, value in values.items())
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m mvreg.train",
@@ -75,12 +81,24 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="output directory: checkpoints, logs, resolved config (default runs/mvreg)",
     )
-    p.add_argument("--steps", type=int, metavar="N", help="total optimisation steps")
+    p.add_argument(
+        "--steps",
+        type=int,
+        metavar="N",
+        help=f"total optimisation steps (default per preset: {_per_preset('train', 'steps')}; "
+        f"{C.DIFFPOSE_STEP_FACTOR} × that with --single-view diffpose)",
+    )
     p.add_argument(
         "--epochs", type=int, metavar="N", help="total epochs (sets --steps to N × steps per epoch)"
     )
     p.add_argument("--steps-per-epoch", type=int, metavar="N", help="steps between validations")
-    p.add_argument("--batch-size", type=int, metavar="B", help="multi-view samples per step and process")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        metavar="B",
+        help="multi-view samples per step and process "
+        f"(default per preset: {_per_preset('train', 'batch_size')})",
+    )
     p.add_argument(
         "--views", type=int, metavar="N", help="views per sample (the paper: 2; the cross term needs >= 2)"
     )
@@ -105,14 +123,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--landmarks",
         metavar="PATH",
-        help="landmarks for validation mTRE: CSV 'name,x,y,z' or JSON, world mm",
+        help="landmarks for validation mTRE, world mm: CSV 'name,x,y,z', JSON, or 3D Slicer markups "
+        "(.mrk.json, .fcsv; LPS or RAS as the file states)",
     )
     p.add_argument("--mask", metavar="SEG", help="a label volume (integer labels) on the CT's voxel grid: the DRRs render only the structures --labels names")
     p.add_argument(
         "--labels", metavar="K,K,...", help="with --mask: the labels to render, e.g. 1,2 (default: every nonzero one)"
     )
     p.add_argument("--world", choices=("RAS", "LPS"), help="world axes of the CT (for the PA reference view)")
-    p.add_argument("--image-size", type=int, metavar="PX", help="DRR / network input size in pixels (square)")
+    p.add_argument(
+        "--image-size",
+        type=int,
+        metavar="PX",
+        help="DRR / network input size in pixels, square "
+        f"(default per preset: {_per_preset('detector', 'size')})",
+    )
     p.add_argument("--lr", type=float, help="peak Adam learning rate (the paper: 1e-3)")
     p.add_argument("--seed", type=int, help="seed of the model initialisation and the training samples")
     p.add_argument(
