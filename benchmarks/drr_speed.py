@@ -116,25 +116,12 @@ def _variants(name: str, mode: str, args, device) -> list[dict]:
     return [{"tile": t, "pose_backward": pb} for t in tiles for pb in backwards]
 
 
-class _settings:
-    """warp_drr's launch settings for one row, restored afterwards."""
+def _settings(variant: dict):
+    """warp_drr's launch settings for one row (``warp_drr.settings.override``), restored afterwards."""
+    import warp_drr
 
-    def __init__(self, variant: dict):
-        self.variant = variant
-
-    def __enter__(self):
-        from warp_drr import _autograd
-
-        self.saved = (_autograd.CUDA_PIXEL_TILE, _autograd.POSE_BACKWARD)
-        if self.variant.get("tile") is not None:
-            _autograd.CUDA_PIXEL_TILE = self.variant["tile"]
-        if self.variant.get("pose_backward") is not None:
-            _autograd.POSE_BACKWARD = self.variant["pose_backward"]
-
-    def __exit__(self, *exc):
-        from warp_drr import _autograd
-
-        _autograd.CUDA_PIXEL_TILE, _autograd.POSE_BACKWARD = self.saved
+    knobs = {"cuda_pixel_tile": variant.get("tile"), "pose_backward": variant.get("pose_backward")}
+    return warp_drr.settings.override(**{k: v for k, v in knobs.items() if v is not None})
 
 
 def run_config(renderer, E, mode, args, device, base: dict, read_ms: float | None) -> dict:

@@ -19,7 +19,6 @@ import _measure as measure
 import _record as run_record
 
 import warp_drr
-from warp_drr import _autograd
 
 
 def chest_like_volume(device, dtype, seed=0):
@@ -53,43 +52,48 @@ def run(args):
                 T = ap_poses(batch, device)
                 for lanes in args.lanes.split(","):
                     for block in [int(b) for b in args.blocks.split(",")]:
-                        _autograd.ADAPTIVE_LANES = lanes == "adaptive"
-                        _autograd.CUDA_BLOCK_DIM = block
-
-                        def forward(drr=drr, T=T):
-                            with torch.no_grad():
-                                return drr(T)
-
-                        def forward_backward(drr=drr, T=T):
-                            pose = T.clone().requires_grad_()
-                            drr(pose).mean().backward()
-                            return pose.grad
-
                         row = dict(dtype=dtype_name, method=method, size=size, batch=batch, lanes=lanes,
                                    block=block)
-                        row["forward"] = measure.time_fn(forward, device, repeats=args.repeats, warmup=2)
-                        row["forward+backward"] = measure.time_fn(forward_backward, device,
-                                                                  repeats=args.repeats, warmup=2)
-                        # project() on the same rays, explicit, in DiffDRR's (B, H*W, 3) layout, with the
-                        # launch's locality ordering on and off.
-                        sources, targets = drr.rays(T)
-                        sources, targets = sources.reshape(batch, 1, 3), targets.reshape(batch, -1, 3)
-                        row["project"] = {}
-                        for order in args.orders.split(","):
-                            _autograd.ORDER_RAYS = {"on": "always", "off": "never"}[order]
-
-                            def project(vol=drr.volume, sources=sources, targets=targets):
-                                with torch.no_grad():
-                                    return warp_drr.project(vol, affine, sources, targets, check=False)
-
-                            row["project"][order] = measure.time_fn(project, device, repeats=args.repeats,
-                                                                    warmup=2)
-                        _autograd.ORDER_RAYS = "cpu"
+                        lane_map = lanes == "adaptive"
+                        with warp_drr.settings.override(adaptive_lanes=lane_map, cuda_block_dim=block):
+                            row.update(_timings(drr, affine, T, device, args))
                         rows.append(row)
                         print(_line(row), flush=True)
-    _autograd.ADAPTIVE_LANES, _autograd.CUDA_BLOCK_DIM, _autograd.ORDER_RAYS = True, 256, "cpu"
     return dict(machine=run_record.machine_info(), gpu=run_record.gpu_info(device), git=run_record.git_info(),
                 versions=run_record.package_versions(["torch", "warp-lang"]), rows=rows)
+
+
+def _timings(drr, affine, T, device, args) -> dict:
+    """Forward, forward + backward and project() of one module, under the settings in force."""
+
+    def forward():
+        with torch.no_grad():
+            return drr(T)
+
+    def forward_backward():
+        pose = T.clone().requires_grad_()
+        drr(pose).mean().backward()
+        return pose.grad
+
+    row = {"forward": measure.time_fn(forward, device, repeats=args.repeats, warmup=2),
+           "forward+backward": measure.time_fn(forward_backward, device, repeats=args.repeats, warmup=2)}
+    # project() on the same rays, explicit, in DiffDRR's (B, H*W, 3) layout, with the launch's locality
+    # ordering on and off.
+    batch = T.shape[0]
+    sources, targets = drr.rays(T)
+    sources, targets = sources.reshape(batch, 1, 3), targets.reshape(batch, -1, 3)
+
+    volume = drr.volume
+
+    def project():
+        with torch.no_grad():
+            return warp_drr.project(volume, affine, sources, targets, check=False)
+
+    row["project"] = {}
+    for order in args.orders.split(","):
+        with warp_drr.settings.override(order_rays={"on": "always", "off": "never"}[order]):
+            row["project"][order] = measure.time_fn(project, device, repeats=args.repeats, warmup=2)
+    return row
 
 
 def _line(row):

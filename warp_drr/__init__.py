@@ -7,11 +7,11 @@ C-arm angles, se(3) twists and Euler angles, and back), ``warp_drr.io`` (NIfTI l
 rule): docs/conventions.md.
 
 Importing the package leaves Warp's global settings (``wp.config``) alone: Warp's informational lines for the
-renderer's own kernels are silenced only around the renderer's Warp initialisation and module loads (see
-``_autograd.quiet_warp``).
+renderer's own kernels are silenced only around the renderer's Warp initialisation and module loads (the
+``quiet_warp`` knob of ``warp_drr.settings``, which holds the renderer's tuning knobs).
 """
 
-from . import interop, io, pose
+from . import interop, io, pose, settings
 from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu_to_mu
 from .camera import Detector
 from .functional import METHODS, project
@@ -30,5 +30,6 @@ __all__ = [
     "MU_WATER_70KEV",
     "io",
     "interop",
+    "settings",
     "pose",
 ]

@@ -16,9 +16,11 @@ import torch
 import warp as wp
 from torch.autograd.function import once_differentiable
 
+from . import settings
 from ._kernels import get_kernels
 from ._kernels.structs import make_camera, make_segments, make_volume
 from .camera import camera_points
+from .settings import Settings
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 _WP_STORAGE = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
@@ -45,22 +47,23 @@ class RayPlan:
 # loads. The renderer's own ones are kept out of the caller's output (a command line's, a training log's) without
 # touching Warp's global setting for the caller's other Warp code: the threshold is raised to WARNING only around
 # warp_drr's own wp.init() and its first launch of each kernel (where the module loads), and restored right after.
-# A threshold the caller set (LOG_DEBUG to see everything, LOG_WARNING or above) is kept as it is. False: Warp's
-# lines for the renderer's kernels too.
-QUIET_WARP = True
+# A threshold the caller set (LOG_DEBUG to see everything, LOG_WARNING or above) is kept as it is. The
+# settings' quiet_warp = False: Warp's lines for the renderer's kernels too.
 _quiet_lock = threading.Lock()
 _quiet_depth = 0
 _quiet_raised = False
 
 
 @contextlib.contextmanager
-def quiet_warp():
-    """Warp's INFO lines off for the body, when ``QUIET_WARP`` and Warp's threshold is its default INFO; the
-    threshold is restored on exit (nested and concurrent uses restore it once, when the last one exits, and not
-    at all if it was changed meanwhile)."""
+def quiet_warp(enabled: bool | None = None):
+    """Warp's INFO lines off for the body, when ``enabled`` (default: the settings' ``quiet_warp``) and
+    Warp's threshold is its default INFO; the threshold is restored on exit (nested and concurrent uses
+    restore it once, when the last one exits, and not at all if it was changed meanwhile)."""
     global _quiet_depth, _quiet_raised
+    if enabled is None:
+        enabled = settings.current().quiet_warp
     with _quiet_lock:
-        if _quiet_depth == 0 and QUIET_WARP and wp.config.log_level == wp.LOG_INFO:
+        if _quiet_depth == 0 and enabled and wp.config.log_level == wp.LOG_INFO:
             wp.config.log_level = wp.LOG_WARNING
             _quiet_raised = True
         _quiet_depth += 1
@@ -151,18 +154,47 @@ def _pool() -> ThreadPoolExecutor:
         return _cpu_pool
 
 
-def _launch(kernel, num: int, inputs: list, device: torch.device, *, threads_ok: bool = True) -> None:
-    """Launch ``kernel`` over rays ``0 .. num-1`` (its last argument is the ray offset)."""
+# Observers of kernel launches (launches_seen): process-wide, since autograd runs a backward on its own threads.
+_observers: list = []
+_observers_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def launches_seen():
+    """Yields a list that collects the names of the kernels launched inside the block (``"render_forward"``,
+    ``"project_backward"``, ...), in order, from any thread: which path ran, for tests and benchmarks."""
+    seen: list[str] = []
+    with _observers_lock:
+        _observers.append(seen)
+    try:
+        yield seen
+    finally:
+        with _observers_lock:
+            _observers[:] = [o for o in _observers if o is not seen]
+
+
+def _notify(kernel) -> None:
+    name = kernel.key.rsplit("__", 1)[-1]  # Warp's key of a kernel made in a factory ends in "__<name>"
+    with _observers_lock:
+        for seen in _observers:
+            seen.append(name)
+
+
+def _launch(kernel, num: int, inputs: list, device: torch.device, tuning: Settings, *,
+            threads_ok: bool = True) -> None:
+    """Launch ``kernel`` over rays ``0 .. num-1`` (its last argument is the ray offset) under ``tuning``."""
+    if _observers:
+        _notify(kernel)
     _ensure_warp()
     if device.type == "cuda":
         # Same stream as the surrounding torch work: no race and no host synchronisation (and inside a
         # torch.cuda.graph capture, the launch is recorded into the graph with the torch ops around it).
-        _replay(kernel, num, inputs + [0], _wp_device(device), _torch_stream(device))
+        _replay(kernel, num, inputs + [0], _wp_device(device), _torch_stream(device), tuning)
         return
     threads = _cpu_threads() if threads_ok else 1
     if threads == 1 or num < _CPU_CHUNK_MIN_RAYS or kernel not in _loaded_cpu_kernels:
         # The first launch of a kernel compiles/loads its module: keep that on one thread.
-        _replay(kernel, num, inputs + [0], _wp_device(device), None)
+        _replay(kernel, num, inputs + [0], _wp_device(device), None, tuning)
         _loaded_cpu_kernels.add(kernel)
         return
     wp_device = _wp_device(device)
@@ -214,24 +246,26 @@ def _same_arg(a, b) -> bool:
     return a == b
 
 
-def _replay(kernel, num: int, args: list, wp_device, stream) -> None:
+def _replay(kernel, num: int, args: list, wp_device, stream, tuning: Settings) -> None:
     cache = getattr(_recorded, "launches", None)
     if cache is None:
         cache = _recorded.launches = {}
     key = (kernel, wp_device.alias)
     hit = cache.get(key)
+    block_dim = tuning.cuda_block_dim
     if hit is None:
         # the block size only on CUDA, as wp.launch was always called (a CPU module is loaded with Warp's default)
-        tuning = {"block_dim": CUDA_BLOCK_DIM, "stream": stream} if wp_device.is_cuda else {}
-        with quiet_warp():  # the first launch of a kernel on a device loads (or compiles) its module
-            cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, record_cmd=True, **tuning)
-        cache[key] = (cmd, list(args), num, CUDA_BLOCK_DIM)
+        options = {"block_dim": block_dim, "stream": stream} if wp_device.is_cuda else {}
+        # the first launch of a kernel on a device loads (or compiles) its module
+        with quiet_warp(tuning.quiet_warp):
+            cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, record_cmd=True, **options)
+        cache[key] = (cmd, list(args), num, block_dim)
         cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
         return
     cmd, last, last_num, last_block = hit
-    if wp_device.is_cuda and last_block != CUDA_BLOCK_DIM:  # a changed tuning setting: record anew
+    if wp_device.is_cuda and last_block != block_dim:  # a changed block size: record anew
         del cache[key]
-        _replay(kernel, num, args, wp_device, stream)
+        _replay(kernel, num, args, wp_device, stream, tuning)
         return
     if num != last_num:
         cmd.set_dim(num)
@@ -242,43 +276,27 @@ def _replay(kernel, num: int, args: list, wp_device, stream) -> None:
     cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
 
 
-# Launch tuning, read at each launch (benchmarks/kernel_tuning.py compares the settings).
-ADAPTIVE_LANES = True  # map lanes along the image axis aligned with the volume's fastest memory axis
-CUDA_BLOCK_DIM = 256
+# Launch tuning (warp_drr.settings), read once per forward and kept for its backward.
 
 
-def _fast_axis(volume: torch.Tensor) -> int:
+def _fast_axis(tuning: Settings, volume: torch.Tensor) -> int:
     """The volume axis with the smallest memory stride (ignoring axes of size 1); -1 disables lane mapping."""
-    if not ADAPTIVE_LANES:
+    if not tuning.adaptive_lanes:
         return -1
     strides = [st if n > 1 else float("inf") for st, n in zip(volume.stride(), volume.shape)]
     return int(min(range(3), key=lambda a: strides[a]))
 
 
-# Pixels per CUDA thread block: 0 maps threads to image rows (lanes along the axis best aligned with the volume's
-# fastest memory axis); 8 or 16 maps each block to square tiles of pixels (benchmarks/kernel_tuning.py compares).
-CUDA_PIXEL_TILE = 0
-
-# Pose / ray backward. "auto": when the poses' (or the rays') gradient is wanted and the volume's is not, the
-# forward traversal also stores each ray's Jacobian (12 values per pixel for a render, 6 per segment for project)
-# and the backward is one batched product, with no second traversal and no atomics; used while the Jacobian takes
-# at most JACOBIAN_MAX_BYTES. "traverse": the backward always traces every ray again (the only path for volume
-# gradients and labelled renders).
-POSE_BACKWARD = "auto"
-JACOBIAN_MAX_BYTES = 2 << 30
-
-
-def _use_jacobian(grad_enabled: bool, want_vol: bool, want_geometry: bool, num_rays: int, width: int,
-                  dtype: torch.dtype) -> bool:
-    if POSE_BACKWARD == "traverse" or not grad_enabled or want_vol or not want_geometry:
+def _use_jacobian(tuning: Settings, grad_enabled: bool, want_vol: bool, want_geometry: bool, num_rays: int,
+                  width: int, dtype: torch.dtype) -> bool:
+    """Whether the forward stores the rays' Jacobian for the pose / ray backward (Settings.pose_backward)."""
+    if tuning.pose_backward == "traverse" or not grad_enabled or want_vol or not want_geometry:
         return False
-    if POSE_BACKWARD != "auto":
-        raise ValueError(f"warp_drr._autograd.POSE_BACKWARD must be 'auto' or 'traverse', got {POSE_BACKWARD!r}")
-    return num_rays * width * dtype.itemsize <= JACOBIAN_MAX_BYTES
+    return num_rays * width * dtype.itemsize <= tuning.jacobian_max_bytes
 
 
-def _pixel_tile(device: torch.device) -> int:
-    return CUDA_PIXEL_TILE if device.type == "cuda" else 0
+def _pixel_tile(tuning: Settings, device: torch.device) -> int:
+    return tuning.cuda_pixel_tile if device.type == "cuda" else 0
 
 
 def _image_threads(batch: int, plan, tile: int) -> int:
@@ -288,32 +306,35 @@ def _image_threads(batch: int, plan, tile: int) -> int:
     return batch * (-(-plan.height // tile) * tile) * (-(-plan.width // tile) * tile)
 
 
-# project() on CPU orders its rays by where they pass through the volume (see locality_order); "cpu", "always"
-# or "never" (benchmarks/kernel_tuning.py compares them).
-ORDER_RAYS = "cpu"
+# project() on CPU orders its rays by where they pass through the volume (see locality_order; the settings'
+# order_rays: "cpu", "always" or "never").
 _ORDER_MIN_RAYS = 2048  # below this, a launch is too short for cache reuse to pay for the sort
 
 
-def _wants_order(device: torch.device, num_rays: int) -> bool:
-    if num_rays < _ORDER_MIN_RAYS or ORDER_RAYS == "never":
+def _wants_order(tuning: Settings, device: torch.device, num_rays: int) -> bool:
+    if num_rays < _ORDER_MIN_RAYS or tuning.order_rays == "never":
         return False
-    return ORDER_RAYS == "always" or device.type == "cpu"
+    return tuning.order_rays == "always" or device.type == "cpu"
 
 
-def locality_order(volume: torch.Tensor, inv_affine: torch.Tensor, src_rows, tgt_rows, plan) -> torch.Tensor:
+def locality_order(volume: torch.Tensor, inv_affine: torch.Tensor, src_rows, tgt_rows, plan,
+                   tuning: Settings | None = None) -> torch.Tensor:
     """A permutation ``(N,)`` int32 of the rays such that consecutive rays pass through neighbouring memory.
 
     Each ray is keyed by the voxel of its point closest to the volume centre (index space): first by its dominant
     axis, then by that voxel's coordinates on the other two axes, the one with the larger memory stride first.
     Consecutive rays (one CPU thread walks them in order; CUDA lanes run side by side) then step along the
     volume's fastest memory axis and reuse each other's cache lines, whatever order the caller made the rays in.
-    The result does not depend on the order: every ray is still integrated once, on its own.
+    The result does not depend on the order: every ray is still integrated once, on its own. ``tuning``: the
+    launch's settings (default: those in force).
     """
+    tuning = settings.current() if tuning is None else tuning
     keys = torch.empty(plan.num_rays, device=src_rows.device, dtype=torch.int64)
     by_stride = sorted(range(3), key=lambda ax: -volume.stride()[ax])  # major .. minor memory axis
     inputs = [_volume_struct(volume, inv_affine), _segments_struct(src_rows, tgt_rows, plan), _vec3i(by_stride),
               _wp(keys)]
-    _launch(_kernels(plan.method, src_rows.dtype, volume)["project_keys"], plan.num_rays, inputs, volume.device)
+    kernel = _kernels(plan.method, src_rows.dtype, volume)["project_keys"]
+    _launch(kernel, plan.num_rays, inputs, volume.device, tuning)
     return torch.argsort(keys, stable=True).to(torch.int32)
 
 
@@ -469,32 +490,35 @@ class ProjectFunction(torch.autograd.Function):
     """Line integrals along segments: ``(volume, index_from_world, src_rows, tgt_rows, plan, grad_enabled) -> (N,)``.
 
     ``grad_enabled``: the caller's ``torch.is_grad_enabled()`` (inside ``forward`` it is always off); with it,
-    ``needs_input_grad`` says whether the forward should store the rays' Jacobian (see ``POSE_BACKWARD``).
+    ``needs_input_grad`` says whether the forward should store the rays' Jacobian (see
+    ``warp_drr.settings.Settings.pose_backward``). The backward runs under the forward's settings.
     """
 
     @staticmethod
     def forward(ctx, volume, inv_affine, src_rows, tgt_rows, plan: RayPlan, grad_enabled: bool = False):
         device, dtype = volume.device, src_rows.dtype
+        tuning = settings.current()
         want_rays = ctx.needs_input_grad[2] or ctx.needs_input_grad[3]
-        jacobian = _use_jacobian(grad_enabled, ctx.needs_input_grad[0], want_rays, plan.num_rays, 6, dtype)
+        want_vol = ctx.needs_input_grad[0]
+        jacobian = _use_jacobian(tuning, grad_enabled, want_vol, want_rays, plan.num_rays, 6, dtype)
         out = torch.empty(plan.num_rays, device=device, dtype=dtype)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
         order = None
-        if _wants_order(device, plan.num_rays):
-            order = locality_order(volume, inv_affine, src_rows, tgt_rows, plan)
+        if _wants_order(tuning, device, plan.num_rays):
+            order = locality_order(volume, inv_affine, src_rows, tgt_rows, plan, tuning)
         inputs += [None, _wp(out)]
         jac = None
         if jacobian:
             jac = torch.empty((plan.num_rays, 6), device=device, dtype=dtype)
             inputs.append(_wp(jac))
-        inputs += [plan.grid_h, plan.grid_w, _fast_axis(volume), _wp_or_none(order)]
+        inputs += [plan.grid_h, plan.grid_w, _fast_axis(tuning, volume), _wp_or_none(order)]
         name = "project_forward_jacobian" if jacobian else "project_forward"
-        _launch(_kernels(plan.method, dtype, volume)[name], plan.num_rays, inputs, device)
+        _launch(_kernels(plan.method, dtype, volume)[name], plan.num_rays, inputs, device, tuning)
         if jacobian:
             ctx.save_for_backward(jac)
         else:
             ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows, order)
-        ctx.plan, ctx.jacobian = plan, jacobian
+        ctx.plan, ctx.jacobian, ctx.tuning = plan, jacobian, tuning
         return out
 
     @staticmethod
@@ -518,9 +542,10 @@ class ProjectFunction(torch.autograd.Function):
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
-        inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(volume), _wp_or_none(order)]
+        inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(ctx.tuning, volume),
+                   _wp_or_none(order)]
         kernel = _kernels(plan.method, dtype, volume)["project_backward"]
-        _launch(kernel, plan.num_rays, inputs, volume.device, threads_ok=not want_vol)
+        _launch(kernel, plan.num_rays, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         d_src = _sum_rows(grads["src"], plan.src_rep, plan.src_count) if want_src else None
         d_tgt = _sum_rows(grads["tgt"], plan.tgt_rep, plan.tgt_count) if want_tgt else None
@@ -542,7 +567,7 @@ class RenderFunction(torch.autograd.Function):
     """Detector images: ``(volume, index_from_world, poses (B,4,4), intrinsics (1|B,4), plan, grad_enabled)
     -> (B*H*W,)``.
 
-    Rays are generated in the kernel. Pose gradient, two ways (see ``POSE_BACKWARD``): from the Jacobian
+    Rays are generated in the kernel. Pose gradient, two ways (``Settings.pose_backward``): from the Jacobian
     ``dI/dT[:3, :4]`` each pixel stored in the forward (``d_pose = sum_pixels g * jac``), or from per-ray
     source/target gradients of a second traversal: ``s = o``, ``t = R p + o``  =>  ``dL/do = sum(ds + dt)``,
     ``dL/dR = sum(dt p^T)`` over each image's pixels. ``grad_enabled`` as in ``ProjectFunction``.
@@ -551,24 +576,27 @@ class RenderFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, volume, inv_affine, poses, intrinsics, plan: ImagePlan, grad_enabled: bool = False):
         device, dtype = volume.device, poses.dtype
+        tuning = settings.current()
         batch = poses.shape[0]
         num = batch * plan.height * plan.width
-        jacobian = _use_jacobian(grad_enabled, ctx.needs_input_grad[0], ctx.needs_input_grad[2], num, 12, dtype)
+        want_vol, want_pose = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
+        jacobian = _use_jacobian(tuning, grad_enabled, want_vol, want_pose, num, 12, dtype)
         out = torch.empty(num, device=device, dtype=dtype)
-        tile = _pixel_tile(device)
+        tile = _pixel_tile(tuning, device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan) + [None, _wp(out)]
         jac = None
         if jacobian:
             jac = torch.empty((num, 12), device=device, dtype=dtype)
             inputs.append(_wp(jac))
-        inputs += [_fast_axis(volume), tile]
+        inputs += [_fast_axis(tuning, volume), tile]
         name = "render_forward_jacobian" if jacobian else "render_forward"
-        _launch(_kernels(plan.method, dtype, volume)[name], _image_threads(batch, plan, tile), inputs, device)
+        kernel = _kernels(plan.method, dtype, volume)[name]
+        _launch(kernel, _image_threads(batch, plan, tile), inputs, device, tuning)
         if jacobian:
             ctx.save_for_backward(jac)
         else:
             ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
-        ctx.plan, ctx.jacobian, ctx.batch = plan, jacobian, batch
+        ctx.plan, ctx.jacobian, ctx.batch, ctx.tuning = plan, jacobian, batch, tuning
         return out
 
     @staticmethod
@@ -588,11 +616,12 @@ class RenderFunction(torch.autograd.Function):
         if want_vol:
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
-        tile = _pixel_tile(volume.device)
+        tile = _pixel_tile(ctx.tuning, volume.device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_wp(grad_out), *grad_args, _fast_axis(volume), tile]
+        inputs += [_wp(grad_out), *grad_args, _fast_axis(ctx.tuning, volume), tile]
         kernel = _kernels(plan.method, dtype, volume)["render_backward"]
-        _launch(kernel, _image_threads(batch, plan, tile), inputs, volume.device, threads_ok=not want_vol)
+        threads = _image_threads(batch, plan, tile)
+        _launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_pose = _pose_grad(grads, poses, intrinsics, plan) if want_pose else None
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         return d_volume, None, d_pose, None, None, None
@@ -626,13 +655,14 @@ class LabelRenderFunction(torch.autograd.Function):
         per_image = plan.height * plan.width
         num = poses.shape[0] * per_image
         out = torch.zeros(num * channels, device=device, dtype=dtype)  # the kernel accumulates into it
-        tile = _pixel_tile(device)
+        tuning = settings.current()
+        tile = _pixel_tile(tuning, device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [None, _wp(chan_of), channels, _wp(out), _fast_axis(volume), tile]
+        inputs += [None, _wp(chan_of), channels, _wp(out), _fast_axis(tuning, volume), tile]
         kernel = _kernels(plan.method, dtype, volume)["render_labels_forward"]
-        _launch(kernel, _image_threads(poses.shape[0], plan, tile), inputs, device)
+        _launch(kernel, _image_threads(poses.shape[0], plan, tile), inputs, device, tuning)
         ctx.save_for_backward(volume, inv_affine, poses, intrinsics, chan_of)
-        ctx.plan, ctx.channels = plan, channels
+        ctx.plan, ctx.channels, ctx.tuning = plan, channels, tuning
         return out
 
     @staticmethod
@@ -649,11 +679,13 @@ class LabelRenderFunction(torch.autograd.Function):
         if want_vol:
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
-        tile = _pixel_tile(volume.device)
+        tile = _pixel_tile(ctx.tuning, volume.device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_wp(chan_of), ctx.channels, _wp(grad_out), *grad_args, _fast_axis(volume), tile]
+        inputs += [_wp(chan_of), ctx.channels, _wp(grad_out), *grad_args]
+        inputs += [_fast_axis(ctx.tuning, volume), tile]
         kernel = _kernels(plan.method, dtype, volume)["render_labels_backward"]
-        _launch(kernel, _image_threads(batch, plan, tile), inputs, volume.device, threads_ok=not want_vol)
+        threads = _image_threads(batch, plan, tile)
+        _launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_pose = None
         if want_pose:
             d_pose = _pose_grad(grads, poses, intrinsics, plan)

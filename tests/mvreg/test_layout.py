@@ -1,8 +1,10 @@
 """mvreg's layout is its architecture: every module imports, no import circles (lazy, in-function imports
-included), and the floors of docs/design.md hold."""
+included), and the floors of docs/design.md hold; and nothing outside warp_drr sets the renderer's module
+state."""
 
 import ast
 import importlib
+import inspect
 from pathlib import Path
 
 import pytest
@@ -197,3 +199,146 @@ def test_a_package_exports_only_its_own_names(package):
         if not ok:
             foreign.append(f"{name} (from {home})")
     assert not foreign, f"{package} re-exports other packages' names: {', '.join(foreign)}"
+
+
+#: The code around warp_drr: the library's users in this repository, which set its state only through its API.
+REPO = ROOT.parent
+WARP_DRR_USERS = ("mvreg", "benchmarks", "tests")
+
+
+def _in_warp_drr(dotted: str) -> bool:
+    return dotted.split(".")[0] == "warp_drr"
+
+
+def _warp_drr_names(tree: ast.AST) -> dict[str, str]:
+    """The names a file binds to warp_drr or to something in it: local name -> dotted path."""
+    names = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if _in_warp_drr(a.name):
+                    names[a.asname or "warp_drr"] = a.name if a.asname else "warp_drr"
+        elif isinstance(node, ast.ImportFrom) and not node.level and _in_warp_drr(node.module or ""):
+            for a in node.names:
+                names[a.asname or a.name] = f"{node.module}.{a.name}"
+    return names
+
+
+def _warp_drr_path(node: ast.AST, names: dict[str, str]) -> str | None:
+    """The dotted warp_drr path an expression like ``_autograd.X`` names, or None."""
+    attrs = []
+    while isinstance(node, ast.Attribute):
+        attrs.append(node.attr)
+        node = node.value
+    if isinstance(node, ast.Name) and node.id in names:
+        return ".".join([names[node.id], *reversed(attrs)])
+    return None
+
+
+def _targets(node: ast.AST):
+    for t in node.targets if isinstance(node, (ast.Assign, ast.Delete)) else [node.target]:
+        yield from _targets_of(t)
+
+
+def _targets_of(t: ast.AST):
+    if isinstance(t, (ast.Tuple, ast.List)):
+        for e in t.elts:
+            yield from _targets_of(e)
+    elif isinstance(t, ast.Starred):
+        yield from _targets_of(t.value)
+    else:
+        yield t
+
+
+def _current_value(path: str):
+    """What ``path`` (``warp_drr.mod.name``) is now: the attribute of the longest importable module prefix."""
+    parts = path.split(".")
+    for cut in range(len(parts) - 1, 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        for attr in parts[cut:]:
+            obj = getattr(obj, attr, None)
+        return obj
+    return None
+
+
+def _setattr_target(args: list, names: dict[str, str]) -> str | None:
+    """The warp_drr path that ``setattr(obj, "name", v)`` or ``monkeypatch.setattr("pkg.mod.name", v)`` sets
+    (None: not warp_drr's)."""
+    first = args[0]
+    if isinstance(first, ast.Constant) and isinstance(first.value, str):
+        return first.value if _in_warp_drr(first.value) else None
+    owner = _warp_drr_path(first, names)
+    name = args[1].value if len(args) > 1 and isinstance(args[1], ast.Constant) else "?"
+    return f"{owner}.{name}" if owner else None
+
+
+def _warp_drr_state_set(path: Path, label: str) -> list[str]:
+    """Where a file sets an attribute of warp_drr's modules (or of what they define): assignments, ``del``,
+    ``setattr``/``delattr`` and ``monkeypatch.setattr``. A monkeypatched *function* is allowed: a spy that
+    pytest restores after the test is no state."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    names = _warp_drr_names(tree)
+    if not names:
+        return []
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Assign, ast.AugAssign, ast.AnnAssign, ast.Delete)):
+            found += [(node.lineno, p, False) for t in _targets(node) if (p := _warp_drr_path(t, names))]
+        elif isinstance(node, ast.Call) and node.args:
+            func = node.func
+            plain = isinstance(func, ast.Name) and func.id in ("setattr", "delattr")
+            patch = isinstance(func, ast.Attribute) and func.attr in ("setattr", "delattr")
+            if not (plain or patch):
+                continue
+            target = _setattr_target(node.args, names)
+            if target:
+                found.append((node.lineno, target, patch and func.attr == "setattr"))
+    return [
+        f"{label}:{line} {target}"
+        for line, target, restored in sorted(found)
+        if not (restored and inspect.isfunction(_current_value(target)))
+    ]
+
+
+def test_no_state_of_warp_drr_is_set_from_outside_it():
+    """warp_drr's tuning is ``warp_drr.settings.override(...)``; no module of the repository assigns the
+    renderer's module globals (caches, switches) from outside the package."""
+    bad = [
+        hit
+        for folder in WARP_DRR_USERS
+        for path in sorted((REPO / folder).rglob("*.py"))
+        for hit in _warp_drr_state_set(path, str(path.relative_to(REPO)))
+    ]
+    assert not bad, "warp_drr state set from outside it (use warp_drr.settings.override): " + "; ".join(bad)
+
+
+def test_the_warp_drr_state_rule_sees_every_way_to_set_it(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text(
+        "import warp_drr\n"
+        "import warp_drr._autograd as A\n"
+        "from warp_drr import _autograd, functional\n"
+        "warp_drr._autograd.ORDER_RAYS = 'never'\n"
+        "A.CUDA_BLOCK_DIM += 1\n"
+        "_autograd.X, other = 1, 2\n"
+        "setattr(_autograd, 'QUIET_WARP', False)\n"
+        "del warp_drr.DRR.forward\n"
+        "drr = warp_drr.DRR\n"
+        "drr.check = False\n"  # a local name, not the package: out of the rule's sight, as any alias
+        "def test(monkeypatch):\n"
+        "    monkeypatch.setattr(_autograd, 'CACHE', {})\n"
+        "    monkeypatch.setattr('warp_drr.settings.X', 1)\n"
+        "    monkeypatch.setattr(functional, 'project', print)\n"  # a function spy, restored after the test
+    )
+    assert [hit.split(" ")[1] for hit in _warp_drr_state_set(src, "m")] == [
+        "warp_drr._autograd.ORDER_RAYS",
+        "warp_drr._autograd.CUDA_BLOCK_DIM",
+        "warp_drr._autograd.X",
+        "warp_drr._autograd.QUIET_WARP",
+        "warp_drr.DRR.forward",
+        "warp_drr._autograd.CACHE",
+        "warp_drr.settings.X",
+    ]

@@ -1,13 +1,11 @@
 """CUDA side of the fast paths: the Jacobian pose backward, pixel tiles, 16-bit storage and recorded launches agree
 with the CPU kernels and with the re-traversing adjoint, also inside a captured CUDA graph."""
 
-import contextlib
-
 import pytest
 import torch
 
 import warp_drr
-from warp_drr import _autograd, _checks
+from warp_drr import _checks
 
 from .helpers import smooth_volume
 from .test_cuda import _poses, needs_warp_cpu
@@ -16,14 +14,8 @@ from .test_jacobian_backward import block_volume, launched_kernels, pose_backwar
 pytestmark = pytest.mark.cuda
 
 
-@contextlib.contextmanager
 def pixel_tile(tile: int):
-    saved = _autograd.CUDA_PIXEL_TILE
-    _autograd.CUDA_PIXEL_TILE = tile
-    try:
-        yield
-    finally:
-        _autograd.CUDA_PIXEL_TILE = saved
+    return warp_drr.settings.override(cuda_pixel_tile=tile)
 
 
 def _drr(vol, method="siddon", height=37, width=29, **kwargs):

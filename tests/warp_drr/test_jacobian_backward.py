@@ -1,8 +1,6 @@
 """The pose / ray backward from the Jacobian stored in the forward (no second traversal), against the re-traversing
 adjoint and float64 finite differences; and which of the two backwards runs when."""
 
-import contextlib
-
 import pytest
 import torch
 
@@ -14,32 +12,14 @@ from .helpers import diagonal_affine, oblique_affine, random_rays, rotation, smo
 SHAPE = (10, 12, 9)
 
 
-@contextlib.contextmanager
 def pose_backward(mode: str, max_bytes: int | None = None):
-    saved = _autograd.POSE_BACKWARD, _autograd.JACOBIAN_MAX_BYTES
-    _autograd.POSE_BACKWARD = mode
-    if max_bytes is not None:
-        _autograd.JACOBIAN_MAX_BYTES = max_bytes
-    try:
-        yield
-    finally:
-        _autograd.POSE_BACKWARD, _autograd.JACOBIAN_MAX_BYTES = saved
+    limit = {} if max_bytes is None else {"jacobian_max_bytes": max_bytes}
+    return warp_drr.settings.override(pose_backward=mode, **limit)
 
 
-@contextlib.contextmanager
 def launched_kernels():
-    """The keys of the kernels launched inside the block, in order."""
-    names, real = [], _autograd._launch
-
-    def spy(kernel, *args, **kwargs):
-        names.append(kernel.key.rsplit("__", 1)[-1])
-        return real(kernel, *args, **kwargs)
-
-    _autograd._launch = spy
-    try:
-        yield names
-    finally:
-        _autograd._launch = real
+    """The names of the kernels launched inside the block, in order."""
+    return _autograd.launches_seen()
 
 
 def block_volume(shape=SHAPE, dtype=torch.float64):

@@ -169,18 +169,12 @@ def test_bool_mask_renders_the_masked_structure():
     torch.testing.assert_close(drr(T), warp_drr.DRR(vol * mask, affine, det)(T), rtol=1e-12, atol=1e-11)
 
 
-def test_all_channels_render_in_one_launch_forward_and_backward(monkeypatch):
+def test_all_channels_render_in_one_launch_forward_and_backward():
     from warp_drr import _autograd
 
-    launched = []
-    real = _autograd._launch
-    def counting(kernel, *args, **kwargs):
-        launched.append(kernel.key)
-        return real(kernel, *args, **kwargs)
-
-    monkeypatch.setattr(_autograd, "_launch", counting)
     vol, labels, affine, det = _scene()
     drr = warp_drr.DRR(vol, affine, det, labels=labels)
     T = _poses().requires_grad_()
-    drr(T).sum().backward()
-    assert [key.rsplit("__", 1)[-1] for key in launched] == ["render_labels_forward", "render_labels_backward"]
+    with _autograd.launches_seen() as launched:
+        drr(T).sum().backward()
+    assert launched == ["render_labels_forward", "render_labels_backward"]

@@ -1,5 +1,7 @@
 """project() orders its rays by locality inside the launch: the order changes speed, never a result."""
 
+import contextlib
+
 import pytest
 import torch
 
@@ -13,9 +15,8 @@ SHAPE = (14, 17, 12)
 
 @pytest.fixture
 def order_setting():
-    saved = _autograd.ORDER_RAYS
-    yield lambda value: setattr(_autograd, "ORDER_RAYS", value)
-    _autograd.ORDER_RAYS = saved
+    with contextlib.ExitStack() as scopes:  # every override ends with the test
+        yield lambda value: scopes.enter_context(warp_drr.settings.override(order_rays=value))
 
 
 def _inputs(count, dtype=torch.float64, seed=3):
