@@ -223,7 +223,11 @@ def main(argv: list[str] | None = None) -> dict:
         "--out", str(out / "evaluate"), "--progress", "off", *extra,
     ]  # fmt: skip
     ev_args = E.build_parser().parse_args(ev_argv)
-    doc = E.run(ev_args)
+    try:
+        doc = E.run(ev_args)
+    except (FileNotFoundError, ValueError, ImportError) as exc:  # bad input (a refused checkpoint): one line
+        print(f"pipeline: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     args.preset = doc["register_preset"]  # auto resolved by the checkpoint's views
     rows = summarize(doc["views"])
     try:

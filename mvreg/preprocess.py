@@ -299,7 +299,9 @@ def load_image(path) -> tuple[np.ndarray, dict]:
         except ImportError:
             raise ImportError(f"reading {suffix} images needs Pillow (pip install pillow)") from None
         try:
-            with Image.open(path) as im:
+            # only these decoders: by content Pillow would also open e.g. EPS, which it renders by running
+            # Ghostscript on the file's PostScript
+            with Image.open(path, formats=("PNG", "TIFF")) as im:
                 meta["mode"] = im.mode
                 if im.mode in ("RGB", "RGBA", "P", "LA"):
                     raise ValueError(f"{path} is a colour image ({im.mode}); X-rays must be single-channel")
