@@ -1,31 +1,34 @@
-"""torch.autograd.Functions around the Warp kernels: launch on torch's current stream, honour needs_input_grad.
+"""torch.autograd.Functions around the Warp kernels: honour needs_input_grad, pick the backward, launch through
+the runtime (_runtime.py: on torch's current stream, CPU thread chunks).
 
 Inputs arrive validated and in kernel layout: a volume ``(X, Y, Z)`` (any strides) and a ``(4, 4)`` index <- world
 matrix, plus either source/target *rows* ``(M, 3)`` with a broadcast rule ``(rep, count)`` — ray ``n`` reads row
 ``(n // rep) % count`` (``ProjectFunction``, see ``functional.project``) — or poses and intrinsics from which the
 kernel makes each pixel's ray (``RenderFunction``, see ``module.DRR``). Outputs are one line integral per ray.
+A forward reads the settings in force (``warp_drr.settings``) once and its backward runs under the same.
 """
 
-import contextlib
-import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
-import warp as wp
 from torch.autograd.function import once_differentiable
 
 from . import settings
-from ._kernels import get_kernels
-from ._kernels.structs import make_camera, make_segments, make_volume
+from ._runtime import (
+    camera_struct,
+    kernels,
+    launch,
+    segments_struct,
+    vec3i,
+    volume_struct,
+    wp_arg,
+    wp_arg_or_none,
+)
 from .camera import camera_points
 from .settings import Settings
 
-_WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
-_WP_STORAGE = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
-if hasattr(wp, "bfloat16"):
-    _WP_STORAGE[torch.bfloat16] = wp.bfloat16
+
 
 
 @dataclass(frozen=True)
@@ -41,239 +44,6 @@ class RayPlan:
     samples_per_voxel: float
     grid_h: int = 1  # rays form groups of grid_h x grid_w pixels (the last two broadcast dims)
     grid_w: int = 1
-
-
-# Warp logs at INFO level (its default threshold) a banner when it initialises and a line per module it compiles or
-# loads. The renderer's own ones are kept out of the caller's output (a command line's, a training log's) without
-# touching Warp's global setting for the caller's other Warp code: the threshold is raised to WARNING only around
-# warp_drr's own wp.init() and its first launch of each kernel (where the module loads), and restored right after.
-# A threshold the caller set (LOG_DEBUG to see everything, LOG_WARNING or above) is kept as it is. The
-# settings' quiet_warp = False: Warp's lines for the renderer's kernels too.
-_quiet_lock = threading.Lock()
-_quiet_depth = 0
-_quiet_raised = False
-
-
-@contextlib.contextmanager
-def quiet_warp(enabled: bool | None = None):
-    """Warp's INFO lines off for the body, when ``enabled`` (default: the settings' ``quiet_warp``) and
-    Warp's threshold is its default INFO; the threshold is restored on exit (nested and concurrent uses
-    restore it once, when the last one exits, and not at all if it was changed meanwhile)."""
-    global _quiet_depth, _quiet_raised
-    if enabled is None:
-        enabled = settings.current().quiet_warp
-    with _quiet_lock:
-        if _quiet_depth == 0 and enabled and wp.config.log_level == wp.LOG_INFO:
-            wp.config.log_level = wp.LOG_WARNING
-            _quiet_raised = True
-        _quiet_depth += 1
-    try:
-        yield
-    finally:
-        with _quiet_lock:
-            _quiet_depth -= 1
-            if _quiet_depth == 0 and _quiet_raised:
-                if wp.config.log_level == wp.LOG_WARNING:
-                    wp.config.log_level = wp.LOG_INFO
-                _quiet_raised = False
-
-
-_initialized = False
-
-
-def _ensure_warp() -> None:
-    global _initialized
-    if not _initialized:
-        with quiet_warp():
-            wp.init()
-        _initialized = True
-
-
-_descriptors: dict = {}
-_MAX_DESCRIPTORS = 256
-
-
-def _wp(t: torch.Tensor):
-    """A zero-copy kernel argument for ``t``: Warp's low-level array descriptor (pointer, shape, byte strides),
-    built directly — cheaper than ``wp.from_torch`` (host cost matters for small renders) and, unlike the
-    descriptor ``from_torch`` returns, holding no reference to the tensor: a cache of descriptors must not keep
-    freed tensors' memory alive (a training loop that makes a CT-sized volume per step would otherwise hold
-    hundreds of them).
-
-    A descriptor holds nothing but the pointer, shape and strides, so descriptors are cached by exactly those
-    (and the dtype and device): the same key always describes the same memory layout, whichever tensor owns it
-    now. The caller keeps the tensor alive for the launch.
-    """
-    key = (t.data_ptr(), t.shape, t.stride(), t.dtype, t.device)
-    desc = _descriptors.get(key)
-    if desc is None:
-        if len(_descriptors) >= _MAX_DESCRIPTORS:
-            _descriptors.clear()
-        desc = _descriptors[key] = _descriptor(t)
-    return desc
-
-
-def _descriptor(t: torch.Tensor):
-    """Warp's array descriptor of ``t`` (uncached; see ``_wp``)."""
-    _ensure_warp()
-    size = t.element_size()
-    return _array_t()(t.data_ptr(), 0, t.dim(), tuple(t.shape), tuple(st * size for st in t.stride()))
-
-
-_ARRAY_T: list = []
-
-
-def _array_t():
-    """Warp's array descriptor type (private in Warp's modules: taken from one descriptor ``from_torch`` made)."""
-    if not _ARRAY_T:
-        _ARRAY_T.append(type(wp.from_torch(torch.empty(1), return_ctype=True)))
-    return _ARRAY_T[0]
-
-
-def _wp_or_none(t):
-    return None if t is None else _wp(t)
-
-
-# Warp runs a CPU launch on one thread. Rays are independent, so large CPU launches are split into chunks run by
-# a thread pool (ctypes releases the GIL inside the kernel). Not for scatters: Warp's CPU atomics are plain adds.
-_CPU_CHUNK_MIN_RAYS = 4096
-_cpu_pool: ThreadPoolExecutor | None = None
-_cpu_pool_lock = threading.Lock()
-_loaded_cpu_kernels: set = set()
-
-
-def _cpu_threads() -> int:
-    return max(1, torch.get_num_threads())
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _cpu_pool
-    with _cpu_pool_lock:
-        if _cpu_pool is None or _cpu_pool._max_workers != _cpu_threads():
-            _cpu_pool = ThreadPoolExecutor(max_workers=_cpu_threads(), thread_name_prefix="warp_drr")
-        return _cpu_pool
-
-
-# Observers of kernel launches (launches_seen): process-wide, since autograd runs a backward on its own threads.
-_observers: list = []
-_observers_lock = threading.Lock()
-
-
-@contextlib.contextmanager
-def launches_seen():
-    """Yields a list that collects the names of the kernels launched inside the block (``"render_forward"``,
-    ``"project_backward"``, ...), in order, from any thread: which path ran, for tests and benchmarks."""
-    seen: list[str] = []
-    with _observers_lock:
-        _observers.append(seen)
-    try:
-        yield seen
-    finally:
-        with _observers_lock:
-            _observers[:] = [o for o in _observers if o is not seen]
-
-
-def _notify(kernel) -> None:
-    name = kernel.key.rsplit("__", 1)[-1]  # Warp's key of a kernel made in a factory ends in "__<name>"
-    with _observers_lock:
-        for seen in _observers:
-            seen.append(name)
-
-
-def _launch(kernel, num: int, inputs: list, device: torch.device, tuning: Settings, *,
-            threads_ok: bool = True) -> None:
-    """Launch ``kernel`` over rays ``0 .. num-1`` (its last argument is the ray offset) under ``tuning``."""
-    if _observers:
-        _notify(kernel)
-    _ensure_warp()
-    if device.type == "cuda":
-        # Same stream as the surrounding torch work: no race and no host synchronisation (and inside a
-        # torch.cuda.graph capture, the launch is recorded into the graph with the torch ops around it).
-        _replay(kernel, num, inputs + [0], _wp_device(device), _torch_stream(device), tuning)
-        return
-    threads = _cpu_threads() if threads_ok else 1
-    if threads == 1 or num < _CPU_CHUNK_MIN_RAYS or kernel not in _loaded_cpu_kernels:
-        # The first launch of a kernel compiles/loads its module: keep that on one thread.
-        _replay(kernel, num, inputs + [0], _wp_device(device), None, tuning)
-        _loaded_cpu_kernels.add(kernel)
-        return
-    wp_device = _wp_device(device)
-    bounds = [num * i // threads for i in range(threads + 1)]
-    futures = [
-        _pool().submit(wp.launch, kernel, dim=hi - lo, inputs=inputs + [lo], device=wp_device)
-        for lo, hi in zip(bounds[:-1], bounds[1:])
-        if hi > lo
-    ]
-    for f in futures:
-        f.result()
-
-
-_wp_devices: dict = {}
-_wp_streams: dict = {}
-
-
-def _wp_device(device: torch.device):
-    d = _wp_devices.get(device)
-    if d is None:
-        d = _wp_devices[device] = wp.device_from_torch(device)
-    return d
-
-
-def _torch_stream(device: torch.device):
-    """Warp's view of torch's current stream on ``device``, cached by the stream's handle (building a
-    ``wp.Stream`` costs more host time than the launch of a small render)."""
-    current = torch.cuda.current_stream(device)
-    key = (current.device_index, current.cuda_stream)
-    stream = _wp_streams.get(key)
-    if stream is None:
-        if len(_wp_streams) >= _MAX_DESCRIPTORS:
-            _wp_streams.clear()
-        stream = _wp_streams[key] = wp.stream_from_torch(current)
-    return stream
-
-
-# Recorded launches (wp.launch(record_cmd=True)) per thread, kernel and device: a repeat launch re-packs only the
-# arguments that changed, which cuts the host cost of a small render to a fraction of wp.launch's. Per thread, so
-# concurrent callers never share one parameter block.
-_recorded = threading.local()
-
-
-def _same_arg(a, b) -> bool:
-    if a is b:
-        return True
-    if type(a) is not type(b) or not isinstance(a, (int, float)):
-        return False  # descriptors and vectors by identity: they are cached per layout / value
-    return a == b
-
-
-def _replay(kernel, num: int, args: list, wp_device, stream, tuning: Settings) -> None:
-    cache = getattr(_recorded, "launches", None)
-    if cache is None:
-        cache = _recorded.launches = {}
-    key = (kernel, wp_device.alias)
-    hit = cache.get(key)
-    block_dim = tuning.cuda_block_dim
-    if hit is None:
-        # the block size only on CUDA, as wp.launch was always called (a CPU module is loaded with Warp's default)
-        options = {"block_dim": block_dim, "stream": stream} if wp_device.is_cuda else {}
-        # the first launch of a kernel on a device loads (or compiles) its module
-        with quiet_warp(tuning.quiet_warp):
-            cmd = wp.launch(kernel, dim=num, inputs=args, device=wp_device, record_cmd=True, **options)
-        cache[key] = (cmd, list(args), num, block_dim)
-        cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
-        return
-    cmd, last, last_num, last_block = hit
-    if wp_device.is_cuda and last_block != block_dim:  # a changed block size: record anew
-        del cache[key]
-        _replay(kernel, num, args, wp_device, stream, tuning)
-        return
-    if num != last_num:
-        cmd.set_dim(num)
-    for i, (new, old) in enumerate(zip(args, last)):
-        if not _same_arg(new, old):
-            cmd.set_param_at_index(i, new)
-    cache[key] = (cmd, list(args), num, last_block)
-    cmd.launch(stream=stream) if wp_device.is_cuda else cmd.launch()
 
 
 # Launch tuning (warp_drr.settings), read once per forward and kept for its backward.
@@ -331,98 +101,17 @@ def locality_order(volume: torch.Tensor, inv_affine: torch.Tensor, src_rows, tgt
     tuning = settings.current() if tuning is None else tuning
     keys = torch.empty(plan.num_rays, device=src_rows.device, dtype=torch.int64)
     by_stride = sorted(range(3), key=lambda ax: -volume.stride()[ax])  # major .. minor memory axis
-    inputs = [_volume_struct(volume, inv_affine), _segments_struct(src_rows, tgt_rows, plan), _vec3i(by_stride),
-              _wp(keys)]
-    kernel = _kernels(plan.method, src_rows.dtype, volume)["project_keys"]
-    _launch(kernel, plan.num_rays, inputs, volume.device, tuning)
+    inputs = [volume_struct(volume, inv_affine), segments_struct(src_rows, tgt_rows, plan), vec3i(by_stride),
+              wp_arg(keys)]
+    kernel = kernels(plan.method, src_rows.dtype, volume)["project_keys"]
+    launch(kernel, plan.num_rays, inputs, volume.device, tuning)
     return torch.argsort(keys, stable=True).to(torch.int32)
-
-
-_vectors: dict = {}
-
-
-def _vec3i(values) -> "wp.vec3i":
-    """``wp.vec3i(values)``, one object per value (recorded launches compare arguments by identity)."""
-    key = tuple(int(v) for v in values)
-    v = _vectors.get(key)
-    if v is None:
-        if len(_vectors) >= _MAX_DESCRIPTORS:
-            _vectors.clear()
-        v = _vectors[key] = wp.vec3i(*key)
-    return v
-
-
-# Kernel argument structs (_kernels/structs.py), cached by the layouts they describe: like a descriptor, a struct
-# holds pointers, shapes and strides only (no tensor), so the same key always describes the same memory, and a
-# repeat call passes the very same instance (recorded launches compare arguments by identity: nothing re-packed).
-_structs: dict = {}
-
-
-def _keep_struct(key, inst):
-    if len(_structs) >= _MAX_DESCRIPTORS:
-        _structs.clear()
-    _structs[key] = inst
-    return inst
-
-
-def _volume_struct(volume: torch.Tensor, inv_affine: torch.Tensor):
-    """The kernels' ``Volume``: the volume as a flat storage array with its shape and element strides (kernels
-    address voxels by offset, so any strides work), and its index <- world matrix ``inv_affine`` ``(4, 4)``."""
-    key = ("volume", volume.data_ptr(), volume.shape, volume.stride(), volume.dtype, volume.device,
-           inv_affine.data_ptr(), inv_affine.shape, inv_affine.stride(), inv_affine.dtype)
-    inst = _structs.get(key)
-    if inst is None:
-        span = 1 + sum((n - 1) * st for n, st in zip(volume.shape, volume.stride()))
-        inst = make_volume(_WP_SCALAR[inv_affine.dtype], _WP_STORAGE[volume.dtype])()
-        inst.shape = wp.vec3i(*volume.shape)
-        inst.strides = wp.vec3i(*volume.stride())
-        # Array fields take Warp's descriptors directly (the field setters want wp.array objects).
-        inst.__ctype__().data = _descriptor(volume.as_strided((span,), (1,)))
-        inst.__ctype__().index_from_world = _descriptor(inv_affine)
-        _keep_struct(key, inst)
-    return inst
-
-
-def _camera_struct(poses: torch.Tensor, intrinsics: torch.Tensor, plan):
-    """The kernels' ``Camera``: poses ``(B, 4, 4)``, intrinsics ``(1 | B, 4)`` and the plan's image size and sdd."""
-    key = ("camera", poses.data_ptr(), poses.shape, poses.stride(), poses.dtype, poses.device,
-           intrinsics.data_ptr(), intrinsics.shape, intrinsics.stride(), plan.height, plan.width, plan.sdd)
-    inst = _structs.get(key)
-    if inst is None:
-        inst = make_camera(_WP_SCALAR[poses.dtype])()
-        inst.__ctype__().poses = _descriptor(poses)
-        inst.__ctype__().intrinsics = _descriptor(intrinsics)
-        inst.height = int(plan.height)
-        inst.width = int(plan.width)
-        inst.sdd = float(plan.sdd)
-        _keep_struct(key, inst)
-    return inst
-
-
-def _segments_struct(src_rows: torch.Tensor, tgt_rows: torch.Tensor, plan):
-    """The kernels' ``Segments``: source and target rows ``(M, 3)`` with the plan's broadcast rules."""
-    key = ("segments", src_rows.data_ptr(), src_rows.shape, src_rows.stride(), src_rows.dtype, src_rows.device,
-           tgt_rows.data_ptr(), tgt_rows.shape, tgt_rows.stride(), plan.src_rep, plan.src_count, plan.tgt_rep,
-           plan.tgt_count)
-    inst = _structs.get(key)
-    if inst is None:
-        inst = make_segments(_WP_SCALAR[src_rows.dtype])()
-        inst.__ctype__().src = _descriptor(src_rows)
-        inst.__ctype__().tgt = _descriptor(tgt_rows)
-        inst.src_rep, inst.src_count = int(plan.src_rep), int(plan.src_count)
-        inst.tgt_rep, inst.tgt_count = int(plan.tgt_rep), int(plan.tgt_count)
-        _keep_struct(key, inst)
-    return inst
 
 
 def _sum_rows(per_ray: torch.Tensor, rep: int, count: int) -> torch.Tensor:
     """Reduce per-ray gradients (N, 3) to the rows they were read from (count, 3)."""
     outer = per_ray.shape[0] // (rep * count)
     return per_ray.reshape(outer, count, rep, 3).sum(dim=(0, 2))
-
-
-def _kernels(method: str, dtype: torch.dtype, volume: torch.Tensor) -> dict:
-    return get_kernels(method, _WP_SCALAR[dtype], _WP_STORAGE[volume.dtype])
 
 
 def _grad_buffers(num_rays: int, volume: torch.Tensor, dtype: torch.dtype, want_rays: bool, want_vol: bool):
@@ -432,12 +121,12 @@ def _grad_buffers(num_rays: int, volume: torch.Tensor, dtype: torch.dtype, want_
     if want_rays:
         grads["src"] = torch.empty((num_rays, 3), device=device, dtype=dtype)
         grads["tgt"] = torch.empty((num_rays, 3), device=device, dtype=dtype)
-        wp_src, wp_tgt = _wp(grads["src"]), _wp(grads["tgt"])
+        wp_src, wp_tgt = wp_arg(grads["src"]), wp_arg(grads["tgt"])
     else:
         wp_src = wp_tgt = None  # a NULL array: never read (want_rays = 0), and nothing allocated
     if want_vol:
         grads["vol"] = torch.zeros(volume.shape, device=device, dtype=dtype)
-        wp_vol = _wp(grads["vol"])
+        wp_vol = wp_arg(grads["vol"])
     else:
         wp_vol = None
     return grads, [int(want_rays), int(want_vol), wp_src, wp_tgt, wp_vol]
@@ -478,12 +167,12 @@ def _volume_grad_to_storage(grad: torch.Tensor, volume: torch.Tensor) -> torch.T
 
 def _segment_args(volume, inv_affine, src_rows, tgt_rows, plan: RayPlan) -> list:
     """The leading kernel arguments of the project kernels: volume, rays, samples_per_voxel."""
-    return [_volume_struct(volume, inv_affine), _segments_struct(src_rows, tgt_rows, plan), plan.samples_per_voxel]
+    return [volume_struct(volume, inv_affine), segments_struct(src_rows, tgt_rows, plan), plan.samples_per_voxel]
 
 
 def _image_args(volume, inv_affine, poses, intrinsics, plan) -> list:
     """The leading kernel arguments of the render kernels: volume, camera, samples_per_voxel."""
-    return [_volume_struct(volume, inv_affine), _camera_struct(poses, intrinsics, plan), plan.samples_per_voxel]
+    return [volume_struct(volume, inv_affine), camera_struct(poses, intrinsics, plan), plan.samples_per_voxel]
 
 
 class ProjectFunction(torch.autograd.Function):
@@ -506,14 +195,14 @@ class ProjectFunction(torch.autograd.Function):
         order = None
         if _wants_order(tuning, device, plan.num_rays):
             order = locality_order(volume, inv_affine, src_rows, tgt_rows, plan, tuning)
-        inputs += [None, _wp(out)]
+        inputs += [None, wp_arg(out)]
         jac = None
         if jacobian:
             jac = torch.empty((plan.num_rays, 6), device=device, dtype=dtype)
-            inputs.append(_wp(jac))
-        inputs += [plan.grid_h, plan.grid_w, _fast_axis(tuning, volume), _wp_or_none(order)]
+            inputs.append(wp_arg(jac))
+        inputs += [plan.grid_h, plan.grid_w, _fast_axis(tuning, volume), wp_arg_or_none(order)]
         name = "project_forward_jacobian" if jacobian else "project_forward"
-        _launch(_kernels(plan.method, dtype, volume)[name], plan.num_rays, inputs, device, tuning)
+        launch(kernels(plan.method, dtype, volume)[name], plan.num_rays, inputs, device, tuning)
         if jacobian:
             ctx.save_for_backward(jac)
         else:
@@ -542,10 +231,10 @@ class ProjectFunction(torch.autograd.Function):
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
         inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
-        inputs += [_wp(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(ctx.tuning, volume),
-                   _wp_or_none(order)]
-        kernel = _kernels(plan.method, dtype, volume)["project_backward"]
-        _launch(kernel, plan.num_rays, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
+        inputs += [wp_arg(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(ctx.tuning, volume),
+                   wp_arg_or_none(order)]
+        kernel = kernels(plan.method, dtype, volume)["project_backward"]
+        launch(kernel, plan.num_rays, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         d_src = _sum_rows(grads["src"], plan.src_rep, plan.src_count) if want_src else None
         d_tgt = _sum_rows(grads["tgt"], plan.tgt_rep, plan.tgt_count) if want_tgt else None
@@ -583,15 +272,15 @@ class RenderFunction(torch.autograd.Function):
         jacobian = _use_jacobian(tuning, grad_enabled, want_vol, want_pose, num, 12, dtype)
         out = torch.empty(num, device=device, dtype=dtype)
         tile = _pixel_tile(tuning, device)
-        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan) + [None, _wp(out)]
+        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan) + [None, wp_arg(out)]
         jac = None
         if jacobian:
             jac = torch.empty((num, 12), device=device, dtype=dtype)
-            inputs.append(_wp(jac))
+            inputs.append(wp_arg(jac))
         inputs += [_fast_axis(tuning, volume), tile]
         name = "render_forward_jacobian" if jacobian else "render_forward"
-        kernel = _kernels(plan.method, dtype, volume)[name]
-        _launch(kernel, _image_threads(batch, plan, tile), inputs, device, tuning)
+        kernel = kernels(plan.method, dtype, volume)[name]
+        launch(kernel, _image_threads(batch, plan, tile), inputs, device, tuning)
         if jacobian:
             ctx.save_for_backward(jac)
         else:
@@ -618,10 +307,10 @@ class RenderFunction(torch.autograd.Function):
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
         tile = _pixel_tile(ctx.tuning, volume.device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_wp(grad_out), *grad_args, _fast_axis(ctx.tuning, volume), tile]
-        kernel = _kernels(plan.method, dtype, volume)["render_backward"]
+        inputs += [wp_arg(grad_out), *grad_args, _fast_axis(ctx.tuning, volume), tile]
+        kernel = kernels(plan.method, dtype, volume)["render_backward"]
         threads = _image_threads(batch, plan, tile)
-        _launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
+        launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_pose = _pose_grad(grads, poses, intrinsics, plan) if want_pose else None
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         return d_volume, None, d_pose, None, None, None
@@ -658,9 +347,9 @@ class LabelRenderFunction(torch.autograd.Function):
         tuning = settings.current()
         tile = _pixel_tile(tuning, device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [None, _wp(chan_of), channels, _wp(out), _fast_axis(tuning, volume), tile]
-        kernel = _kernels(plan.method, dtype, volume)["render_labels_forward"]
-        _launch(kernel, _image_threads(poses.shape[0], plan, tile), inputs, device, tuning)
+        inputs += [None, wp_arg(chan_of), channels, wp_arg(out), _fast_axis(tuning, volume), tile]
+        kernel = kernels(plan.method, dtype, volume)["render_labels_forward"]
+        launch(kernel, _image_threads(poses.shape[0], plan, tile), inputs, device, tuning)
         ctx.save_for_backward(volume, inv_affine, poses, intrinsics, chan_of)
         ctx.plan, ctx.channels, ctx.tuning = plan, channels, tuning
         return out
@@ -681,11 +370,11 @@ class LabelRenderFunction(torch.autograd.Function):
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
         tile = _pixel_tile(ctx.tuning, volume.device)
         inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
-        inputs += [_wp(chan_of), ctx.channels, _wp(grad_out), *grad_args]
+        inputs += [wp_arg(chan_of), ctx.channels, wp_arg(grad_out), *grad_args]
         inputs += [_fast_axis(ctx.tuning, volume), tile]
-        kernel = _kernels(plan.method, dtype, volume)["render_labels_backward"]
+        kernel = kernels(plan.method, dtype, volume)["render_labels_backward"]
         threads = _image_threads(batch, plan, tile)
-        _launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
+        launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_pose = None
         if want_pose:
             d_pose = _pose_grad(grads, poses, intrinsics, plan)

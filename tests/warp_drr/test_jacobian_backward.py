@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import warp_drr
-from warp_drr import _autograd
+from warp_drr import _runtime
 
 from .helpers import diagonal_affine, oblique_affine, random_rays, rotation, smooth_volume
 
@@ -19,7 +19,7 @@ def pose_backward(mode: str, max_bytes: int | None = None):
 
 def launched_kernels():
     """The names of the kernels launched inside the block, in order."""
-    return _autograd.launches_seen()
+    return _runtime.launches_seen()
 
 
 def block_volume(shape=SHAPE, dtype=torch.float64):

@@ -170,11 +170,11 @@ def test_bool_mask_renders_the_masked_structure():
 
 
 def test_all_channels_render_in_one_launch_forward_and_backward():
-    from warp_drr import _autograd
+    from warp_drr import _runtime
 
     vol, labels, affine, det = _scene()
     drr = warp_drr.DRR(vol, affine, det, labels=labels)
     T = _poses().requires_grad_()
-    with _autograd.launches_seen() as launched:
+    with _runtime.launches_seen() as launched:
         drr(T).sum().backward()
     assert launched == ["render_labels_forward", "render_labels_backward"]

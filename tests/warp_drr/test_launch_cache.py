@@ -78,14 +78,14 @@ def test_argument_structs_are_cached_by_layout_and_describe_it():
     """The kernels' argument structs are cached by the layouts they describe: the same tensors give the same
     instance (a recorded launch then re-packs nothing), another layout another instance, and the fields are the
     tensors' pointers, shapes and element strides."""
-    from warp_drr import _autograd
+    from warp_drr import _autograd, _runtime
 
     vol = torch.rand(5, 6, 7, dtype=torch.float64)
     inv = torch.eye(4, dtype=torch.float64)
-    a = _autograd._volume_struct(vol, inv)
-    assert _autograd._volume_struct(vol, inv) is a
+    a = _runtime.volume_struct(vol, inv)
+    assert _runtime.volume_struct(vol, inv) is a
     view = vol.permute(2, 0, 1)
-    b = _autograd._volume_struct(view, inv)
+    b = _runtime.volume_struct(view, inv)
     assert b is not a
     assert tuple(b.shape) == (7, 5, 6) and tuple(b.strides) == view.stride()
     data, index_from_world = b.__ctype__().data, b.__ctype__().index_from_world
@@ -94,9 +94,9 @@ def test_argument_structs_are_cached_by_layout_and_describe_it():
 
     poses, intrinsics = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1), torch.ones(1, 4, dtype=torch.float64)
     plan = _autograd.ImagePlan(height=9, width=7, sdd=500.0, method="siddon", samples_per_voxel=2.0)
-    cam = _autograd._camera_struct(poses, intrinsics, plan)
-    assert _autograd._camera_struct(poses, intrinsics, plan) is cam
+    cam = _runtime.camera_struct(poses, intrinsics, plan)
+    assert _runtime.camera_struct(poses, intrinsics, plan) is cam
     assert (cam.height, cam.width, float(cam.sdd)) == (9, 7, 500.0)
     assert cam.__ctype__().poses.data == poses.data_ptr() and cam.__ctype__().poses.shape[0] == 3
     other = _autograd.ImagePlan(height=9, width=8, sdd=500.0, method="siddon", samples_per_voxel=2.0)
-    assert _autograd._camera_struct(poses, intrinsics, other) is not cam
+    assert _runtime.camera_struct(poses, intrinsics, other) is not cam

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import warp_drr
-from warp_drr import _autograd
+from warp_drr import _runtime
 from warp_drr.settings import Settings
 
 
@@ -94,7 +94,7 @@ def test_the_backward_keeps_the_forwards_settings():
     paths = {"traverse": ["render_forward", "render_backward"], "auto": ["render_forward_jacobian"]}
     for mode, kernels in paths.items():
         pose = T.clone().requires_grad_()
-        with _autograd.launches_seen() as launched:
+        with _runtime.launches_seen() as launched:
             with warp_drr.settings.override(pose_backward=mode):
                 image = drr(pose)
             image.sum().backward()  # outside the block: the defaults are in force again
@@ -106,9 +106,9 @@ def test_the_backward_keeps_the_forwards_settings():
 def test_launches_seen_collects_only_inside_its_block():
     drr, T = _drr()
     with torch.no_grad():
-        with _autograd.launches_seen() as outer:
+        with _runtime.launches_seen() as outer:
             drr(T)
-            with _autograd.launches_seen() as inner:
+            with _runtime.launches_seen() as inner:
                 drr(T)
         drr(T)
     assert outer == ["render_forward", "render_forward"] and inner == ["render_forward"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import warp as wp
 
-from warp_drr import _autograd
+from warp_drr import _runtime
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -69,15 +69,15 @@ def test_quiet_scope_restores_and_respects_the_callers_level():
     level = wp.config.log_level
     try:
         wp.config.log_level = wp.LOG_INFO
-        with _autograd.quiet_warp():
+        with _runtime.quiet_warp():
             assert wp.config.log_level == wp.LOG_WARNING
-            with _autograd.quiet_warp():  # nested: restored once, by the outer scope
+            with _runtime.quiet_warp():  # nested: restored once, by the outer scope
                 pass
             assert wp.config.log_level == wp.LOG_WARNING
         assert wp.config.log_level == wp.LOG_INFO
         for chosen in (wp.LOG_DEBUG, wp.LOG_ERROR):  # a level the caller picked is theirs
             wp.config.log_level = chosen
-            with _autograd.quiet_warp():
+            with _runtime.quiet_warp():
                 assert wp.config.log_level == chosen
             assert wp.config.log_level == chosen
     finally:
