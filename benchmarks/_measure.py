@@ -39,6 +39,10 @@ def resolve_device(name: str | None) -> torch.device:
             device = torch.device("cuda", torch.cuda.current_device())
     elif device.type != "cpu":
         raise SystemExit(f"unsupported device {name!r}: use cpu or cuda")
+    else:  # on the CPU, without Warp's missing-CUDA-driver line on stderr
+        import warp_drr
+
+        warp_drr.init_warp(quiet_missing_driver=True)
     return device
 
 

@@ -19,6 +19,7 @@ __all__ = [
     "argv_with_config",
     "parse_and_run",
     "parse_device",
+    "quiet_warp_on_cpu",
 ]
 
 
@@ -66,15 +67,30 @@ def add_run_options(group, parser: argparse.ArgumentParser, section: str) -> Non
 
 def parse_device(name: str) -> torch.device:
     """``--device`` → ``torch.device``: ``"auto"`` (CUDA if available, else CPU), ``"cpu"``, ``"cuda"`` or
-    ``"cuda:K"``; anything else, or CUDA without CUDA, is a ``ValueError`` naming the value (as ``mvreg.train``)."""
+    ``"cuda:K"``; anything else, or CUDA without CUDA, is a ``ValueError`` naming the value (as
+    ``mvreg.train``). On the CPU, Warp is initialised here, quietly (:func:`quiet_warp_on_cpu`)."""
     name = str(name).strip()
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if not (name in ("cpu", "cuda") or re.fullmatch(r"cuda:\d+", name)):
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    elif not (name in ("cpu", "cuda") or re.fullmatch(r"cuda:\d+", name)):
         raise ValueError(f"--device must be 'auto', 'cpu', 'cuda' or 'cuda:K', got {name!r}")
-    if name.startswith("cuda") and not torch.cuda.is_available():
+    elif name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {name} requested but CUDA is not available to torch")
-    return torch.device(name)
+    else:
+        device = torch.device(name)
+    quiet_warp_on_cpu(device)
+    return device
+
+
+def quiet_warp_on_cpu(device: torch.device | str) -> None:
+    """A command run on the CPU (the user asked for it, or there is no GPU) initialises Warp now, without the
+    ``Warp CUDA warning: Could not find or load the NVIDIA CUDA driver`` line Warp prints on a machine with
+    no CUDA driver: there it would only alarm. Anywhere else Warp initialises at the first render, as
+    usual."""
+    if str(device) == "cpu" or not torch.cuda.is_available():
+        import warp_drr
+
+        warp_drr.init_warp(quiet_missing_driver=True)
 
 
 def parse_and_run(parser: argparse.ArgumentParser, argv: list[str] | None, command: str, run):

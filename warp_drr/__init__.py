@@ -8,7 +8,9 @@ rule): docs/conventions.md.
 
 Importing the package leaves Warp's global settings (``wp.config``) alone: Warp's informational lines for the
 renderer's own kernels are silenced only around the renderer's Warp initialisation and module loads (the
-``quiet_warp`` knob of ``warp_drr.settings``, which holds the renderer's tuning knobs).
+``quiet_warp`` knob of ``warp_drr.settings``, which holds the renderer's tuning knobs). ``init_warp()``
+initialises Warp ahead of the first render; ``init_warp(quiet_missing_driver=True)`` also drops Warp's
+missing-CUDA-driver line (for command lines run on the CPU).
 """
 
 from . import interop, io, pose, settings
@@ -16,6 +18,7 @@ from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu
 from .camera import Detector
 from .functional import METHODS, project
 from .drr import DRR
+from ._runtime import init_warp
 
 __version__ = "0.1.0"
 
@@ -31,5 +34,6 @@ __all__ = [
     "io",
     "interop",
     "settings",
+    "init_warp",
     "pose",
 ]

@@ -1,5 +1,5 @@
-"""torch.autograd.Functions around the Warp kernels: honour needs_input_grad, pick the backward, launch through
-the runtime (_runtime.py: on torch's current stream, CPU thread chunks).
+"""torch.autograd.Functions around the Warp kernels: honour needs_input_grad, pick the backward, launch
+through the runtime (_runtime.py: on torch's current stream, CPU thread chunks).
 
 Inputs arrive validated and in kernel layout: a volume ``(X, Y, Z)`` (any strides) and a ``(4, 4)`` index <- world
 matrix, plus either source/target *rows* ``(M, 3)`` with a broadcast rule ``(rep, count)`` — ray ``n`` reads row
@@ -167,7 +167,8 @@ def _volume_grad_to_storage(grad: torch.Tensor, volume: torch.Tensor) -> torch.T
 
 def _segment_args(volume, inv_affine, src_rows, tgt_rows, plan: RayPlan) -> list:
     """The leading kernel arguments of the project kernels: volume, rays, samples_per_voxel."""
-    return [volume_struct(volume, inv_affine), segments_struct(src_rows, tgt_rows, plan), plan.samples_per_voxel]
+    rays = segments_struct(src_rows, tgt_rows, plan)
+    return [volume_struct(volume, inv_affine), rays, plan.samples_per_voxel]
 
 
 def _image_args(volume, inv_affine, poses, intrinsics, plan) -> list:

@@ -2,8 +2,8 @@
 kernel arguments built cheaply and cached by layout, launches recorded and replayed, large CPU launches split
 over threads, and observers of what ran.
 
-Every launch takes the settings (``warp_drr.settings.Settings``) it runs under; a recorded launch is keyed on the
-one it depends on, the CUDA block size, and recorded anew when that changes. Tensors pass as Warp array
+Every launch takes the settings (``warp_drr.settings.Settings``) it runs under; a recorded launch is keyed on
+the one it depends on, the CUDA block size, and recorded anew when that changes. Tensors pass as Warp array
 descriptors built directly (``wp_arg``); vectors and the kernels' structs are cached by the layouts they
 describe, so a repeat call passes the very same objects and its recorded launch re-packs nothing for them. On
 CUDA a launch runs on torch's current stream (inside a ``torch.cuda.graph`` capture it is recorded into the
@@ -11,6 +11,9 @@ graph with the torch ops around it).
 """
 
 import contextlib
+import os
+import sys
+import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -65,13 +68,61 @@ def quiet_warp(enabled: bool | None = None):
 
 _initialized = False
 
+# The line Warp's native library writes to stderr itself (no log level governs it) when wp.init() finds no
+# CUDA driver: "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. GPU execution will not be
+# available."
+MISSING_DRIVER_LINE = "Could not find or load the NVIDIA CUDA driver"
+
+
+def init_warp(*, quiet_missing_driver: bool = False) -> None:
+    """Initialise Warp now, as the renderer does at its first launch (Warp's banner kept out of the output
+    while the settings' ``quiet_warp`` is on); once Warp is initialised, a call does nothing.
+
+    ``quiet_missing_driver=True`` also drops the line Warp's native library writes to stderr when it finds no
+    CUDA driver (``Warp CUDA warning: Could not find or load the NVIDIA CUDA driver...``): for a command line
+    the user runs on the CPU, where it would only alarm. Whatever else is written meanwhile is passed on. No
+    Warp setting is changed (stderr's file descriptor is redirected for the call); without this call the
+    renderer initialises Warp at its first launch, and Warp prints what it prints.
+    """
+    global _initialized
+    if _initialized:
+        return
+    with quiet_warp():
+        if quiet_missing_driver:
+            _init_dropping_missing_driver_line()
+        else:
+            wp.init()
+    _initialized = True
+
 
 def ensure_warp() -> None:
-    global _initialized
     if not _initialized:
-        with quiet_warp():
+        init_warp()
+
+
+def _init_dropping_missing_driver_line() -> None:
+    """``wp.init()`` with file descriptor 2 sent to a file, then everything written there but that line sent
+    on to stderr. The native library writes with ``fprintf(stderr)``, which ``sys.stderr`` never sees."""
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to keep clean
+        wp.init()
+        return
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
             wp.init()
-        _initialized = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode(errors="replace")
+    kept = "".join(line for line in text.splitlines(keepends=True) if MISSING_DRIVER_LINE not in line)
+    if kept:
+        sys.stderr.write(kept)
+        sys.stderr.flush()
 
 
 _descriptors: dict = {}

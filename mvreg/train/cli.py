@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 from .. import training_config as C
-from .._cli import HelpFormatter
+from .._cli import HelpFormatter, quiet_warp_on_cpu
 from .loop import train
 from .resume import apply_overrides_and_epochs
 
@@ -257,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         if given.get("print_config"):
             print(C.dump_toml(cfg))
             return 0
+        quiet_warp_on_cpu(cfg.train.device)
         file_data = C.load_config_file(given["config"]) if "config" in given else {}
         summary = train(
             cfg,
