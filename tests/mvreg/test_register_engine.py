@@ -289,6 +289,7 @@ def _cuda_pairs(pairs):
 
 
 @pytest.mark.cuda
+@pytest.mark.warp_cpu  # the pairs fixture renders its targets on the CPU kernels
 @pytest.mark.parametrize("name", ["paper", "mncc-step-scales-best", "plateau-stop", "gc-bone-trajectory", "joint"])
 def test_cuda_graph_equals_the_eager_step_and_the_loop(pairs, name):
     scene, _, eps, _, _, _, _ = pairs
@@ -307,6 +308,7 @@ def test_cuda_graph_equals_the_eager_step_and_the_loop(pairs, name):
 
 
 @pytest.mark.cuda
+@pytest.mark.warp_cpu  # the pairs fixture renders its targets on the CPU kernels
 def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
     """One captured iteration replayed from other starts gives the eager iterations from those starts; and
     successive registrations of other targets each give their eager result."""
@@ -360,6 +362,7 @@ def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
 
 
 @pytest.mark.cuda
+@pytest.mark.warp_cpu  # the pairs fixture renders its targets on the CPU kernels
 def test_cuda_graph_batch_equals_each_pair_alone(pairs):
     vol, affine, det, targets, T0, center = _cuda_pairs(pairs)
     cfg = R.RegisterConfig(iterations=10, similarity="mncc", schedule="step", step_size=3, restarts=1, engine="graph")

@@ -16,19 +16,10 @@ SHAPE = (20, 24, 18)
 REFERENCE = {"siddon": siddon_reference, "trilinear": trilinear_reference}
 
 
-def _warp_cpu_available() -> bool:
-    import warp as wp
-
-    wp.init()
-    return wp.is_cpu_available()
-
-
 # The CPU-vs-CUDA comparisons need Warp's CPU backend (its LLVM compiler ships in the same wheel). Where it is
-# missing, the CUDA results are still checked against the pure-torch reference below.
-needs_warp_cpu = pytest.mark.skipif(
-    not _warp_cpu_available() if torch.cuda.is_available() else False,
-    reason="Warp's CPU backend (warp-clang) is not installed; CUDA is checked against the reference instead",
-)
+# missing, tests/conftest.py skips them with the reason, and the CUDA results are still checked against the
+# pure-torch reference below.
+needs_warp_cpu = pytest.mark.warp_cpu
 
 
 def _rays(dtype, count=500, seed=31):

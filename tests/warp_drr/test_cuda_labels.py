@@ -11,6 +11,7 @@ from .test_labels import _poses, _scene
 pytestmark = pytest.mark.cuda
 
 
+@pytest.mark.warp_cpu  # compares with the CPU kernels
 @pytest.mark.parametrize("method", warp_drr.METHODS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_cuda_channels_and_gradients_match_cpu(method, dtype):

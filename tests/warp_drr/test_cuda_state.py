@@ -35,6 +35,7 @@ def _poses(batch, device="cuda"):
     return T.to(device)
 
 
+@pytest.mark.warp_cpu  # compares with the CPU kernels
 @pytest.mark.parametrize("affine_device", ["cpu", "cuda"])
 def test_project_with_check_false_does_not_synchronise(affine_device):
     vol, affine, s, t = _rays()
@@ -84,6 +85,7 @@ def test_forward_inside_a_first_capture_allocates_only_its_output():
     torch.testing.assert_close(static_out, drr(T2))
 
 
+@pytest.mark.warp_cpu  # compares with the CPU kernels
 def test_load_state_dict_and_half_cast_on_cuda():
     a = _drr()
     moved = torch.diag(torch.tensor([1.7, 2.1, 1.9, 1.0], dtype=torch.float64))
