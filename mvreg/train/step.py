@@ -176,11 +176,13 @@ class TrainStep:
     the CPU generator (a number, written to the device by a fill), and then either runs the device part op by
     op (``"eager"``) or replays it (``"graph"``): contrast volume, target renders, noise, network, losses,
     backward, gradient clipping and Adam, without a host synchronisation. The scheduler steps on the host;
-    its learning rate reaches a captured Adam through a device tensor filled before each replay.
+    its learning rate reaches a capturable Adam through a device tensor filled before each step.
 
     Graph mode (CUDA only): the first ``warmup_steps`` steps run eagerly on a side stream (Warp module loads,
     cuDNN autotuning, Adam's state and the allocator's pools settle there), the next one captures the step
-    (``torch.cuda.graph``) and every step replays it. If the capture fails, ``say`` gets one line with the
+    (``torch.cuda.graph``) and every step replays it. A capturable optimizer (graph mode, or eager with one)
+    reads its learning rate from a device tensor in every step, eager and replayed alike, so that both run
+    the same arithmetic (see :meth:`_optimizer_step`). If the capture fails, ``say`` gets one line with the
     reason and the run continues eagerly (``fallback`` holds the reason). The optimizer must be
     :func:`make_optimizer`'s with ``capturable=True`` in graph mode.
 
@@ -253,7 +255,10 @@ class TrainStep:
         self._bad = torch.zeros((), dtype=torch.int64, device=device)  # non-finite losses since the last read
         self._since = 0  # steps since the last read
         self._graph: torch.cuda.CUDAGraph | None = None
+        # the learning rates as device tensors, refilled from the scheduler before each step (capturable only)
         self._lr: list[torch.Tensor] = []
+        if device.type == "cuda" and all(g.get("capturable", False) for g in optimizer.param_groups):
+            self._lr = [torch.zeros((), dtype=torch.float32, device=device) for _ in optimizer.param_groups]
         self._eager_done = 0
         self._side = torch.cuda.Stream(device) if mode == "graph" else None
         self.multiplier = float("nan")
@@ -284,6 +289,8 @@ class TrainStep:
     def step(self, seed: int) -> float:
         """One optimisation step seeded by ``seed`` (:func:`step_seed`); returns the bone multiplier used."""
         multiplier = self._sample(seed)
+        for t, group in zip(self._lr, self.optimizer.param_groups):
+            t.fill_(group["lr"])  # the scheduler's rate for this step, without a sync
         if self.mode == "graph":
             self._graph_step()
         else:
@@ -297,8 +304,6 @@ class TrainStep:
 
     def _graph_step(self) -> None:
         if self._graph is not None:
-            for t, group in zip(self._lr, self.optimizer.param_groups):
-                t.fill_(group["lr"])  # the scheduler's rate for this step, without a sync
             self._graph.replay()
             return
         if self._eager_done < self.warmup_steps:
@@ -321,21 +326,12 @@ class TrainStep:
         self._graph_step()
 
     def _capture(self) -> None:
-        groups = self.optimizer.param_groups
-        rates = [group["lr"] for group in groups]
-        self._lr = [torch.full((), float(r), dtype=torch.float32, device=self.device) for r in rates]
         graph = torch.cuda.CUDAGraph()
         self.optimizer.zero_grad(set_to_none=True)  # the captured backward allocates the gradients
-        try:
-            for group, t in zip(groups, self._lr):
-                group["lr"] = t  # a captured Adam reads the rate from this tensor at every replay
-            # torch's default ("global") capture mode: an unsafe CUDA call from any thread fails the capture
-            # (and so falls back to eager) instead of slipping into the graph
-            with torch.cuda.graph(graph):
-                self._compute()
-        finally:
-            for group, r in zip(groups, rates):
-                group["lr"] = r  # the scheduler and checkpoints keep the plain number
+        # torch's default ("global") capture mode: an unsafe CUDA call from any thread fails the capture (and
+        # so falls back to eager) instead of slipping into the graph
+        with torch.cuda.graph(graph):
+            self._compute()
         self._graph = graph
 
     def _abandon(self, exc: BaseException) -> None:
@@ -380,7 +376,7 @@ class TrainStep:
         out.total.backward()
         clip = cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip)
-        self.optimizer.step()
+        self._optimizer_step()
         total = out.total.detach()
         if self._keys is None:
             self._keys = sorted(out.parts)
@@ -389,6 +385,28 @@ class TrainStep:
         self._last.copy_(values)
         self._sum.add_(total)
         self._bad.add_((~torch.isfinite(total)).long())
+
+    def _optimizer_step(self) -> None:
+        """``optimizer.step()``; a capturable one with its learning rates in the device tensors ``_lr``.
+
+        A captured Adam must read its rate from a tensor (the graph replays whatever it holds); given the same
+        rate as a Python number it rounds otherwise: on CUDA ``torch._foreach_div_`` by a number multiplies by
+        the number's reciprocal, by a tensor it divides, so the step sizes differ in the last bit, and a few
+        steps of ResNet18 on 2–4 images grow that past 1e-4 of the gradient norm. So every step of a
+        capturable optimizer, eager (the warm-up ones too) or captured, uses the tensors.
+        """
+        if not self._lr:
+            self.optimizer.step()
+            return
+        groups = self.optimizer.param_groups
+        rates = [group["lr"] for group in groups]
+        try:
+            for group, t in zip(groups, self._lr):
+                group["lr"] = t
+            self.optimizer.step()
+        finally:
+            for group, r in zip(groups, rates):
+                group["lr"] = r  # the scheduler and checkpoints keep the plain number
 
     # -- log path ----------------------------------------------------------------------------------------------
 

@@ -158,9 +158,48 @@ def test_optimizer_state_crosses_step_modes():
 
 
 @pytest.mark.cuda
+def test_capturable_adam_with_a_tensor_rate_steps_alike_eager_and_captured():
+    """What TrainStep relies on: a capturable Adam given its learning rate as a device tensor takes the same
+    steps, to the bit, eager and replayed from a captured graph, for rates that change between steps."""
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    shapes = [(64, 1, 7, 7), (512,), (16, 512), (6, 16)]
+    start = [torch.randn(s, device="cuda", generator=gen) for s in shapes]
+    grads = [[torch.randn(s, device="cuda", generator=gen) * 10.0**-k for s in shapes] for k in range(5)]
+    rates = [1e-3, 7.3e-4, 3.1e-4, 9.9e-5, 1e-5]
+    result = {}
+    for kind in ("eager", "captured"):
+        params = [p.clone().requires_grad_() for p in start]
+        opt = torch.optim.Adam(params, lr=rates[0], weight_decay=1e-4, capturable=True)
+        rate = torch.zeros((), device="cuda")
+        opt.param_groups[0]["lr"] = rate
+        for p in params:
+            p.grad = torch.zeros_like(p)
+        graph = None
+        for k, (gs, r) in enumerate(zip(grads, rates)):
+            for p, g in zip(params, gs):
+                p.grad.copy_(g)
+            rate.fill_(r)
+            if kind == "eager" or k == 0:  # the first step makes Adam's state, eagerly in both
+                opt.step()
+                continue
+            if graph is None:
+                graph = torch.cuda.CUDAGraph()
+                with torch.cuda.graph(graph):
+                    opt.step()
+            graph.replay()
+        result[kind] = [p.detach().clone() for p in params]
+    for a, b in zip(result["eager"], result["captured"]):
+        assert torch.equal(a, b), float((a - b).abs().max())
+
+
+@pytest.mark.cuda
 @pytest.mark.parametrize("single_view", [False, True], ids=["cross", "single"])
 def test_graph_steps_equal_eager_steps_on_cuda(single_view, monkeypatch):
     """Three warm-up steps, the capture and three replays give the eager run's losses and weights.
+
+    Both runs' Adam is capturable and reads its learning rate from a device tensor in every step (TrainStep's
+    rule): given the rate as a number, foreach Adam rounds its step sizes otherwise (it multiplies by the
+    reciprocal instead of dividing), and eager steps would then not run the replayed arithmetic.
 
     cuDNN's deterministic algorithms on: its default ones may accumulate weight gradients with atomics, and on
     ResNet18 with 2-4 images per batch the run-to-run differences that leaves grow over seven steps, so a
@@ -193,16 +232,28 @@ def test_graph_steps_equal_eager_steps_on_cuda(single_view, monkeypatch):
 
 
 @pytest.mark.cuda
-def test_graph_mode_trains_checkpoints_and_resumes_on_cuda(tmp_path):
-    """mvreg.train in graph mode (the CUDA default), with validation and a checkpoint mid-run; an eager
-    checkpoint resumes in graph mode and the other way round."""
+def test_graph_mode_trains_checkpoints_and_resumes_on_cuda(tmp_path, monkeypatch):
+    """mvreg.train in graph mode (the CUDA default), with validation and a checkpoint mid-run: a graph run
+    stopped and resumed ends exactly where the run without a break ends (the capture comes again after
+    resuming); an eager checkpoint resumes in graph mode.
+
+    cuDNN's deterministic algorithms on, as in the test above (mvreg.train turns its benchmark on: the
+    algorithms it picks are cached for the process, so every run here uses the same ones).
+
+    The eager-then-graph run is not compared with the graph run: its eager steps run Adam's non-capturable
+    arithmetic, which rounds the step sizes otherwise, and such last-bit differences grow over these 10
+    steps past any useful tolerance (on an H200, before the graph's warm-up steps used the replays'
+    arithmetic: val mTRE 140.6 mm against 152.4 mm; on the CPU, a last-bit change of Adam's step sizes
+    alone reaches 6e-2 of the gradient norm within 7 steps)."""
     from mvreg.train import build_parser, config_from_args, train
 
+    monkeypatch.setattr(torch.backends.cudnn, "deterministic", True)
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", torch.backends.cudnn.benchmark)  # restored after
     base = [
         "--device", "cuda", "--batch-size", "2", "--views", "2", "--image-size", "32", "--val-samples", "4",
         "--steps-per-epoch", "4", "--log-every", "2", "--set", "data.phantom_shape=32,32,32",
         "--set", "model.hidden=32", "--set", "optim.warmup_steps=1",
-    ]
+    ]  # fmt: skip
 
     def cfg(out, *extra):
         return config_from_args(build_parser().parse_args([*base, "--out", str(out), "--steps", "10", *extra]))
@@ -211,8 +262,13 @@ def test_graph_mode_trains_checkpoints_and_resumes_on_cuda(tmp_path):
     # 3 eager warm-up steps, the capture at the 4th, replays after it: "graph" means the capture succeeded
     assert full["step_mode"] == "graph" and full["step"] == 10
     assert all(math.isfinite(v) for v in full["val"].values())
+    part = train(cfg(tmp_path / "resumed"), stop_after=3)
+    assert part["step_mode"] == "graph" and part["step"] == 3
+    rest = train(cfg(tmp_path / "resumed"), resume="auto")
+    assert rest["step_mode"] == "graph" and rest["step"] == 10  # 7 steps: warm-up, capture, replays
+    assert rest["val"] == full["val"]
     part = train(cfg(tmp_path / "mixed", "--set", "train.step_mode=eager"), stop_after=3)
     assert part["step_mode"] == "eager" and part["step"] == 3
     rest = train(cfg(tmp_path / "mixed"), resume="auto", overrides={"train": {"step_mode": "auto"}})
-    assert rest["step_mode"] == "graph" and rest["step"] == 10  # 7 steps: warm-up, capture, replays
-    assert rest["val"]["mtre_mm"] == pytest.approx(full["val"]["mtre_mm"], rel=0.05)
+    assert rest["step_mode"] == "graph" and rest["step"] == 10
+    assert all(math.isfinite(v) for v in rest["val"].values())
