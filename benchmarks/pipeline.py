@@ -21,7 +21,7 @@ DiffDRR-rendered X-rays (another renderer) are listed as skipped when DiffDRR is
 
     python benchmarks/pipeline.py --checkpoint runs/mvreg/model.pt --preset robust --pairs 10
     python benchmarks/pipeline.py --preset global --pairs 5 --device cpu     # trains a small regressor first
-    python benchmarks/pipeline.py --checkpoint M.pt --preset paper -- --iterations 200 --scales 2,1
+    python benchmarks/pipeline.py --checkpoint M.pt --preset paper -- --iterations 200 --levels 2,1
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ def summarize(records: list[dict]) -> list[dict]:
 
 
 def flag_counts(records: list[dict]) -> dict:
-    """How well the low-similarity flag (views still below ``--retry-below`` after the retries) tells the
+    """How well the low-similarity flag (views still below ``retries.below`` after the retries) tells the
     gross failures: views flagged, flagged over 10 mm and under 1 mm, and views over 10 mm left unflagged
     (all ``None`` without retries)."""
     if any(r.get("low_similarity") is None for r in records):
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--cross", str(ckpt), "--pairs", str(args.pairs), "--seed", str(args.seed),
         "--sim-intensity", "mu", "--sim-bone", str(args.sim_bone), "--photons", str(args.photons),
         "--blur", str(args.blur), "--gamma", args.gamma, "--contrast", args.contrast,
-        "--collimation", str(args.collimation), "--drr-intensity", args.drr_intensity,
+        "--collimation", str(args.collimation), "--intensity", args.drr_intensity,
         "--bone-multiplier", str(args.bone_multiplier), "--preset", args.preset,
         "--device", str(device), "--threads", str(args.threads), "--batch-pairs", str(args.batch_pairs),
         "--out", str(out / "evaluate"), "--progress", "off", *extra,

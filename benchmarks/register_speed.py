@@ -85,9 +85,10 @@ def bench(
     gen = torch.Generator().manual_seed(seed)
     eps = sample_twists(groups, views, cfg.sampling.distribution(), generator=gen, dtype=torch.float64)
     T = scene.poses(eps.to(device)).cpu()
-    reg_cfg = RegisterConfig(
-        iterations=iterations, similarity=similarity, schedule=schedule, mode=mode, engine=engine
-    )
+    reg_cfg = RegisterConfig().with_settings({
+        "local.iterations": iterations, "local.similarity.measure": similarity,
+        "local.optimizer.schedule": schedule, "mode": mode, "local.engine": engine,
+    })  # fmt: skip
     volume = registration_volume(scene, reg_cfg)
     import warp_drr
 

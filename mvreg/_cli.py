@@ -117,8 +117,11 @@ def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, se
     that precedence is defaults < config file < command line and argparse checks every value.
 
     The file holds ``option = value`` pairs, top level or under a ``[section]`` table (``[register]``,
-    ``[evaluate]``), named like the long options with ``-`` or ``_`` (``lr_rot = 0.01``, ``images = ["a.npy",
-    "b.npy"]``, ``scales = [4, 2, 1]`` or ``"4,2,1"``, ``no_log = true``).
+    ``[evaluate]``), named like the long options with ``-`` or ``_`` (``iterations = 200``, ``images =
+    ["a.npy", "b.npy"]``, ``levels = [4, 2, 1]`` or ``"4,2,1"``, ``no_log = true``). Where the command has
+    registration settings (``--set``), a table of them sets them as ``--set`` does, below the command line's
+    flags and ``--set``: ``[register.local.optimizer]`` with ``lr_rot = 0.002`` is ``local.optimizer.lr_rot =
+    0.002``.
 
     Raises:
         ValueError: the file is missing or unreadable, or names an option the command does not have, or a
@@ -140,6 +143,9 @@ def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, se
     front: list[str] = []
     for key, value in data.items():
         dest = str(key).replace("-", "_")
+        if isinstance(value, dict) and "register_file_set" in actions:  # a table of registration settings
+            front += [a for path, v in _setting_paths(value, f"{key}.") for a in ("--file-set", f"{path}={v}")]
+            continue
         if dest not in actions:
             raise ValueError(
                 f"{path}: {parser.prog} has no option {key!r}; options: {', '.join(sorted(actions))}"
@@ -160,12 +166,29 @@ def argv_with_config(parser: argparse.ArgumentParser, argv: list[str] | None, se
         elif isinstance(value, list):
             if action.type is not None:
                 raise ValueError(f"{path}: {key} takes one value, got the list {value!r}")
-            front += [flag, ",".join(str(v) for v in value)]  # comma lists: --scales 4,2,1
+            front += [flag, ",".join(str(v) for v in value)]  # comma lists: --levels 4,2,1
         elif isinstance(value, dict):
             raise ValueError(f"{path}: {key} takes a value, got a table")
         else:
             front += [flag, str(value)]
     return front + argv
+
+
+def _setting_paths(table: dict, prefix: str):
+    """``(dotted path, value)`` pairs of a nested table of settings; a list as ``a,b,c`` (``levels = [4, 2,
+    1]``), a table in a list as ``factor:share:lr`` (``levels = [{factor = 4, share = 6, lr = 1}, ...]``)."""
+    for key, value in table.items():
+        if isinstance(value, dict):
+            yield from _setting_paths(value, f"{prefix}{key}.")
+            continue
+        if isinstance(value, list):
+            value = ",".join(
+                ":".join(str(v[k]) for k in ("factor", "share", "lr") if k in v) if isinstance(v, dict) else str(v)
+                for v in value
+            )
+        elif isinstance(value, bool):
+            value = str(value).lower()
+        yield f"{prefix}{key}", value
 
 
 class Progress:

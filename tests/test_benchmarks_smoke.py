@@ -381,8 +381,8 @@ def test_pipeline_tiny_cpu_run_trains_predicts_refines_and_reports(tmp_path):
     out = tmp_path / "pipe"
     argv = ["--device", "cpu", "--pairs", "1", "--train-steps", "2", "--train-size", "32", "--train-phantom", "32",
             "--train-batch", "2", "--out", str(out), "--preset", "robust",
-            "--", "--iterations", "6", "--scales", "2,1", "--restarts", "0", "--global-search", "4",
-            "--global-rounds", "1", "--global-scale", "2", "--patch-size", "5"]  # fmt: skip
+            "--", "--iterations", "6", "--levels", "2,1", "--restarts", "0", "--set", "register.global_search.candidates=4",
+            "--set", "register.global_search.rounds=1", "--set", "register.global_search.scale=2", "--set", "register.local.similarity.patch_size=5"]  # fmt: skip
     got = pipeline.main(argv)
     data = json.loads((out / "pipeline.json").read_text())
     assert data["schema"] == "pipeline/1" and data["device"] == "cpu"

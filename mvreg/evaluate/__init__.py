@@ -29,7 +29,7 @@ only when asked for.
 """
 
 from .._lazy import lazy_attributes
-from .cases import ABLATION_METHOD, DIFFPOSE_METHOD, method_register_config, perturb_poses, registration_label
+from .cases import ABLATION_METHOD, DIFFPOSE_METHOD, method_register_config, perturb_poses
 from .deepfluoro import deepfluoro_pairs
 from .tables import METRICS, aggregate, markdown_tables, view_metrics
 
@@ -44,7 +44,6 @@ __all__ = [
     "markdown_tables",
     "method_register_config",
     "perturb_poses",
-    "registration_label",
     "view_metrics",
 ]
 

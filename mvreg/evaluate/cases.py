@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -11,14 +12,15 @@ import torch
 
 from ..files.checkpoints import load_regressor
 from ..register import (
+    REGISTER_PRESETS,
     PoseModel,
     RegisterConfig,
     predict_twists,
     register,
-    register_preset,
     registration_bone,
     registration_volume,
 )
+from ..register.starts import start_model
 from ..sampling import volume_center
 from .tables import view_metrics
 
@@ -42,74 +44,17 @@ def perturb_poses(T: torch.Tensor, center, rot_deg: float, trans_mm: float, gene
 
 def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConfig:
     """The fine-registration settings of a method: DiffPose's baseline always gets DiffPose's test-time recipe
-    (``diffpose`` preset, one view at a time) with this evaluation's DRR model and border; the others ``reg_cfg``."""
+    (``diffpose`` preset, one view at a time) with this evaluation's DRR model, border, checks, returned
+    iterate, trajectory and engine; the others ``reg_cfg``."""
     if method != DIFFPOSE_METHOD:
         return reg_cfg
-    return register_preset(
-        "diffpose",
-        mode="independent",
-        border=reg_cfg.border,
-        intensity=reg_cfg.intensity,
-        bone_multiplier=reg_cfg.bone_multiplier,
-        return_best=reg_cfg.return_best,
-        trajectory_every=reg_cfg.trajectory_every,
-        max_move_mm=reg_cfg.max_move_mm,
-        min_field_fraction=reg_cfg.min_field_fraction,
-        engine=reg_cfg.engine,
-    )
-
-
-def _grid_label(cfg: RegisterConfig, points: int) -> str:
-    """The translation grid of ``points`` per axis, as :func:`registration_label` names it."""
-    return (
-        f"a translation grid of {points}³ ({cfg.global_grid_mm:g} mm, 1/{cfg.global_grid_scale}, "
-        f"{cfg.global_grid_keep} maxima)"
-    )
-
-
-def registration_label(cfg: RegisterConfig, fixed: bool) -> str:
-    """One line naming a fine-registration setting; the joint mode of temporal views is marked "oracle twists"
-    (it is given the true twists between the views, which real pairs do not have)."""
-    mode = cfg.mode
-    if mode == "joint":
-        mode = "joint through the fixed rig" if fixed else "joint, oracle twists"
-    scales = ",".join(str(f) for f in cfg.scales)
-    if cfg.scale_shares is not None or cfg.scale_lr is not None:
-        its = ",".join(str(n) for n in cfg.iterations_per_scale())
-        scales += f" ({its} iterations, lr x{','.join(f'{x:g}' for x in cfg.lr_per_scale())})"
-    if cfg.carry_moments and len(cfg.scales) > 1:
-        scales += " (Adam carried over)"
-    return (
-        f"{mode}, {cfg.similarity}, schedule {cfg.schedule}, scales {scales}, lr {cfg.lr_rot:g} / {cfg.lr_trans:g}, "
-        f"{cfg.iterations} iterations"
-        + (
-            f", {cfg.restarts} restarts ({cfg.restart_rot_deg:g}°, {cfg.restart_trans_mm:g} mm)"
-            if cfg.restarts
-            else ""
-        )
-        + (
-            f", global stage {cfg.global_candidates} x {cfg.global_rounds} rounds ({cfg.global_rot_deg:g}°, "
-            f"{cfg.global_trans_mm:g} mm, 1/{cfg.global_scale}, keep {cfg.global_keep})"
-            + (f" after {_grid_label(cfg, cfg.global_grid)}" if cfg.global_grid else "")
-            if cfg.global_candidates
-            else ""
-        )
-        + (
-            f", up to {cfg.retries} retries below similarity {cfg.retry_below:g} "
-            f"(spread x{cfg.retry_widen:g} each"
-            + (f", {_grid_label(cfg, cfg.retry_grid)}" if cfg.retry_grid else "")
-            + ")"
-            if cfg.retries
-            else ""
-        )
-        + (", bone contrast fitted" if cfg.fit_bone else "")
-        + (
-            ", starts chosen among the cross-view hypotheses" + ("" if fixed else " (oracle twists)")
-            if cfg.hypotheses == "cross"
-            else ""
-        )
-        + f", returns the {cfg.returned_iterate}"
-    )
+    ours = reg_cfg.local
+    base = REGISTER_PRESETS["diffpose"]
+    local = dataclasses.replace(
+        base.local, return_best=ours.return_best, trajectory_every=ours.trajectory_every, engine=ours.engine,
+        similarity=dataclasses.replace(base.local.similarity, border=ours.similarity.border),
+    )  # fmt: skip
+    return dataclasses.replace(base, local=local, mode="independent", drr=reg_cfg.drr, checks=reg_cfg.checks)
 
 
 @dataclass
@@ -138,22 +83,22 @@ def _fine(
     scene = case.scene
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
-    bone = registration_bone(scene) if reg_cfg.fit_bone else None
+    bone = registration_bone(scene) if reg_cfg.local.similarity.fit_bone else None
     outs, status, sims, times, iters, engines, starts, low = [], [], [], [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
-        twists = None
-        if reg_cfg.mode == "joint" and not case.fixed:
-            if case.eps_true is None:
-                raise ValueError("--mode joint needs known twists between the views (simulated temporal pairs)")
-            twists = case.eps_true[sl]
-        T0_sl, eps_sl = T0[sl], None if eps_hat is None else eps_hat[sl]
-        if eps_sl is not None and reg_cfg.hypotheses == "cross":
-            eps_sl, picked = _cross_view_starts(case, sl, eps_sl, reg_cfg, volume, bone, method)
-            T0_sl = scene.poses(eps_sl.to(scene.device)).cpu().double()
-            starts += picked
-        pm = PoseModel.for_scene(scene, T0_sl, mode=reg_cfg.mode, fixed=case.fixed, twists=twists,
-                                 eps_hat=eps_sl)
+        if reg_cfg.mode == "joint" and not case.fixed and case.eps_true is None:
+            raise ValueError("--mode joint needs known twists between the views (simulated temporal pairs)")
+        # the simulation's twists: the temporal views' relation (oracle twists), as --mode joint uses them
+        twists = None if case.fixed or case.eps_true is None else case.eps_true[sl].double()
+        start = start_model(
+            scene, reg_cfg, T0[sl], eps_hat=None if eps_hat is None else eps_hat[sl], fixed=case.fixed,
+            twists=twists, targets=case.images[sl], detector=case.detector, volume=volume, method=method,
+            bone=bone,
+        )  # fmt: skip
+        if start.choice is not None:
+            starts += _hypotheses_record(start)
+        pm = start.model
         if progress is not None:
             progress.label = f"pairs {sl.start + 1}-{sl.stop} of {P}"
         res = register(
@@ -180,33 +125,15 @@ def _fine(
     return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low
 
 
-def _cross_view_starts(case: Case, sl: slice, eps_hat, reg_cfg: RegisterConfig, volume, bone, method: str):
-    """``reg_cfg.hypotheses = "cross"``: the pairs ``sl``'s starts chosen among both views' estimates through
-    the views' relation (:func:`mvreg.register.hypotheses.choose_twists`). Returns the start twists
-    ``(p, 2, 6)`` and, per pair and view, ``{"start_hypothesis": the view whose estimate it starts from (or
-    "mean"), "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
-    from ..register.hypotheses import choose_for_scene
-
-    scene = case.scene
-    offsets = None
-    if not case.fixed:
-        if case.eps_true is None:
-            raise ValueError(
-                "--hypotheses cross needs the views' relation: a fixed rig or the temporal views' twists"
-            )
-        tw = case.eps_true[sl].double()
-        offsets = tw - tw[:, :1]  # the oracle twists between the views, as --mode joint uses them
-    choice, gap = choose_for_scene(scene, volume, case.detector, case.images[sl].to(scene.device), eps_hat,
-                                   reg_cfg, offsets=offsets, method=method, bone=bone)  # fmt: skip
-    picked = [
-        [
-            {"start_hypothesis": "mean" if int(choice.chosen[p, i]) == 2 else int(choice.chosen[p, i]),
-             "disagreement_mm": float(gap[p, i, 1 - i])}
-            for i in range(2)
-        ]
-        for p in range(eps_hat.shape[0])
+def _hypotheses_record(start) -> list:
+    """Per pair and view of a cross-view start: ``{"start_hypothesis": the view whose estimate it starts from
+    (or "mean"), "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
+    chosen, gap = start.choice.chosen, start.disagreement_mm
+    return [
+        [{"start_hypothesis": "mean" if int(chosen[p, i]) == 2 else int(chosen[p, i]),
+          "disagreement_mm": float(gap[p, i, 1 - i])} for i in range(2)]
+        for p in range(chosen.shape[0])
     ]  # fmt: skip
-    return choice.eps_start, picked
 
 
 def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None) -> list[dict[str, Any]]:
@@ -275,7 +202,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
-                        "low_similarity": low[p][i],  # still below --retry-below after the retries
+                        "low_similarity": low[p][i],  # still below retries.below after the retries
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                         **(starts[p][i] if starts else {}),
@@ -284,7 +211,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         counted = int(case.counted.sum())
         print(
             f"[mvreg.evaluate] {case.label} {name}: {P} pairs, {counted} X-rays counted | "
-            f"{registration_label(cfg_m, case.fixed)} | fine registration {wall:.1f} s "
+            f"{cfg_m.describe(case.fixed)} | fine registration {wall:.1f} s "
             f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {args.batch_pairs}, "
             f"{', '.join(sorted(set(engines)))})",
             flush=True,

@@ -39,7 +39,6 @@ from .cases import (
     Case,
     evaluate_case,
     method_register_config,
-    registration_label,
 )
 from .deepfluoro import deepfluoro_pairs
 from .tables import METRICS, aggregate, markdown_tables
@@ -377,8 +376,8 @@ def run(args) -> dict[str, Any]:
     device = _device(args.device)
     # The DRRs of fine registration: on simulated X-rays the renderer knows the simulation's physics (μ from
     # HU, its bone contrast) and only the degradations differ; on real X-rays DiffPose's density at 2.5.
-    if args.drr_intensity is None:
-        args.drr_intensity = "diffdrr" if args.deepfluoro else args.sim_intensity
+    if args.intensity is None:
+        args.intensity = "diffdrr" if args.deepfluoro else args.sim_intensity
     if args.bone_multiplier is None:
         args.bone_multiplier = 2.5 if args.deepfluoro else args.sim_bone
     if args.border is None:  # simulated shutters cover at most --collimation of each side
@@ -403,7 +402,7 @@ def run(args) -> dict[str, Any]:
         records += evaluate_case(case, reg_cfg, args, device, case.scene.drr.method, progress)
     summary = aggregate(records)
     labels = {c.label: f"{c.label} ({c.scene.source})" for c in cases}
-    setting = {m: registration_label(method_register_config(m, reg_cfg), fixed) for m in summary["methods"]}
+    setting = {m: method_register_config(m, reg_cfg).describe(fixed) for m in summary["methods"]}
     tables = (
         "Fine registration (preset " + args.preset + "):\n\n"
         + "".join(f"- {m}: {lab}\n" for m, lab in setting.items())

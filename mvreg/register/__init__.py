@@ -42,7 +42,22 @@ and the command line (:mod:`.options`, :mod:`.cli`), which loads only when asked
 
 from .._lazy import lazy_attributes
 from .coarse import check_ct, check_geometry, predict_twists
-from .config import REGISTER_PRESETS, RESULT_FORMAT, RegisterConfig, register_preset
+from .config import (
+    RESULT_FORMAT,
+    Checks,
+    DRRModel,
+    GlobalSearch,
+    Grid,
+    Level,
+    LocalConfig,
+    Optimizer,
+    RegisterConfig,
+    Restarts,
+    Retries,
+    Similarity,
+    levels,
+)
+from .presets import REGISTER_PRESETS, register_preset
 from .optim import adam_update, exp_step
 from .pipeline import register
 from .poses import PoseModel
@@ -51,12 +66,22 @@ from .result import RegistrationResult
 from .similarity import bone_fit, similarity_target, view_weights
 
 __all__ = [
+    "Checks",
+    "DRRModel",
+    "GlobalSearch",
+    "Grid",
+    "Level",
+    "LocalConfig",
+    "Optimizer",
     "PoseModel",
     "RegisterConfig",
     "REGISTER_PRESETS",
     "RESULT_FORMAT",
     "RegistrationProblem",
     "RegistrationResult",
+    "Restarts",
+    "Retries",
+    "Similarity",
     "adam_update",
     "bone_fit",
     "build_parser",
@@ -64,6 +89,7 @@ __all__ = [
     "check_geometry",
     "chosen_preset",
     "exp_step",
+    "levels",
     "main",
     "predict_twists",
     "register",

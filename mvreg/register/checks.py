@@ -1,6 +1,6 @@
 """Plausibility warnings for registered views whose similarity looks fine: what a user cannot see from the
 similarity alone. A view that did not fail gets ``status = "warning"`` and the reasons when its pose moved the
-CT further from the initial pose than the prior allows (``RegisterConfig.max_move_mm``), or when the CT left
+CT further from the initial pose than the prior allows (``Checks.max_move_mm``), or when the CT left
 most of the detector's field (less than ``min_field_fraction`` of the share of the CT that projected onto it at
 the start)."""
 
@@ -55,10 +55,10 @@ def _moved_mm(T0: torch.Tensor, T1: torch.Tensor, points: torch.Tensor) -> torch
     return mtre_3d(T0.double().cpu(), T1.double().cpu(), points.double().cpu())
 
 
-def warn_implausible(status, reasons, T_initial, T_end, shape, affine, detector, cfg) -> None:
+def warn_implausible(status, reasons, T_initial, T_end, shape, affine, detector, checks) -> None:
     """Turn ``"ok"`` views into ``"warning"`` (in place) with their reasons: ``status`` / ``reasons`` per group,
-    per view; ``T_initial``, ``T_end`` ``(G, N, 4, 4)`` (mm); the CT's ``shape`` and ``affine``; ``cfg`` a
-    :class:`RegisterConfig` (``max_move_mm``, ``min_field_fraction``; 0 turns a check off)."""
+    per view; ``T_initial``, ``T_end`` ``(G, N, 4, 4)`` (mm); the CT's ``shape`` and ``affine``; ``checks`` a
+    :class:`~.config.Checks` (``max_move_mm``, ``min_field_fraction``; 0 turns a check off)."""
     from ..metrics import box_points
 
     moved = _moved_mm(T_initial, T_end, box_points(tuple(shape), affine))
@@ -70,13 +70,13 @@ def warn_implausible(status, reasons, T_initial, T_end, shape, affine, detector,
                 continue
             why = []
             m = float(moved[g, i])
-            if cfg.max_move_mm and m > cfg.max_move_mm:
+            if checks.max_move_mm and m > checks.max_move_mm:
                 why.append(
                     f"the pose moved the CT {m:.0f} mm from the initial pose (more than max_move_mm = "
-                    f"{cfg.max_move_mm:g}): the similarity may have found another structure"
+                    f"{checks.max_move_mm:g}): the similarity may have found another structure"
                 )
             a, b = float(f0[g, i]), float(f1[g, i])
-            if cfg.min_field_fraction and b < cfg.min_field_fraction * a:
+            if checks.min_field_fraction and b < checks.min_field_fraction * a:
                 why.append(
                     f"the CT left most of the field: {100 * b:.0f} % of it projects onto the detector, "
                     f"{100 * a:.0f} % did at the start"

@@ -35,6 +35,7 @@ from .options import (
 from .poses import PoseModel
 from .pairs import pair_args, pair_folders
 from .pipeline import register
+from .starts import start_model
 
 __all__ = ["build_parser", "main", "read_poses", "run", "simulation_physics"]
 
@@ -78,7 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ct.add_argument("--specimen", metavar="ID", help="DeepFluoro specimen: paper number 1-6 or group name")
     ct.add_argument(
-        "--landmarks", metavar="PATH", help="landmarks (CSV / JSON, world mm) for errors and figures"
+        "--landmarks", metavar="PATH",
+        help="landmarks for errors and figures, world mm: CSV 'name,x,y,z', JSON, or 3D Slicer markups "
+        "(.mrk.json, .fcsv; LPS or RAS as the file states)"
     )
     ct.add_argument("--mask", metavar="SEG", help="a label volume (integer labels) on the CT's voxel grid: the DRRs render only the structures --labels names (default: the checkpoint's)")
     ct.add_argument("--labels", metavar="K,K,...", help="with --mask: the labels to render (default: every nonzero one)")
@@ -145,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--method", choices=("siddon", "trilinear"), help="renderer (default: the checkpoint's)")
     add_run_options(out, p, "register")
     # Unset unless given: by default the DRR matches the physics a simulation's truth.json records.
-    p.set_defaults(drr_intensity=None, bone_multiplier=None)
+    p.set_defaults(intensity=None, bone_multiplier=None)
     return p
 
 
@@ -299,17 +302,17 @@ def simulation_physics(path) -> dict[str, Any] | None:
 
 
 def _physics_defaults(args: argparse.Namespace) -> None:
-    """Fill an unset ``--drr-intensity`` / ``--bone-multiplier``: from the simulation's physics recorded in the
+    """Fill an unset ``--intensity`` / ``--bone-multiplier``: from the simulation's physics recorded in the
     ``--init-poses`` or ``--true-poses`` file, else the paper's defaults (DiffDRR density, bone × 2.5)."""
     phys = None
     for path in (getattr(args, "init_poses", None), getattr(args, "true_poses", None)):
         if path is not None and phys is None:
             phys = simulation_physics(path)
     d = RegisterConfig()
-    if getattr(args, "drr_intensity", None) is None:
-        args.drr_intensity = phys["intensity"] if phys else d.intensity
+    if getattr(args, "intensity", None) is None:
+        args.intensity = phys["intensity"] if phys else d.drr.intensity
     if getattr(args, "bone_multiplier", None) is None:
-        args.bone_multiplier = phys["bone_multiplier"] if phys else d.bone_multiplier
+        args.bone_multiplier = phys["bone_multiplier"] if phys else d.drr.bone_multiplier
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -388,68 +391,39 @@ def _prepare(args, scene, ckpt, device, reg_cfg, cfg, volume) -> argparse.Namesp
     if ckpt is not None:
         trained = detector_from_dict(ckpt["reference"]["detector"])
         check_geometry(trained, det, what="the preprocessed images")
-        model = load_regressor(ckpt, device)
-        eps_hat = predict_twists(model, images[:, None].to(device), trained.height).cpu()
-        eps_in = eps_hat[None] if fixed else eps_hat
-        T0 = scene.poses(eps_in.to(device)).reshape(N, 4, 4).cpu().double()
-    if args.init_poses is not None:
-        T0 = read_poses(args.init_poses, N)
-        eps_hat = None
+    # one source of start poses (the DICOM angles, given poses, else the regressor: run only when used)
     if init_dicom:
         T0 = _poses_from_dicom(args, scene)
-        eps_hat = None
-    twists = None
-    if reg_cfg.mode == "joint" and not fixed:
-        if args.twists is None:
-            raise ValueError(
-                "joint registration (--mode joint, or --preset rig) of temporal views needs their known "
-                "twists (--twists JSON), or --fixed-views"
-            )
-        twists = read_twists(args.twists, N)[None]
+    elif args.init_poses is not None:
+        T0 = read_poses(args.init_poses, N)
+    elif ckpt is not None:
+        model = load_regressor(ckpt, device)
+        eps_hat = predict_twists(model, images[:, None].to(device), trained.height).cpu()[None]  # (1, N, 6)
+        T0 = scene.poses(eps_hat.to(device)).reshape(N, 4, 4).cpu().double()
+    else:
+        raise ValueError("no initial poses: give --checkpoint, --init-poses or --init-from-dicom")
     if reg_cfg.hypotheses == "cross" and eps_hat is None:
         raise ValueError(
             "--hypotheses cross chooses among a regressor's estimates: give --checkpoint, not given poses"
         )
-    hypotheses, eps_start = None, eps_hat
-    if eps_hat is not None and reg_cfg.hypotheses == "cross":
-        eps_start, hypotheses = _cross_view_starts(
-            args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume
-        )
-        T0 = scene.poses((eps_start[None] if fixed else eps_start).to(device)).reshape(N, 4, 4).cpu().double()
-    pm = PoseModel.for_scene(scene, T0[None], mode=reg_cfg.mode, fixed=fixed, twists=twists,
-                             eps_hat=None if eps_start is None else eps_start[None])
+    twists = None if fixed or args.twists is None else read_twists(args.twists, N)[None]
+    start = start_model(
+        scene, reg_cfg, T0[None], eps_hat=eps_hat, fixed=fixed, twists=twists,
+        targets=images[None, :, None], detector=det, volume=volume, method=cfg.data.method,
+        bone=registration_bone(scene) if reg_cfg.local.similarity.fit_bone else None,
+    )  # fmt: skip
+    hypotheses = None
+    if start.choice is not None:
+        gap = start.disagreement_mm[0]
+        hypotheses = [
+            {"start_hypothesis": "mean" if int(start.choice.chosen[0, i]) == N else int(start.choice.chosen[0, i]),
+             "scores": start.choice.score[0, i].tolist(), "disagreement_mm": gap[i].tolist()}
+            for i in range(N)
+        ]  # fmt: skip
     return argparse.Namespace(
-        images=images, det=det, names=names, truth=truth, recipe=recipe, eps_hat=eps_hat, model=pm,
-        fixed=fixed, hypotheses=hypotheses,
-    )
-
-
-def _cross_view_starts(args, scene, images, det, eps_hat, fixed, reg_cfg, cfg, volume):
-    """``--hypotheses cross``: the views' start twists ``(N, 6)`` chosen among every view's estimate through
-    the views' relation (the fixed rig, or ``--twists``), and per view ``{"start_hypothesis", "scores",
-    "disagreement_mm"}`` for the result document."""
-    from .hypotheses import choose_for_scene
-
-    N = eps_hat.shape[0]
-    offsets = None
-    if not fixed:
-        if args.twists is None:
-            raise ValueError(
-                "--hypotheses cross needs the views' relation: --fixed-views, or the temporal views' "
-                "--twists JSON"
-            )
-        tw = read_twists(args.twists, N).double()
-        offsets = (tw - tw[:1])[None]
-    bone = registration_bone(scene) if reg_cfg.fit_bone else None
-    choice, gap = choose_for_scene(scene, volume, det, images[None, :, None].to(volume.device), eps_hat[None],
-                                   reg_cfg, offsets=offsets, method=cfg.data.method, bone=bone)  # fmt: skip
-    gap = gap[0]
-    info = [
-        {"start_hypothesis": "mean" if int(choice.chosen[0, i]) == N else int(choice.chosen[0, i]),
-         "scores": choice.score[0, i].tolist(), "disagreement_mm": gap[i].tolist()}
-        for i in range(N)
-    ]  # fmt: skip
-    return choice.eps_start[0], info
+        images=images, det=det, names=names, truth=truth, recipe=recipe,
+        eps_hat=None if eps_hat is None else eps_hat[0], model=start.model, fixed=fixed, hypotheses=hypotheses,
+    )  # fmt: skip
 
 
 def _register(args, scene, det, targets, model, reg_cfg, cfg, volume, device):
@@ -463,7 +437,7 @@ def _register(args, scene, det, targets, model, reg_cfg, cfg, volume, device):
         reg_cfg,
         method=cfg.data.method,
         progress=Progress("mvreg.register", getattr(args, "progress", "auto")),
-        bone=registration_bone(scene) if reg_cfg.fit_bone else None,
+        bone=registration_bone(scene) if reg_cfg.local.similarity.fit_bone else None,
     )
 
 
@@ -485,7 +459,7 @@ def _document(args, scene, ckpt, pair, res, g: int, reg_cfg, device, setup_s) ->
         "views_relation": "fixed PA+LAT rig" if pair.fixed else "temporal",
         "config": asdict(reg_cfg),
         "preset": args.preset,
-        "returned": reg_cfg.returned_iterate,
+        "returned": reg_cfg.local.returned_iterate,
         "device": str(device),
         "engine": res.engine,
         "load_s": setup_s,
@@ -523,7 +497,7 @@ def _run_batch(args) -> dict[str, Any]:
     first = per_pair[0]
     device, reg_cfg, ckpt, cfg, scene, t0 = _setup(first)  # physics defaults from the first pair's files
     for a in per_pair:
-        a.drr_intensity, a.bone_multiplier = first.drr_intensity, first.bone_multiplier
+        a.intensity, a.bone_multiplier = first.intensity, first.bone_multiplier
     volume = registration_volume(scene, reg_cfg)
     pairs = [_prepare(a, scene, ckpt, device, reg_cfg, cfg, volume) for a in per_pair]
     shapes = {(tuple(p.images.shape), tuple(sorted(detector_dict(p.det).items()))) for p in pairs}

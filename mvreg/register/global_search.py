@@ -8,24 +8,25 @@ mm), ``T = C · Exp(δ) · C⁻¹ · T_start`` for independent views and ``x = x
 (:class:`~mvreg.register.poses.PoseModel`), in rounds:
 
 - round 0: the start itself and ``K − 1`` offsets ``δ = σ ⊙ Φ⁻¹(u)``, ``u`` a scrambled Sobol set of the seed
-  (``σ`` = ``global_rot_deg`` / ``global_trans_mm`` per component: the spread of the regressor's error); the
-  ``M = global_keep`` best-scoring candidates of each view (of each group, tied) become ``M`` tracks;
-- rounds 1 … ``global_rounds − 1``: around each track's best so far, the track itself and ``K − 1`` new offsets
-  at the spread × ``global_shrink`` per round (elitist: a track's score never falls).
+  (``σ`` = ``rot_deg`` / ``trans_mm`` per component: the spread of the regressor's error); the
+  ``M = keep`` best-scoring candidates of each view (of each group, tied) become ``M`` tracks;
+- rounds 1 … ``rounds − 1``: around each track's best so far, the track itself and ``K − 1`` new offsets
+  at the spread × ``shrink`` per round (elitist: a track's score never falls).
 
-With ``global_grid = n`` (odd) a round comes first: the start and the offsets of a centred ``n × n × n``
-grid of translations at ``global_grid_mm`` (no rotation), scored at the image size / ``global_grid_scale``;
-the rounds above then search around each of its ``global_grid_keep`` best local maxima (:func:`grid_maxima`),
-round 0 keeping ``M`` tracks per maximum. The regressor's error on a patient CT can be a translation far
-outside the rounds' spread (100-300 mm, the rotation within a few degrees): random offsets in six dimensions
-rarely land there, a grid over the three translations covers them. (On the chest CT of docs/results.md its
-single best at a coarse render did not reduce the gross failures; four maxima refined in the retries only,
-``retry_grid`` of the ``rig`` preset, recovered the one left.)
+With a translation :class:`~.config.Grid` of ``n`` points (odd) a round comes first: the start and the offsets
+of a centred ``n × n × n`` grid of translations ``spacing_mm`` apart (no rotation), scored at the image size /
+the grid's ``scale``; the rounds above then search around each of its ``keep`` best local maxima
+(:func:`grid_maxima`), round 0 keeping ``M`` tracks per maximum. The regressor's error on a patient CT can
+be a translation far outside the rounds' spread (100-300 mm, the rotation within a few degrees): random
+offsets in six dimensions rarely land there, a grid over the three translations covers them. (On the chest CT
+of docs/results.md its single best at a coarse render did not reduce the gross failures; four maxima refined
+in the retries only, ``retries.grid`` of the ``rig`` preset, recovered the one left.)
 
 Every view of every group shares one set of offsets per round, so a group searched in a batch ends exactly as it
-would alone, and the whole search is deterministic under ``global_seed``. The scores are the local stage's
-similarity (``cfg.similarity`` with the patch window scaled, the ``border`` mask and, with ``fit_bone``, the
-fitted bone factor) at the image size divided by ``global_scale``; the truth is never used.
+would alone, and the whole search is deterministic under its ``seed``. The scores are the local stage's
+similarity (its measure with the patch window scaled, the ``border`` mask and, with ``fit_bone``, the
+fitted bone factor) at the image size divided by the search's ``scale``; the truth is never used.
+(:class:`~.config.GlobalSearch` holds these settings.)
 """
 
 from __future__ import annotations
@@ -38,15 +39,15 @@ import torch
 
 from .. import se3
 from ..preprocess import border_mask, resize, resize_detector
-from .config import RegisterConfig
+from .config import GlobalSearch, Similarity
 from .poses import PoseModel
 from .similarity import bone_fit, similarity_target
 
 
 @dataclass
 class GlobalSearchResult:
-    """What :func:`global_search` found for ``G`` groups of ``N`` views and ``M`` tracks (``cfg.global_keep``,
-    times ``cfg.global_grid_keep`` with the translation grid).
+    """What :func:`global_search` found for ``G`` groups of ``N`` views and ``M`` tracks (``search.keep``,
+    times ``search.grid.keep`` with the translation grid).
 
     Attributes:
         model: a :class:`PoseModel` of ``M · G`` groups (track-major: group ``m · G + g``), the ``M`` tracks'
@@ -120,10 +121,10 @@ class CandidateScorer:
     """The similarity of candidate poses at one resolution: ``score(T (C, G·N, 4, 4)) → (C, G·N)``, all ``C · G ·
     N`` DRRs in one render, candidate ``c`` of view ``j`` against target ``j``."""
 
-    def __init__(self, problem, targets, cfg: RegisterConfig, factor: int, labels):
+    def __init__(self, problem, targets, cfg: Similarity, factor: int, labels):
         """``problem``: the :class:`~.problem.RegistrationProblem`; ``targets`` ``(G · N, 1, H, W)`` its checked
         targets (or any others on its detector); ``factor`` the downsampling of the render; ``labels`` the bone
-        labels with ``cfg.fit_bone``, else ``None``."""
+        labels with ``cfg.fit_bone``, else ``None``; ``cfg`` the :class:`~.config.Similarity`."""
         detector = problem.detector
         self.GN, _, H, W = targets.shape
         h, w = (H, W) if factor == 1 else (max(2, round(H / factor)), max(2, round(W / factor)))
@@ -139,7 +140,7 @@ class CandidateScorer:
     def _similarity(self, copies: int):
         if copies not in self._sims:  # one prepared target set per candidate count (at most two per search)
             tgt = self.targets.repeat(copies, 1, 1, 1)
-            base = similarity_target(tgt, self.cfg.similarity, self.patch, self.cfg.patch_weight, self.mask)
+            base = similarity_target(tgt, self.cfg.measure, self.patch, self.cfg.patch_weight, self.mask)
             if self.fit:
                 combine = bone_fit(tgt, self.mask, self.cfg.fit_bone_range)
                 self._sims[copies] = lambda ch, base=base, combine=combine: base(combine(ch)[0])
@@ -154,31 +155,29 @@ class CandidateScorer:
         return self._similarity(C)(img).view(C, self.GN).double().cpu()
 
 
-def global_search(problem, model: PoseModel, cfg: RegisterConfig) -> GlobalSearchResult:
-    """Search around ``model``'s starts for better ones (module docstring); ``cfg.global_candidates`` must be ≥ 1.
+def global_search(problem, model: PoseModel, search: GlobalSearch, similarity: Similarity) -> GlobalSearchResult:
+    """Search around ``model``'s starts for better ones (module docstring).
 
     Args:
         problem: the :class:`~.problem.RegistrationProblem` (volume, affine, detector, ``(G, N, 1, H, W)``
             targets, renderer, bone voxels).
         model: the starts: an independent :class:`PoseModel` (one twist per view, searched per view) or a tied one
             (one shared twist per group, searched per group by the mean score of its views).
-        cfg: the registration's settings; the search reads ``global_*``, ``similarity``, ``patch_size``,
-            ``patch_weight``, ``border``, ``fit_bone`` and ``fit_bone_range``.
+        search: the :class:`~.config.GlobalSearch`; similarity: the :class:`~.config.Similarity` its
+            candidates are scored by (the local stage's).
 
     Returns:
         :class:`GlobalSearchResult`.
     """
     t0 = time.perf_counter()
-    K, M, rounds = cfg.global_candidates, cfg.global_keep, cfg.global_rounds
-    if K < 1:
-        raise ValueError("global_search needs cfg.global_candidates >= 1")
+    K, M, rounds = search.candidates, search.keep, search.rounds
     if M > K:
-        raise ValueError(f"global_keep ({M}) cannot exceed global_candidates ({K})")
+        raise ValueError(f"global_search.keep ({M}) cannot exceed global_search.candidates ({K})")
     flat = problem.checked_targets(model)
     G, N = problem.shape
-    labels = problem.bone_labels() if cfg.fit_bone else None
-    score_fn = CandidateScorer(problem, flat, cfg, cfg.global_scale, labels)
-    offsets = candidate_offsets(K, cfg.global_rot_deg, cfg.global_trans_mm, cfg.global_seed, rounds)
+    labels = problem.bone_labels() if similarity.fit_bone else None
+    score_fn = CandidateScorer(problem, flat, similarity, search.scale, labels)
+    offsets = candidate_offsets(K, search.rot_deg, search.trans_mm, search.seed, rounds)
     tied = model.center is None
 
     if tied:
@@ -220,23 +219,24 @@ def global_search(problem, model: PoseModel, cfg: RegisterConfig) -> GlobalSearc
 
     counted = 0
     best_score = score_initial = None
-    if cfg.global_grid:
+    grid = search.grid
+    if grid is not None:
         # A dense translation grid first, at a coarser render: a start whose translation is far outside the
         # random rounds' spread (a regressor's estimate can be 100-300 mm off while its rotation is close) is
         # moved next to the right one; the rounds below then search around the grid's best maxima.
         score_initial = score_of(poses_of(centre))[0].clone()
         grid_fn = score_fn
-        if cfg.global_grid_scale != cfg.global_scale:
-            grid_fn = CandidateScorer(problem, flat, cfg, cfg.global_grid_scale, labels)
-        cand = candidates(centre, translation_grid(cfg.global_grid, cfg.global_grid_mm))[0]  # (k, G, ·, ·)
+        if grid.scale != search.scale:
+            grid_fn = CandidateScorer(problem, flat, similarity, grid.scale, labels)
+        cand = candidates(centre, translation_grid(grid.points, grid.spacing_mm))[0]  # (k, G, ·, ·)
         h, w = grid_fn.targets.shape[-2:]
         chunk = max(1, GRID_PIXELS_PER_RENDER // (G * N * h * w))
         s = torch.cat([score_of(poses_of(c), grid_fn) for c in cand.split(chunk)])  # (k, G, N)
-        best = grid_maxima(s, cfg.global_grid, cfg.global_grid_keep)  # (Mg, G, N)
+        best = grid_maxima(s, grid.points, grid.keep)  # (Mg, G, N)
         centre = torch.stack([pick(cand, best[m : m + 1])[0] for m in range(best.shape[0])])  # (Mg, G, ·, ·)
         counted += cand.shape[0]
     for r, delta in enumerate(offsets):
-        delta = delta * cfg.global_shrink**r
+        delta = delta * search.shrink**r
         cand = candidates(centre, delta)  # (tracks, K, G, ·, ·)
         tracks = cand.shape[0]
         flat_cand = cand.reshape(tracks * K, *cand.shape[2:])

@@ -126,15 +126,14 @@ def choose_twists(
         eps_hat: ``(G, N, 6)`` the regressor's twists.
         poses_of: twists ``(G, N, J, 6)`` → ``T_world_from_cam (G, N, J, 4, 4)`` with view ``i`` on axis 1
             (e.g. :meth:`mvreg.scene.Scene.poses`).
-        cfg: the registration's settings; reads the similarity's (``similarity``, ``patch_size``,
-            ``patch_weight``, ``border``, ``fit_bone_range``) and ``global_scale``, the scoring render's
-            downsampling factor.
+        cfg: the registration's settings; reads the local stage's similarity and
+            :attr:`~.config.RegisterConfig.score_scale`, the scoring render's downsampling factor.
         offsets: ``(G, N, 6)`` the views' known relative twists (:func:`implied_twists`); ``None``: a fixed
             rig.
         mode: ``"independent"`` (each view its best hypothesis) or ``"joint"`` (each group the shared twist of
             best mean score; the mean of the views' estimates is hypothesis ``N``).
         method: renderer, ``"siddon"`` or ``"trilinear"``.
-        labels: bone labels of the volume for the fitted bone contrast (``cfg.fit_bone``), else ``None``.
+        labels: bone labels of the volume for the fitted bone contrast (``cfg.local.similarity.fit_bone``), else ``None``.
 
     Returns:
         :class:`HypothesisChoice`.
@@ -158,7 +157,7 @@ def choose_twists(
     if T.shape != (G, N, J, 4, 4):
         raise ValueError(f"poses_of gave {tuple(T.shape)}, expected {(G, N, J, 4, 4)}")
     problem = RegistrationProblem(volume, affine, detector, targets, method)
-    scorer = CandidateScorer(problem, problem.checked_targets(), cfg, cfg.global_scale, labels)
+    scorer = CandidateScorer(problem, problem.checked_targets(), cfg.local.similarity, cfg.score_scale, labels)
     score = scorer(T.permute(2, 0, 1, 3, 4).reshape(J, G * N, 4, 4)).view(J, G, N).permute(1, 2, 0)
     score = score.nan_to_num(-math.inf)
     if mode == "joint":
@@ -177,12 +176,12 @@ def choose_twists(
 def choose_for_scene(scene, volume, detector, targets, eps_hat, cfg: RegisterConfig, *, offsets=None,
                      method: str = "siddon", bone: torch.Tensor | None = None):
     """:func:`choose_twists` for the views of a :class:`mvreg.scene.Scene` (its poses, its CT's landmarks),
-    with the bone labels ``cfg.fit_bone`` needs made from ``bone``. Returns the :class:`HypothesisChoice` and the
+    with the bone labels ``fit_bone`` needs made from ``bone``. Returns the :class:`HypothesisChoice` and the
     ``(G, N, N)`` :func:`disagreement_mm` of the estimates — the one path the command lines share."""
     def poses_of(e):
         return scene.poses(e.to(scene.device)).cpu().double()
 
-    labels = bone_labels(bone, volume) if cfg.fit_bone else None
+    labels = bone_labels(bone, volume) if cfg.local.similarity.fit_bone else None
     choice = choose_twists(volume, scene.affine, detector, targets, eps_hat, poses_of, cfg, offsets=offsets,
                            mode=cfg.mode, method=method, labels=labels)  # fmt: skip
     gap = disagreement_mm(poses_of(implied_twists(eps_hat, offsets)), scene.points.cpu())

@@ -43,10 +43,11 @@ def _log_level(prog, factor, logs: TrajectoryLog, timing: dict | None, global_it
     return global_it
 
 
-def run_local(problem, model, cfg, progress=None) -> RegistrationResult:
+def run_local(problem, model, cfg, checks, progress=None) -> RegistrationResult:
     """One optimisation of ``problem`` (a :class:`~.problem.RegistrationProblem`) from ``model``'s starts by
-    ``cfg``'s local stage (its iterations, scales, optimiser, schedule, similarity and engine): the local stage
-    of :func:`mvreg.register.register`, whose docstring gives the arguments."""
+    the local stage ``cfg`` (a :class:`~.config.LocalConfig`: its iterations, levels, optimiser, similarity and
+    engine), its views judged by ``checks`` (:class:`~.config.Checks`): the local stage of
+    :func:`mvreg.register.register`, whose docstring gives the other arguments."""
     t_setup = time.perf_counter()
     device = problem.device
     G, N = model.shape
@@ -55,7 +56,8 @@ def run_local(problem, model, cfg, progress=None) -> RegistrationResult:
     targets = problem.checked_targets(model)
     T_init = model.initial_poses()
     steps = LocalSteps(T_init, model.center, device) if model.center is not None else TiedSteps(model, device)
-    lr = torch.tensor([cfg.lr_rot] * 3 + [cfg.lr_trans] * 3, device=device, dtype=torch.float64)
+    opt = cfg.optimizer
+    lr = torch.tensor([opt.lr_rot] * 3 + [opt.lr_trans] * 3, device=device, dtype=torch.float64)
     scales = Scales(problem, targets, cfg)
     with torch.no_grad():
         sim0, _ = scales(scales.full_drr, scales.sim_full, steps.poses()[0].detach())
@@ -72,10 +74,10 @@ def run_local(problem, model, cfg, progress=None) -> RegistrationResult:
     engine = resolve_engine(cfg.engine, device)
     ran = []  # what each scale's iterations ran as
     timing = {"capture_s": 0.0, "launch_s": 0.0, "call_s": 0.0, "device_s": None, "iterations_launched": 0}
-    moments = None  # Adam's (m, v, steps taken) carried from one scale to the next with cfg.carry_moments
-    for level, ((drr, sim_fn, n_it, factor), lr_factor) in enumerate(zip(scales.levels, cfg.lr_per_scale())):
+    moments = None  # Adam's (m, v, steps taken) carried from one level to the next with carry_moments
+    for level, ((drr, sim_fn, n_it, factor), lr_factor) in enumerate(zip(scales.levels, cfg.lr_per_level())):
         lr_level = lr * lr_factor
-        carried = moments if cfg.carry_moments else None
+        carried = moments if opt.carry_moments else None
         prog = StaticLevel(
             steps, lambda T, d=drr, f=sim_fn: scales(d, f, T)[0], cfg, lr_level, n_it, G, N, active,
             done_its, moments=carried,
@@ -107,10 +109,10 @@ def run_local(problem, model, cfg, progress=None) -> RegistrationResult:
     with torch.no_grad():
         sim_last = logs.sims[-1] if logs.sims else sim0
         sim_end, img_end = scales(scales.full_drr, scales.sim_full, T_end.to(device).float())
-    bone_factor = scales.fitted["factor"].view(G, N).double().cpu() if cfg.fit_bone else None
+    bone_factor = scales.fitted["factor"].view(G, N).double().cpu() if cfg.similarity.fit_bone else None
     status, reasons = judge_views(
-        # (with --fit-bone the channels add up to the plain render, which the 'left the volume' checks look at)
-        T_end, sim_end, img_end.sum(1).view(G, N, H, W), sim0, detector, problem.volume.shape, problem.affine, cfg
+        # (with fit_bone the channels add up to the plain render, which the 'left the volume' checks look at)
+        T_end, sim_end, img_end.sum(1).view(G, N, H, W), sim0, detector, problem.volume.shape, problem.affine, checks
     )
     return RegistrationResult(
         T_world_from_cam=T_end.detach().cpu(),

@@ -6,22 +6,23 @@ from __future__ import annotations
 import torch
 
 from .checks import warn_implausible
-from .config import RegisterConfig
+from .config import Checks, RegisterConfig
 from .poses import PoseModel
 from .problem import RegistrationProblem
 from .result import RegistrationResult
-from .stages import GlobalStage, LocalStage, Restarts, Retries, Stage
+from .stages import GlobalStage, LocalStage, RestartStage, RetryStage, Stage
 
 
 def stages_of(cfg: RegisterConfig) -> list[Stage]:
-    """The stages ``cfg`` asks for, in the order they run: the global stage (``global_candidates``) or the
-    local stage alone, then the restarts (``restarts``) and the retries (``retries``)."""
-    first = GlobalStage(cfg) if cfg.global_candidates else LocalStage(cfg)
-    stages: list[Stage] = [first]
-    if cfg.restarts:
-        stages.append(Restarts(cfg))
-    if cfg.retries:
-        stages.append(Retries(cfg, GlobalStage(cfg)))
+    """The stages ``cfg`` asks for, in the order they run: the global stage (``cfg.global_search``) or the
+    local stage alone, then the restarts (``cfg.restarts``) and the retries (``cfg.retries``)."""
+    local, checks = cfg.local, cfg.checks
+    search = None if cfg.global_search is None else GlobalStage(cfg.global_search, local, checks)
+    stages: list[Stage] = [search or LocalStage(local, checks)]
+    if cfg.restarts is not None:
+        stages.append(RestartStage(cfg.restarts, local, checks))
+    if cfg.retries is not None:
+        stages.append(RetryStage(cfg.retries, search))
     return stages
 
 
@@ -53,7 +54,7 @@ def register(
         progress: ``None``, or a callable ``progress(done, total, similarity)`` called after every iteration
             with the iterations done, their planned total and the ``(G, N)`` similarities of that iteration
             (e.g. :class:`mvreg._cli.Progress`, which prints a line now and then on a terminal).
-        bone: ``(X, Y, Z)`` bool, the bone voxels (:func:`registration_bone`); needed by ``cfg.fit_bone`` only.
+        bone: ``(X, Y, Z)`` bool, the bone voxels (:func:`registration_bone`); needed by ``fit_bone`` only.
 
     Returns:
         :class:`RegistrationResult`.
@@ -62,36 +63,38 @@ def register(
         ValueError: targets of the wrong shape, with NaN / Inf or constant images, or a size that disagrees with
             the detector.
 
-    With ``cfg.restarts = R > 0`` the first run is followed by ``R`` more from its result perturbed by
-    ``N(0, restart_rot_deg²)`` / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one
-    batch), and each view (each group, for tied models) keeps the run with the highest full-resolution
-    similarity: the similarity alone decides, never the truth.
+    The stages (:func:`stages_of`), each present when its part of ``cfg`` is: with ``cfg.global_search``
+    a global stage comes first (:mod:`mvreg.register.global_search`): its candidate poses per view and round
+    around the starts, scored in one batched low-resolution render; the local stage then runs from its
+    tracks' best (``keep``, times the grid's ``keep`` with a translation grid; one batch), each view keeping
+    the best by full-resolution similarity (``result.global_search`` lists them). Without it, the local stage
+    alone (the paper's).
 
-    With ``cfg.global_candidates = K > 0`` a global stage comes first (:mod:`mvreg.register.global_search`): ``K``
-    candidate poses per view and round around the starts, scored in one batched low-resolution render; the local
-    stage then runs from its tracks' best (``cfg.global_keep``, times ``cfg.global_grid_keep`` with a
-    translation grid; one batch), each view keeping the best by full-resolution similarity
-    (``result.global_search`` lists them). The restarts, if any, follow from that result.
+    With ``cfg.restarts`` (``count = R``) the first result is followed by ``R`` more runs from it perturbed by
+    ``N(0, rot_deg²)`` / ``N(0, trans_mm²)`` per twist component (all ``R × G`` groups in one batch), and each
+    view (each group, for tied models) keeps the run with the highest full-resolution similarity: the
+    similarity alone decides, never the truth.
 
-    With ``cfg.retries = R > 0`` the groups whose similarity is still below ``cfg.retry_below`` run both
-    stages again from the given starts, the global stage re-seeded and widened, up to ``R`` times
-    (:class:`~.stages.Retries`; ``result.retries`` lists the runs); the views of a group still below it after them are
-    warnings (:func:`warn_low_similarity`).
+    With ``cfg.retries`` the groups whose similarity is still below ``retries.below`` run the global and local
+    stages again from the given starts, the global search re-seeded and widened, up to ``retries.count`` times
+    (:class:`~.stages.RetryStage`; ``result.retries`` lists the runs); the views of a group still below it after
+    them are warnings (:func:`~.stages.warn_low_similarity`).
     """
+    cfg = RegisterConfig() if cfg is None else cfg
     problem = RegistrationProblem(volume, affine, detector, targets, method, bone)
-    return run_stages(problem, model, stages_of(RegisterConfig() if cfg is None else cfg), progress)
+    return run_stages(problem, model, stages_of(cfg), cfg.checks, progress)
 
 
-def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stage], progress=None):
+def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stage], checks: Checks, progress=None):
     """Run ``stages`` (:func:`stages_of`) on ``problem`` from ``model``'s starts, then flag the implausible
-    views (:func:`~.checks.warn_implausible`, with the first stage's config) and let every stage flag its own."""
+    views (:func:`~.checks.warn_implausible` by ``checks``) and let every stage flag its own."""
     first, *later = stages
     res = first.run(problem, model, progress)
     for stage in later:
         res = stage.run(problem, model, res, progress)
     warn_implausible(
         res.status, res.reasons, res.T_initial, res.T_world_from_cam, problem.volume.shape, problem.affine,
-        problem.detector, first.cfg,
+        problem.detector, checks,
     )  # fmt: skip
     for stage in stages:
         stage.flag(res, model)

@@ -91,13 +91,13 @@ def bone_labels(bone, volume) -> torch.Tensor:
         raise ValueError(f"the bone mask is {tuple(bone.shape)} but the volume {tuple(volume.shape)}")
     if not bool(bone.any()):
         raise ValueError(
-            "fit_bone: the CT has no bone voxel (none above 350 HU); register without --fit-bone"
+            "fit_bone: the CT has no bone voxel (none above 350 HU); register without fit_bone (--set local.similarity.fit_bone=false)"
         )
     return bone.to(device=volume.device, dtype=torch.uint8)
 
 
 def registration_bone(scene) -> torch.Tensor:
-    """``(X, Y, Z)`` bool: the voxels ``--fit-bone`` treats as bone (above 350 HU, the threshold of both
+    """``(X, Y, Z)`` bool: the voxels ``fit_bone`` treats as bone (above 350 HU, the threshold of both
     intensity models)."""
     from ..scene import BONE_HU
 
@@ -105,11 +105,11 @@ def registration_bone(scene) -> torch.Tensor:
 
 
 def registration_volume(scene, cfg) -> torch.Tensor:
-    """The ``(X, Y, Z)`` volume the registration DRRs integrate: the scene's CT (HU) converted by
-    ``cfg.intensity`` with ``cfg.bone_multiplier``, on the scene's device; zero outside the scene's structure
-    mask when it has one (``--mask`` / ``--labels``)."""
+    """The ``(X, Y, Z)`` volume the registration DRRs integrate: the scene's CT (HU) converted by the DRR
+    model of ``cfg`` (a :class:`~.config.RegisterConfig`: ``drr.intensity`` with ``drr.bone_multiplier``),
+    on the scene's device; zero outside the scene's structure mask when it has one (``--mask`` / ``--labels``)."""
     from ..scene import intensity_volume
 
-    volume = intensity_volume(scene.hu, cfg.intensity, cfg.bone_multiplier)
+    volume = intensity_volume(scene.hu, cfg.drr.intensity, cfg.drr.bone_multiplier)
     structure = scene.contrast.structure
     return volume if structure is None else volume * structure

@@ -30,21 +30,21 @@ class RegistrationResult:
         restarts: ``None`` without restarts; else ``{"similarity": (R + 1, G, N), "T_world_from_cam":
             (R + 1, G, N, 4, 4), "chosen": (G, N)}``: every run's full-resolution similarity and pose (run 0 the
             first, from the given starts) and the run each returned pose comes from.
-        global_search: ``None`` without the global stage (``cfg.global_candidates = 0``); else ``{"score_initial":
+        global_search: ``None`` without the global stage (``cfg.global_search = None``); else ``{"score_initial":
             (G, N), "score": (M, G, N), "T_world_from_cam": (M, G, N, 4, 4), "similarity": (M, G, N), "chosen":
             (G, N), "candidates": int, "time_s": float}``: the low-resolution scores of the starts and of the ``M``
             tracks' best candidates, those candidates' poses, the full-resolution similarity each track reached
             after the local stage, the track each view kept, the candidates scored per view and the search's time
             (s, included in ``time_s``).
-        retries: ``None`` without retries (``cfg.retries = 0``); else ``{"retried": (R, G) bool,
+        retries: ``None`` without retries (``cfg.retries = None``); else ``{"retried": (R, G) bool,
             "similarity": (R + 1, G, N), "chosen": (G, N), "still_below": (G, N) bool}``: the groups
-            each retry ran (those still below ``cfg.retry_below``), every run's full-resolution similarity
+            each retry ran (those still below ``cfg.retries.below``), every run's full-resolution similarity
             (run 0 the first; NaN where a retry did not run), the run each returned pose comes from and the
             views below the threshold at the end (tied: by their group's mean; they are warnings:
             ``"low final similarity"``).
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
-        engine: what ran the iterations (``cfg.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
+        engine: what ran the iterations (``cfg.local.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
             ``"static (CUDA graph capture failed: ...)"``; several scales that ran differently are listed.
         engine_timing: ``None`` for ``"loop"``; else ``{"capture_s", "launch_s", "call_s", "device_s",
             "iterations_launched"}``: warm-up and capture (s), host time issuing the iterations without
@@ -179,16 +179,17 @@ def pose_problems(
     return problems
 
 
-def judge_views(T_end, sim_end, img_end, sim0, detector, shape, affine, cfg) -> tuple[list, list]:
+def judge_views(T_end, sim_end, img_end, sim0, detector, shape, affine, checks) -> tuple[list, list]:
     """Per view ``"ok"`` / ``"failed"`` and the reasons: poses ``(G, N, 4, 4)``, full-resolution similarities
-    ``(G, N)`` at the end and at the start, DRRs ``(G, N, H, W)`` at the end."""
+    ``(G, N)`` at the end and at the start, DRRs ``(G, N, H, W)`` at the end; ``checks`` the
+    :class:`~.config.Checks`."""
     status, reasons = [], []
     G, N = sim_end.shape
     for g in range(G):
         row_s, row_r = [], []
         for i in range(N):
             problems = pose_problems(T_end[g, i], img_end[g, i], detector, detector.K, tuple(shape), affine)
-            if not problems and float(sim_end[g, i]) < float(sim0[g, i]) - cfg.fail_drop:
+            if not problems and float(sim_end[g, i]) < float(sim0[g, i]) - checks.fail_drop:
                 problems.append(
                     f"the similarity fell from {float(sim0[g, i]):.4f} to {float(sim_end[g, i]):.4f}"
                 )

@@ -12,42 +12,43 @@ from .similarity import bone_fit, similarity_target
 
 
 class Scales:
-    """The renders and similarities of one registration: full resolution and every coarser scale of
-    ``cfg.scales`` (a DRR on the resized detector, the resized targets, the patch window scaled with the image),
-    and, with ``--fit-bone``, the bone factors of the last similarity evaluated (``fitted["factor"]``)."""
+    """The renders and similarities of one registration: full resolution and every coarser level of
+    ``cfg.levels`` (a DRR on the resized detector, the resized targets, the patch window scaled with the image),
+    and, with ``fit_bone``, the bone factors of the last similarity evaluated (``fitted["factor"]``)."""
 
     def __init__(self, problem, targets, cfg):
         """``problem``: the :class:`~.problem.RegistrationProblem`; ``targets`` its checked ``(G · N, 1, H, W)``
-        targets; ``cfg`` the :class:`RegisterConfig`."""
+        targets; ``cfg`` the :class:`~.config.LocalConfig`."""
         device = problem.device
         detector = problem.detector
         H, W = detector.height, detector.width
         self.G, self.N = problem.shape
-        self.cfg, self.fitted = cfg, {}
-        labels = problem.bone_labels() if cfg.fit_bone else None
+        sim = cfg.similarity
+        self.sim_cfg, self.fitted = sim, {}
+        labels = problem.bone_labels() if sim.fit_bone else None
 
         def make_drr(det):
             return problem.drr(det, labels)
 
         def mask(h, w):
-            return border_mask(h, w, cfg.border, device) if cfg.border > 0 else None
+            return border_mask(h, w, sim.border, device) if sim.border > 0 else None
 
         self.full_drr = make_drr(detector)
-        self.sim_full = self._similarity_of(targets, cfg.patch_size, mask(H, W))
+        self.sim_full = self._similarity_of(targets, sim.patch_size, mask(H, W))
         self.levels = []  # (drr, similarity, iterations, factor) per scale
-        for factor, n_it in zip(cfg.scales, cfg.iterations_per_scale()):
+        for factor, n_it in zip(cfg.factors, cfg.iterations_per_level()):
             if factor == 1:
                 self.levels.append((self.full_drr, self.sim_full, n_it, factor))
                 continue
             h, w = max(2, round(H / factor)), max(2, round(W / factor))
             # the patch window scales with the image (13 px at full size → 7 at half size), at least 3 px
-            patch = max(3, min(round(cfg.patch_size / factor), h, w))
+            patch = max(3, min(round(sim.patch_size / factor), h, w))
             sim_s = self._similarity_of(resize(targets, (h, w)), patch, mask(h, w))
             self.levels.append((make_drr(resize_detector(detector, h, w)), sim_s, n_it, factor))
 
     def _similarity_of(self, tgt, patch, msk):
-        cfg = self.cfg
-        base = similarity_target(tgt, cfg.similarity, patch, cfg.patch_weight, msk)
+        cfg = self.sim_cfg
+        base = similarity_target(tgt, cfg.measure, patch, cfg.patch_weight, msk)
         if not cfg.fit_bone:
             return base
         fit = bone_fit(tgt, msk, cfg.fit_bone_range)

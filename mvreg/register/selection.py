@@ -49,12 +49,12 @@ def choose_runs(similarity: torch.Tensor, valid: torch.Tensor, tied: bool = Fals
     return score.argmax(0)  # torch.argmax returns the first of equal maxima: run 0 when all are −inf
 
 
-def best_of(parts, problem, model, cfg, *, T_initial, sim0, record) -> RegistrationResult:
+def best_of(parts, problem, model, checks, *, T_initial, sim0, record) -> RegistrationResult:
     """Each view's best run (each group's, for tied models) among ``parts``, a list of ``(result, runs)`` whose
-    results hold ``runs · G`` groups run-major; judged afresh at full resolution against ``sim0 (G, N)``, the
-    similarity at the starts ``T_initial (G, N, 4, 4)``. Every run is listed under ``record`` (``"restarts"`` or
-    ``"global"``: ``{"similarity": (R, G, N), "T_world_from_cam": (R, G, N, 4, 4), "chosen": (G, N)}``); the
-    trajectory is the first run's."""
+    results hold ``runs · G`` groups run-major; judged afresh at full resolution by ``checks``
+    (:class:`~.config.Checks`) against ``sim0 (G, N)``, the similarity at the starts ``T_initial (G, N, 4,
+    4)``. Every run is listed under ``record`` (``"restarts"`` or ``"global"``: ``{"similarity": (R, G, N),
+    "T_world_from_cam": (R, G, N, 4, 4), "chosen": (G, N)}``); the trajectory is the first run's."""
     G, N = model.shape
     R = sum(r for _, r in parts)
     sims = torch.cat([p.similarity.view(r, G, N) for p, r in parts])
@@ -69,7 +69,7 @@ def best_of(parts, problem, model, cfg, *, T_initial, sim0, record) -> Registrat
     with torch.no_grad():
         img_end = problem.drr()(T_end.reshape(G * N, 4, 4).to(problem.device).float()).view(G, N, H, W)
     status, reasons = judge_views(
-        T_end, sim_end, img_end, sim0, problem.detector, problem.volume.shape, problem.affine, cfg
+        T_end, sim_end, img_end, sim0, problem.detector, problem.volume.shape, problem.affine, checks
     )
     its = sum(torch.tensor(p.iterations).view(r, G).sum(0) for p, r in parts)
     bones = [p.bone_factor for p, _ in parts]

@@ -1,19 +1,18 @@
 """The stages of a registration, as objects that :mod:`.pipeline` runs in order: the first stage registers from
 the pose model's starts — :class:`LocalStage` (the paper's local optimisation alone) or :class:`GlobalStage`
-(a global search, then the local stage from each of its tracks) — and each later one, :class:`Restarts` and
-:class:`Retries`, runs more and keeps, per view, the better result (:mod:`.selection`).
+(a global search, then the local stage from each of its tracks) — and each later one, :class:`RestartStage`
+and :class:`RetryStage`, runs more and keeps, per view, the better result (:mod:`.selection`).
 
 Every stage reads the part of the :class:`RegisterConfig` that is its own; a stage absent from a registration
 is simply not in its list."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import torch
 
-from .config import RegisterConfig
+from .config import Checks, GlobalSearch, Grid, LocalConfig, Restarts, Retries
 from .global_search import CandidateScorer, global_search
 from .local import run_local
 from .poses import PoseModel
@@ -32,45 +31,40 @@ class Stage:
 
 
 class LocalStage(Stage):
-    """The local optimisation from the model's starts (:func:`~.local.run_local`): ``cfg``'s iterations,
-    scales, optimiser, schedule, similarity and engine."""
+    """The local optimisation from the model's starts (:func:`~.local.run_local`) by ``local`` (a
+    :class:`~.config.LocalConfig`), its views judged by ``checks``."""
 
-    def __init__(self, cfg: RegisterConfig):
-        self.cfg = cfg
+    def __init__(self, local: LocalConfig, checks: Checks):
+        self.local, self.checks = local, checks
 
     def run(self, problem, model: PoseModel, progress=None) -> RegistrationResult:
-        return run_local(problem, model, self.cfg, progress)
+        return run_local(problem, model, self.local, self.checks, progress)
 
 
 class GlobalStage(Stage):
-    """The global search (:func:`~.global_search.global_search`: ``cfg.global_*``), then the local stage from
-    each of its ``M`` tracks' starts (all ``M · G`` groups in one batch), each view keeping the track of highest
+    """The global search ``search`` (:func:`~.global_search.global_search`), then the local stage from each of
+    its ``M`` tracks' starts (all ``M · G`` groups in one batch), each view keeping the track of highest
     full-resolution similarity; the result is reported against the given starts (``T_initial``,
     ``similarity_initial``)."""
 
-    def __init__(self, cfg: RegisterConfig):
-        self.cfg = cfg
+    def __init__(self, search: GlobalSearch, local: LocalConfig, checks: Checks):
+        self.search, self.local, self.checks = search, local, checks
 
-    def widened(self, k: int, widen: float, grid: int) -> GlobalStage:
-        """The stage of retry ``k``: seeded ``global_seed + k``, its spread × ``widen``, its translation grid
-        ``grid`` points per axis (0: none)."""
-        cfg = self.cfg
-        return GlobalStage(dataclasses.replace(
-            cfg, global_seed=cfg.global_seed + k, global_rot_deg=cfg.global_rot_deg * widen,
-            global_trans_mm=cfg.global_trans_mm * widen, global_grid=grid,
-        ))  # fmt: skip
+    def widened(self, k: int, widen: float, grid: Grid | None) -> GlobalStage:
+        """This stage for retry ``k`` (:meth:`~.config.GlobalSearch.widened`)."""
+        return GlobalStage(self.search.widened(k, widen, grid), self.local, self.checks)
 
     def run(self, problem, model: PoseModel, progress=None) -> RegistrationResult:
-        cfg = self.cfg
         G, N = model.shape
-        found = global_search(problem, model, cfg)
-        M = found.score.shape[0]  # the tracks: global_keep, times global_grid_keep with the grid
-        runs = run_local(problem.repeat(M), found.model, cfg, progress)
-        labels = problem.bone_labels() if cfg.fit_bone else None
-        full = CandidateScorer(problem, problem.checked_targets(model), cfg, 1, labels)
+        similarity = self.local.similarity
+        found = global_search(problem, model, self.search, similarity)
+        M = found.score.shape[0]  # the tracks: keep, times the grid's keep with a grid
+        runs = run_local(problem.repeat(M), found.model, self.local, self.checks, progress)
+        labels = problem.bone_labels() if similarity.fit_bone else None
+        full = CandidateScorer(problem, problem.checked_targets(model), similarity, 1, labels)
         T0 = model.initial_poses().double().cpu()
         sim0 = full(T0.reshape(1, G * N, 4, 4)).view(G, N)
-        res = best_of([(runs, M)], problem, model, cfg, T_initial=T0, sim0=sim0, record="global")
+        res = best_of([(runs, M)], problem, model, self.checks, T_initial=T0, sim0=sim0, record="global")
         res.time_s += found.time_s
         res.global_search = {
             "score_initial": found.score_initial,
@@ -84,53 +78,53 @@ class GlobalStage(Stage):
         return res
 
 
-class Restarts(Stage):
-    """``cfg.restarts`` more local runs from the first result's poses perturbed by ``N(0, restart_rot_deg²)``
-    / ``N(0, restart_trans_mm²)`` per twist component (all ``R × G`` groups in one batch); each view (each
-    group, for tied models) keeps the run with the highest full-resolution similarity."""
+class RestartStage(Stage):
+    """``restarts.count`` more local runs from the first result's poses perturbed by ``N(0, rot_deg²)`` /
+    ``N(0, trans_mm²)`` per twist component (all ``R × G`` groups in one batch); each view (each group, for
+    tied models) keeps the run with the highest full-resolution similarity."""
 
-    def __init__(self, cfg: RegisterConfig):
-        self.cfg = cfg
+    def __init__(self, restarts: Restarts, local: LocalConfig, checks: Checks):
+        self.restarts, self.local, self.checks = restarts, local, checks
 
     def run(self, problem, model: PoseModel, first: RegistrationResult, progress=None) -> RegistrationResult:
-        cfg = self.cfg
-        R = cfg.restarts
-        rest = run_local(problem.repeat(R), restart_model(first, model, cfg), cfg, progress)
+        R = self.restarts.count
+        rest = run_local(problem.repeat(R), restart_model(first, model, self.restarts), self.local, self.checks,
+                         progress)  # fmt: skip
         res = best_of(
-            [(first, 1), (rest, R)], problem, model, cfg,
+            [(first, 1), (rest, R)], problem, model, self.checks,
             T_initial=first.T_initial, sim0=first.similarity_initial, record="restarts",
         )  # fmt: skip
         res.global_search = first.global_search
         return res
 
 
-class Retries(Stage):
-    """Up to ``cfg.retries`` more runs of ``search`` (the :class:`GlobalStage`) for the groups still below
-    ``cfg.retry_below``: retry ``k`` from the given starts, its global stage seeded ``global_seed + k`` at
-    ``retry_widen ** k`` × the spread (after ``cfg.retry_grid``'s translation grid where one is set, else the
-    global stage's); the better run by similarity is kept after each (:func:`~.selection.choose_runs`). A
+class RetryStage(Stage):
+    """Up to ``retries.count`` more runs of ``search`` (the :class:`GlobalStage`) for the groups still below
+    ``retries.below``: retry ``k`` from the given starts, its global search seeded ``seed + k`` at
+    ``retries.widen ** k`` × the spread (after ``retries.grid``'s translation grid where one is set, else the
+    global search's); the better run by similarity is kept after each (:func:`~.selection.choose_runs`). A
     group's retries do not depend on which other groups are retried with it (the global stage shares its
     offsets across groups). The views still below the threshold at the end are warnings (:meth:`flag`)."""
 
-    def __init__(self, cfg: RegisterConfig, search: GlobalStage):
-        self.cfg, self.search = cfg, search
+    def __init__(self, retries: Retries, search: GlobalStage):
+        self.retries, self.search = retries, search
 
     def run(self, problem, model: PoseModel, res: RegistrationResult, progress=None) -> RegistrationResult:
-        cfg = self.cfg
+        cfg = self.retries
         G, N = model.shape
         tied = model.center is None
-        R = cfg.retries
+        R = cfg.count
+        grid = cfg.grid or self.search.search.grid
         sims = torch.full((R + 1, G, N), math.nan, dtype=torch.float64)
         sims[0] = res.similarity.double().cpu()
         chosen = torch.zeros(G, N, dtype=torch.long)
         retried = torch.zeros(R, G, dtype=torch.bool)
         for k in range(1, R + 1):
-            need = retry_groups(res.similarity.cpu(), tied, cfg.retry_below)
+            need = retry_groups(res.similarity.cpu(), tied, cfg.below)
             if not need.any():
                 break
             idx = need.nonzero().flatten()
-            stage = self.search.widened(k, cfg.retry_widen**k, cfg.retry_grid or cfg.global_grid)
-            again = stage.run(problem.select(idx), model.select(idx), progress)
+            again = self.search.widened(k, cfg.widen**k, grid).run(problem.select(idx), model.select(idx), progress)
             retried[k - 1, idx] = True
             sims[k, idx] = again.similarity.double().cpu()
             res, won = merge_runs(res, again, idx, tied)
@@ -139,12 +133,12 @@ class Retries(Stage):
         return res
 
     def flag(self, res: RegistrationResult, model: PoseModel) -> None:
-        """After the plausibility checks: the views still below ``retry_below`` (:func:`warn_low_similarity`)."""
-        warn_low_similarity(res, model.center is None, self.cfg)
+        """After the plausibility checks: the views still below ``retries.below`` (:func:`warn_low_similarity`)."""
+        warn_low_similarity(res, model.center is None, self.retries)
 
 
-def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig) -> None:
-    """After the retries: the views still below ``cfg.retry_below`` that did not fail become ``"warning"``s
+def warn_low_similarity(res: RegistrationResult, tied: bool, retries: Retries) -> None:
+    """After the retries: the views still below ``retries.below`` that did not fail become ``"warning"``s
     whose reason starts ``"low final similarity"`` (in place) — every view of a tied group below it (they
     share one pose), else each view below it by its own similarity; ``res.retries["still_below"]`` the
     ``(G, N)`` bool of those views. On the simulated X-rays of docs/results.md such pairs were mostly gross
@@ -152,33 +146,33 @@ def warn_low_similarity(res: RegistrationResult, tied: bool, cfg: RegisterConfig
     sim = res.similarity.cpu().double()
     G, N = sim.shape
     score = group_score(sim, tied)[:, None].expand(G, N) if tied else sim
-    low = is_below(score, cfg.retry_below)
+    low = is_below(score, retries.below)
     res.retries["still_below"] = low
     what = "the mean of its tied views" if tied else "this view"
     for g, i in low.nonzero().tolist():
         if res.status[g][i] != "failed":
             s = float(score[g, i])
             why = (
-                f"low final similarity: {s:.3f} ({what}) is still below retry_below = {cfg.retry_below:g} "
-                f"after {cfg.retries} retries; likely a local optimum, check the overlay"
+                f"low final similarity: {s:.3f} ({what}) is still below retries.below = {retries.below:g} "
+                f"after {retries.count} retries; likely a local optimum, check the overlay"
             )
             res.status[g][i] = "warning"
             res.reasons[g][i] = f"{res.reasons[g][i]}; {why}" if res.reasons[g][i] else why
 
 
-def restart_model(first: RegistrationResult, model: PoseModel, cfg: RegisterConfig) -> PoseModel:
+def restart_model(first: RegistrationResult, model: PoseModel, cfg: Restarts) -> PoseModel:
     """The ``R · G`` groups of the restarts (run-major: group ``r · G + g``), started around ``first``'s poses.
 
-    Every group draws the same perturbations (one generator seeded with ``restart_seed`` per group), so a group
+    Every group draws the same perturbations (one generator seeded with the restarts' ``seed`` per group), so a group
     registered in a batch restarts exactly as it would alone."""
-    R = cfg.restarts
+    R = cfg.count
     G, N = model.shape
     std = torch.tensor(
-        [math.radians(cfg.restart_rot_deg)] * 3 + [cfg.restart_trans_mm] * 3, dtype=torch.float64
+        [math.radians(cfg.rot_deg)] * 3 + [cfg.trans_mm] * 3, dtype=torch.float64
     )
 
     def per_group(*shape):  # (R, G, *shape) perturbations, the same for every group
-        noise = torch.randn(R, 1, *shape, generator=torch.Generator().manual_seed(cfg.restart_seed),
+        noise = torch.randn(R, 1, *shape, generator=torch.Generator().manual_seed(cfg.seed),
                             dtype=torch.float64)  # fmt: skip
         return noise.expand(R, G, *shape) * std
 

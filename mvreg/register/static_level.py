@@ -41,12 +41,12 @@ class StaticLevel:
     Args:
         steps: the ``LocalSteps`` / ``TiedSteps`` whose ``state`` ``(G, rows, ...)`` the scale starts from.
         similarity: ``T (G, N, 4, 4) float32 → (G, N)`` the differentiable similarity of every view at this scale.
-        cfg: the :class:`RegisterConfig`.
+        cfg: the :class:`~.config.LocalConfig`.
         lr: ``(6,)`` float64 learning rates (rad, mm).
         n_it: the scale's iterations.
         G, N: groups and views; ``active`` ``(G,)`` bool and ``done_its`` ``(G,)`` long: the groups that run and
             the iterations done so far (both carried over from the previous scale).
-        moments: Adam's ``(m, v, steps taken)`` to continue from (``cfg.carry_moments``); ``None``: a fresh
+        moments: Adam's ``(m, v, steps taken)`` to continue from (``cfg.optimizer.carry_moments``); ``None``: a fresh
             Adam.
     """
 
@@ -106,6 +106,7 @@ class StaticLevel:
     def step(self) -> None:
         """One iteration, on the static tensors: no host synchronisation, no Python branch on a tensor value."""
         cfg, steps, G, N, rows = self.cfg, self.steps, self.G, self.N, self.rows
+        opt = cfg.optimizer
         steps.state = self.state
         T, leaf = steps.poses()
         sim = self.similarity(T)
@@ -123,8 +124,8 @@ class StaticLevel:
             mask = better.view(G, rows, *([1] * (self.state.ndim - 2)))
             self.best_state.copy_(torch.where(mask, self.state, self.best_state))
             factor_it = self.lr_scale.clone()
-            if cfg.schedule == "step":
-                factor_it = factor_it * torch.pow(cfg.step_gamma, torch.floor(it_f / cfg.step_size))
+            if opt.schedule == "step":
+                factor_it = factor_it * torch.pow(opt.step_gamma, torch.floor(it_f / opt.step_size))
             idx = it.view(1)
             self.sim_log.index_copy_(0, idx, s[None])
             self.lr_log.index_copy_(0, idx, factor_it[None])
@@ -136,17 +137,17 @@ class StaticLevel:
             new_state = steps.state
             self.done_its.add_(active.long())
             held = ~active  # groups that no longer move (they took a zero step)
-            if cfg.schedule == "plateau":
+            if opt.schedule == "plateau":
                 lv = loss_g.detach()
                 best = self.plateau_best
-                improved = lv < best - cfg.plateau_threshold * best.abs().clamp_max(1e30)
+                improved = lv < best - opt.plateau_threshold * best.abs().clamp_max(1e30)
                 self.plateau_best.copy_(torch.where(improved & active, lv, best))
                 bad = torch.where(improved | ~active, torch.zeros_like(self.plateau_bad), self.plateau_bad + 1)
-                hit = bad > cfg.plateau_patience
-                self.lr_scale.copy_(torch.where(hit, self.lr_scale * cfg.plateau_factor, self.lr_scale))
+                hit = bad > opt.plateau_patience
+                self.lr_scale.copy_(torch.where(hit, self.lr_scale * opt.plateau_factor, self.lr_scale))
                 self.plateaus.add_(hit.float())
                 self.plateau_bad.copy_(torch.where(hit, torch.zeros_like(bad), bad))
-                active = active & (self.plateaus < cfg.max_plateaus)
+                active = active & (self.plateaus < opt.max_plateaus)
             # the host loop's check every check_every iterations (and at the scale's last): a diverged group,
             # or one stopped early, goes back to its best iterate of the scale and stops; when no group runs any
             # more, the scale ends

@@ -102,8 +102,8 @@ def test_register_from_dicom_tags(tmp_path):
     # the best iterate: at the paper's constant rate the last iterate sits on Adam's limit cycle, and where on it
     # the run ends changes with the gradient's float32 rounding (see docs/registration.md)
     rc = R.main(["--images", *files, "--init-from-dicom", "--phantom-shape", "32", "--true-poses",
-                 str(tmp_path / "truth.json"), "--drr-intensity", "mu", "--bone-multiplier", "1",
-                 "--iterations", "60", "--return-iterate", "best", "--device", "cpu", "--out", str(out)])  # fmt: skip
+                 str(tmp_path / "truth.json"), "--intensity", "mu", "--bone-multiplier", "1",
+                 "--iterations", "60", "--set", "register.local.return_best=true", "--device", "cpu", "--out", str(out)])  # fmt: skip
     doc = json.loads(out.read_text())
     assert rc == 0 and doc["initialisation"].startswith("DICOM")
     for i, v in enumerate(doc["views"]):

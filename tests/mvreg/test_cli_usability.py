@@ -177,15 +177,31 @@ def test_register_config_file_and_precedence(sim24, tmp_path, capsys):
         f'images = ["{sim24 / "view0.npy"}", "{sim24 / "view1.npy"}"]\n'
         f'detector = "{sim24 / "detector.json"}"\n'
         f'init_poses = "{sim24 / "truth.json"}"\n'
-        "phantom-shape = 24\niterations = 4\nlr_rot = 0.002\nscales = [2, 1]\nreturn_iterate = \"last\"\n"
+        "phantom-shape = 24\niterations = 4\nlevels = [2, 1]\n"
         'device = "cpu"\nno_log = true\n'
+        # a table of registration settings is --set: [register.local] return_best = false, ...
+        "[register.local]\nreturn_best = false\n[register.local.optimizer]\nlr_rot = 0.002\n"
     )
     out = tmp_path / "r.json"
     assert R.main(["--config", str(cfg), "--iterations", "2", "--out", str(out)]) in (0, 1)
     doc = json.loads(out.read_text())
-    c = doc["config"]
-    assert c["iterations"] == 2 and c["lr_rot"] == 0.002 and c["scales"] == [2, 1]  # the command line wins
+    c = doc["config"]["local"]
+    assert c["iterations"] == 2 and c["optimizer"]["lr_rot"] == 0.002  # the command line wins
+    assert [lv["factor"] for lv in c["levels"]] == [2, 1]
     assert c["return_best"] is False and len(doc["trajectory"]["similarity"]) == 2
+    # --set wins over the file's table
+    assert R.main(["--config", str(cfg), "--iterations", "2", "--set", "local.optimizer.lr_rot=0.003",
+                   "--out", str(out)]) in (0, 1)  # fmt: skip
+    assert json.loads(out.read_text())["config"]["local"]["optimizer"]["lr_rot"] == 0.003
+    # a flag on the command line wins over the file's table too
+    table = tmp_path / "table.toml"
+    table.write_text(cfg.read_text().replace("return_best = false", "return_best = false\niterations = 5"))
+    assert R.main(["--config", str(table), "--iterations", "2", "--out", str(out)]) in (0, 1)
+    assert json.loads(out.read_text())["config"]["local"]["iterations"] == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[register.local]\nrate = 3\n")
+    assert R.main(["--config", str(bad)]) == 2
+    assert "unknown key 'rate'; valid keys here: iterations" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("iterationz = 3\n")
     assert R.main(["--config", str(bad)]) == 2
@@ -206,7 +222,7 @@ def test_evaluate_config_file(tmp_path):
     }))  # fmt: skip
     assert E.main(["--config", str(cfg)]) == 0
     doc = json.loads((out / "results.json").read_text())
-    assert doc["pairs"] == 1 and doc["register"]["iterations"] == 3
+    assert doc["pairs"] == 1 and doc["register"]["local"]["iterations"] == 3
 
 
 # --- the simulation's physics ---------------------------------------------------------------------------
@@ -217,11 +233,11 @@ def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
     assert truth["physics"]["intensity"] == "mu" and truth["physics"]["bone_multiplier"] == 1.0
     out = tmp_path / "r.json"
     assert R.main(_register_args(sim24, out, "--iterations", "1")) in (0, 1)
-    c = json.loads(out.read_text())["config"]
+    c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("mu", 1.0)
     # given options win over the record
     assert R.main(_register_args(sim24, out, "--iterations", "1", "--bone-multiplier", "2")) in (0, 1)
-    c = json.loads(out.read_text())["config"]
+    c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("mu", 2.0)
     # poses without a physics record: the paper's DRRs (DiffDRR density, bone x 2.5)
     bare = tmp_path / "bare.json"
@@ -229,7 +245,7 @@ def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
     args = _register_args(sim24, out, "--iterations", "1")
     args[args.index("--init-poses") + 1] = str(bare)
     assert R.main(args) in (0, 1)
-    c = json.loads(out.read_text())["config"]
+    c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("diffdrr", 2.5)
     broken = tmp_path / "broken.json"
     broken.write_text(json.dumps({"T_world_from_cam": truth["T_world_from_cam"], "physics": {"intensity": "x"}}))

@@ -18,18 +18,19 @@ def _cfg(argv, fixed):
 
 def test_auto_is_the_rig_preset_for_fixed_views_and_the_papers_otherwise():
     rig = R.register_preset("rig")
-    assert (rig.mode, rig.lr_rot, rig.lr_trans, rig.similarity, rig.global_candidates) == (
-        "joint", 7e-3, 7.0, "mncc", 64)  # fmt: skip
-    assert rig.scales == (4, 2, 1) and rig.fit_bone and rig.return_best
-    assert (rig.retries, rig.retry_below, rig.retry_widen) == (2, 0.85, 2.0)
-    assert (rig.global_grid, rig.retry_grid, rig.global_grid_keep, rig.global_grid_mm) == (0, 11, 4, 50.0)
-    physics = dict(border=0.0, intensity="diffdrr", bone_multiplier=2.5)
-    assert _cfg([], fixed=True) == R.register_preset("rig", **physics)
-    assert _cfg([], fixed=False) == R.register_preset("paper", **physics)
+    local = rig.local
+    assert (rig.mode, local.optimizer.lr_rot, local.optimizer.lr_trans, local.similarity.measure) == (
+        "joint", 7e-3, 7.0, "mncc")  # fmt: skip
+    assert rig.global_search == R.GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)
+    assert local.levels == R.levels(4, 2, 1) and local.similarity.fit_bone and local.return_best
+    assert rig.retries == R.Retries(count=2, below=0.85, widen=2.0, grid=R.Grid(points=11, spacing_mm=50.0, keep=4))
+    physics = {"local.similarity.border": 0.0, "drr.intensity": "diffdrr", "drr.bone_multiplier": 2.5}
+    assert _cfg([], fixed=True) == R.register_preset("rig", {**physics})
+    assert _cfg([], fixed=False) == R.register_preset("paper", {**physics})
     assert _cfg(["--preset", "paper"], fixed=True).mode == "independent"  # the reproducible setting
     # options still override single fields of the chosen preset, the mode among them
     over = _cfg(["--mode", "independent", "--iterations", "9"], fixed=True)
-    assert (over.mode, over.iterations, over.global_candidates) == ("independent", 9, 64)
+    assert (over.mode, over.local.iterations, over.global_search.candidates) == ("independent", 9, 64)
     assert _cfg(["--preset", "global", "--mode", "joint"], fixed=False).mode == "joint"
     p = R.build_parser()
     given = ["--init-poses", "x.json"]

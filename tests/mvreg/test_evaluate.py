@@ -82,7 +82,7 @@ def test_evaluate_end_to_end_with_initial_poses(tmp_path):
     out = tmp_path / "ev"
     rc = E.main(
         ["--init-noise", "1,5", "--pairs", "2", "--size", "24", "--phantom-shape", "24", "--phantom-seeds", "0,1",
-         "--iterations", "10", "--schedule", "step", "--device", "cpu", "--out", str(out), "--figures"]
+         "--iterations", "10", "--set", "register.local.optimizer.schedule=step", "--device", "cpu", "--out", str(out), "--figures"]
     )  # fmt: skip
     assert rc == 0
     doc = json.loads((out / "results.json").read_text())
@@ -116,18 +116,20 @@ def test_evaluate_coarse_then_fine_with_both_models(tmp_path, tiny_models):
 
 
 def test_method_register_configs_and_oracle_labels():
-    paper = register_preset("paper", border=0.06, intensity="mu", bone_multiplier=1.0)
+    paper = register_preset("paper", {"local.similarity.border": 0.06, "drr.intensity": "mu", "drr.bone_multiplier": 1.0})
     dp = E.method_register_config(E.DIFFPOSE_METHOD, paper)
-    assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.mode) == ("mncc", "step", 7.5e-3, 7.5, "independent")
-    assert (dp.border, dp.intensity, dp.bone_multiplier) == (0.06, "mu", 1.0)
+    opt = dp.local.optimizer
+    assert (dp.local.similarity.measure, opt.schedule, opt.lr_rot, opt.lr_trans, dp.mode) == (
+        "mncc", "step", 7.5e-3, 7.5, "independent")  # fmt: skip
+    assert (dp.local.similarity.border, dp.drr.intensity, dp.drr.bone_multiplier) == (0.06, "mu", 1.0)
     assert E.method_register_config("cross-view", paper) is paper
-    joint = register_preset("paper", mode="joint")
-    assert "oracle twists" in E.registration_label(joint, fixed=False)
-    assert "oracle" not in E.registration_label(joint, fixed=True)
-    assert "oracle" not in E.registration_label(paper, fixed=False)
-    assert "restarts" not in E.registration_label(paper, fixed=False)
-    again = register_preset("paper", restarts=3, restart_trans_mm=25.0)
-    assert "3 restarts (3°, 25 mm)" in E.registration_label(again, fixed=False)
+    joint = register_preset("paper", {"mode": "joint"})
+    assert "oracle twists" in joint.describe(fixed=False)
+    assert "oracle" not in joint.describe(fixed=True)
+    assert "oracle" not in paper.describe(fixed=False)
+    assert "restarts" not in paper.describe(fixed=False)
+    again = register_preset("paper", {"restarts.count": 3, "restarts.trans_mm": 25.0})
+    assert "3 restarts (3°, 25 mm)" in again.describe(fixed=False)
 
 
 def test_evaluate_fixed_views_and_errors(tmp_path, tiny_models, capsys):

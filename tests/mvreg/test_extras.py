@@ -34,7 +34,7 @@ def test_yaml_config_for_register(sim, tmp_path):
     )
     out = tmp_path / "r.json"
     assert R.main(["--config", str(cfg), "--out", str(out)]) in (0, 1)
-    assert json.loads(out.read_text())["config"]["iterations"] == 3
+    assert json.loads(out.read_text())["config"]["local"]["iterations"] == 3
 
 
 def test_register_and_evaluate_figures(sim, tmp_path):

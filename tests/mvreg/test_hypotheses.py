@@ -77,7 +77,7 @@ def test_disagreement_is_the_3d_distance_between_hypotheses(pair):
 
 def test_each_view_starts_from_the_estimate_that_scores_best(pair):
     scene, vol, eps, T, targets, eps_hat, d = pair
-    cfg = R.RegisterConfig(global_scale=2)
+    cfg = R.register_preset("paper", {"global_search.scale": 2})
     choice = choose_twists(vol, scene.affine, scene.detector, targets, eps_hat, scene.poses, cfg, offsets=d)
     assert choice.score.shape == (2, 2, 2)
     # the far view of each group starts from its partner's estimate, the near one keeps its own: by the
@@ -103,7 +103,7 @@ def test_each_view_starts_from_the_estimate_that_scores_best(pair):
 
 def test_joint_groups_start_from_one_shared_hypothesis(pair):
     scene, vol, _eps, T, targets, eps_hat, d = pair
-    cfg = R.RegisterConfig(global_scale=2, mode="joint")
+    cfg = R.register_preset("paper", {"global_search.scale": 2, "mode": "joint"})
     choice = choose_twists(vol, scene.affine, scene.detector, targets, eps_hat, scene.poses, cfg, offsets=d,
                            mode="joint")  # fmt: skip
     # three hypotheses per group (view 0's, view 1's, their mean), the group's mean score, one choice each
@@ -135,7 +135,7 @@ def test_hypothesis_errors_and_options(pair):
     with pytest.raises(ValueError, match="mode"):
         choose_twists(vol, scene.affine, scene.detector, targets, eps_hat, scene.poses, cfg, mode="tied")
     with pytest.raises(ValueError, match="hypotheses"):
-        R.RegisterConfig(hypotheses="partner")
+        R.register_preset("paper", {"hypotheses": "partner"})
     p = R.build_parser()
     assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).hypotheses == "own"
     args = p.parse_args(["--init-poses", "x.json", "--hypotheses", "cross"])

@@ -342,3 +342,63 @@ def test_the_warp_drr_state_rule_sees_every_way_to_set_it(tmp_path):
         "warp_drr._autograd.CACHE",
         "warp_drr.settings.X",
     ]
+
+
+# -- registration settings: the schema is the command line ---------------------------------------------------
+
+
+def _setting_paths(cls, prefix=""):
+    """Every leaf setting of a (nested) registration config part, as ``(dotted path, default)``."""
+    import dataclasses
+
+    from mvreg.register.paths import _hints, _part_type
+
+    part = cls()
+    for f in dataclasses.fields(cls):
+        sub = _part_type(_hints(cls)[f.name])
+        value = getattr(part, f.name)
+        if sub is not None and f.name != "levels":
+            yield from _setting_paths(sub, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", value
+
+
+def test_every_registration_setting_is_reachable_by_its_path():
+    """A new registration option is one field of its part: ``--set`` and config files reach it by its path,
+    with no table to update (each leaf set to its own default gives the same config)."""
+    from mvreg.register import RegisterConfig, register_preset
+
+    paths = dict(_setting_paths(RegisterConfig))
+    assert {"local.optimizer.lr_rot", "local.similarity.measure", "global_search.grid.points",
+            "retries.grid.keep", "checks.max_move_mm", "drr.intensity", "mode"} <= set(paths)  # fmt: skip
+    rig = register_preset("rig")
+    for path, default in paths.items():
+        text = ",".join(str(x) for x in default) if isinstance(default, tuple) else str(default).lower() \
+            if isinstance(default, bool) else str(default)  # fmt: skip
+        if path == "local.levels":
+            text = ",".join(f"{lv.factor}:{lv.share}:{lv.lr}" for lv in default)
+        got = rig.with_settings({path: text})
+        value = got
+        for key in path.split("."):
+            value = getattr(value, key)
+        assert value == default, (path, value, default)  # the path reaches its field, from a string
+
+
+def test_registration_flags_are_few_and_named_as_their_fields():
+    """At most a dozen hand-written registration flags besides --preset and --set, each setting one path of the
+    schema and named as that path's field (or as the part whose one value it sets)."""
+    import argparse
+
+    from mvreg.register import RegisterConfig
+    from mvreg.register.options import FLAG_PATHS, add_register_options
+
+    paths = dict(_setting_paths(RegisterConfig))
+    assert len(FLAG_PATHS) <= 12, sorted(FLAG_PATHS)
+    for flag, path in FLAG_PATHS.items():
+        assert path in paths, (flag, path)
+        assert flag in path.split("."), f"--{flag.replace('_', '-')} sets {path}: name it as its field"
+    p = argparse.ArgumentParser()
+    add_register_options(p)
+    group = next(g for g in p._action_groups if g.title.startswith("fine registration"))
+    flags = {a.dest for a in group._group_actions}
+    assert flags == {"preset", "register_set", "register_file_set", *FLAG_PATHS}, flags  # file-set: hidden

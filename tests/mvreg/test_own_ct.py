@@ -44,7 +44,7 @@ def test_non_pelvis_ct_through_every_cli(tmp_path, capsys):
     rc = R.main(["--checkpoint", str(run / "model.pt"), "--images", str(sim / "view0.npy"), str(sim / "view1.npy"),
                  "--true-poses", str(sim / "truth.json"), "--iterations", "5", "--device", "cpu", "--out", str(out)])  # fmt: skip
     doc = json.loads(out.read_text())
-    assert rc in (0, 1) and doc["ct"] == str(ct) and doc["config"]["intensity"] == "mu"
+    assert rc in (0, 1) and doc["ct"] == str(ct) and doc["config"]["drr"]["intensity"] == "mu"
     assert "errors" in doc["views"][0]
     ev = tmp_path / "ev"
     assert E.main(["--cross", str(run / "model.pt"), "--pairs", "1", "--iterations", "2", "--device", "cpu",

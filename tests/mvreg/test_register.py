@@ -178,9 +178,7 @@ def test_register_recovers_known_poses(problem, sim, schedule):
     # At a constant learning rate Adam ends in a limit cycle of a few mm around the optimum, and which point of
     # it the last iterate lands on follows the last bits of the float64 pose algebra (MKL's CPU-specific code
     # paths): the best-similarity iterate is the well-posed answer there, the last one after a decaying schedule.
-    cfg = R.RegisterConfig(
-        iterations=120, similarity=sim, schedule=schedule, patch_size=7, return_best=schedule == "none"
-    )
+    cfg = R.register_preset("paper", {"local.iterations": 120, "local.similarity.measure": sim, "local.optimizer.schedule": schedule, "local.similarity.patch_size": 7, "local.return_best": schedule == "none"})
     res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
     before = M.mtre_3d(T, T0, scene.points)
     after = M.mtre_3d(T, res.T_world_from_cam, scene.points)
@@ -220,9 +218,7 @@ def test_recovery_does_not_depend_on_the_cpus_floating_point_path():
 def test_coarse_to_fine_and_plateau_stop(problem):
     scene, vol, _eps, T, targets, T0, center = problem
     pm = R.PoseModel.independent(T0, center)
-    cfg = R.RegisterConfig(
-        iterations=90, scales=(2, 1), schedule="plateau", plateau_patience=3, max_plateaus=2, check_every=5
-    )
+    cfg = R.register_preset("paper", {"local.iterations": 90, "local.levels": (2, 1), "local.optimizer.schedule": "plateau", "local.optimizer.plateau_patience": 3, "local.optimizer.max_plateaus": 2, "local.check_every": 5})
     res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
     scales = res.trajectory["scale"].tolist()
     assert scales[0] == 2 and scales[-1] == 1 and set(scales) == {1, 2}
@@ -236,15 +232,16 @@ def test_coarse_to_fine_and_plateau_stop(problem):
 
 
 def test_scale_shares_and_learning_rates_per_scale(problem):
-    cfg = R.RegisterConfig(iterations=500, scales=(4, 2, 1), scale_shares=(5, 3, 1), scale_lr=(1, 0.5, 0.25))
-    assert cfg.iterations_per_scale() == [277, 166, 57] and cfg.lr_per_scale() == [1.0, 0.5, 0.25]
-    assert R.RegisterConfig(iterations=500, scales=(4, 2, 1)).iterations_per_scale() == [166, 166, 168]
-    tiny = R.RegisterConfig(iterations=3, scales=(4, 2, 1), scale_shares=(9, 9, 1))
-    assert tiny.iterations_per_scale() == [1] * 3
-    for bad, match in [({"scale_shares": (1, 1)}, "2 entries but there are 3 scales"),
-                       ({"scale_lr": (1, 0, 1)}, "positive")]:  # fmt: skip
+    cfg = R.register_preset("paper", {"local.iterations": 500, "local.levels": "4:5:1,2:3:0.5,1:1:0.25"}).local
+    assert cfg.iterations_per_level() == [277, 166, 57] and cfg.lr_per_level() == [1.0, 0.5, 0.25]
+    equal = R.register_preset("paper", {"local.iterations": 500, "local.levels": (4, 2, 1)}).local
+    assert equal.iterations_per_level() == [166, 166, 168]
+    tiny = R.register_preset("paper", {"local.iterations": 3, "local.levels": "4:9,2:9,1:1"}).local
+    assert tiny.iterations_per_level() == [1] * 3
+    for bad, match in [("4:1:1,2:x", "factor:share:lr triples"), ("4:1:0,1", "lr must be a positive number"),
+                       ("4:1:1:1", "factor:share:lr triples")]:  # fmt: skip
         with pytest.raises(ValueError, match=match):
-            R.RegisterConfig(scales=(4, 2, 1), **bad)
+            R.register_preset("paper", {"local.levels": bad})
     # the factor reaches the optimiser: at scale 1 (the last), Adam's first step moves each twist component
     # by about lr x factor, so a 100-fold smaller factor moves the pose about 100-fold less in one iteration
     # (both engines that run on a CPU)
@@ -252,9 +249,7 @@ def test_scale_shares_and_learning_rates_per_scale(problem):
     for engine in ("loop", "static"):
         moved = []
         for f in (1.0, 0.01):
-            cfg = R.RegisterConfig(
-                iterations=2, scales=(2, 1), scale_shares=(1, 1), scale_lr=(1.0, f), engine=engine
-            )
+            cfg = R.register_preset("paper", {"local.iterations": 2, "local.levels": f"2:1:1,1:1:{f}", "local.engine": engine})
             pm = R.PoseModel.independent(T0, center)
             res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
             tr = res.trajectory["T_world_from_cam"]  # iteration 0 (scale 2), 1 (scale 1, before its step)
@@ -266,41 +261,42 @@ def test_carried_moments_make_one_adam_over_the_scales(problem):
     scene, vol, _eps, T, targets, T0, center = problem
     for engine in ("loop", "static"):
 
-        def run(**kw):
-            model, cfg = R.PoseModel.independent(T0, center), R.RegisterConfig(engine=engine, **kw)
+        def run(settings):
+            model, cfg = R.PoseModel.independent(T0, center), R.register_preset("paper", {"local.engine": engine, **settings})
             return R.register(vol, scene.affine, scene.detector, targets, model, cfg)
 
         # two scales of the same size with Adam carried over are one run of their iterations
-        one = run(iterations=10).T_world_from_cam
-        carried = run(iterations=10, scales=(1, 1), carry_moments=True).T_world_from_cam
-        fresh = run(iterations=10, scales=(1, 1)).T_world_from_cam
+        one = run({"local.iterations": 10}).T_world_from_cam
+        carried = run({"local.iterations": 10, "local.levels": (1, 1), "local.optimizer.carry_moments": True}).T_world_from_cam
+        fresh = run({"local.iterations": 10, "local.levels": (1, 1)}).T_world_from_cam
         torch.testing.assert_close(carried, one, rtol=0, atol=1e-4)
         assert (fresh - one)[..., :3, 3].norm(dim=-1).max() > 0.1, engine
         # at a new scale a fresh Adam's first step moves every twist component by about its learning rate; the
         # carried moments remember the coarser scale's gradients and move the pose several times less
         moved = {}
         for carry in (False, True):
-            res = run(iterations=80, scales=(2, 1), scale_shares=(79, 1), carry_moments=carry,
-                      schedule="step", step_size=10)  # fmt: skip
+            res = run({"local.iterations": 80, "local.levels": "2:79,1:1", "local.optimizer.carry_moments": carry,
+                       "local.optimizer.schedule": "step", "local.optimizer.step_size": 10})  # fmt: skip
             before = res.trajectory["T_world_from_cam"][79]  # the last scale's one iteration, before its step
             moved[carry] = (res.T_world_from_cam[..., :3, 3] - before[..., :3, 3]).norm(dim=-1)
         assert (moved[False] > 4 * moved[True]).all(), (engine, moved)
 
 
-def test_scale_options():
+def test_level_options():
     p = R.build_parser()
     args = ["--init-poses", "x.json", "--preset", "rig"]
-    given = ["--scale-shares", "4,2,1", "--scale-lr", "1,0.5,0.3"]
-    cfg = R.register_config_from_args(p.parse_args(args + given))
-    assert cfg.scale_shares == (4.0, 2.0, 1.0) and cfg.scale_lr == (1.0, 0.5, 0.3) and not cfg.carry_moments
-    assert R.register_config_from_args(p.parse_args(args + ["--carry-moments"])).carry_moments
-    # --scales alone: equal shares and one rate, whatever the preset's per-scale values were
-    cfg = R.register_config_from_args(p.parse_args(args + ["--scales", "2,1"]))
-    assert cfg.scales == (2, 1) and cfg.scale_shares is None and cfg.scale_lr is None
-    with pytest.raises(ValueError, match="--scale-lr must be comma-separated numbers"):
-        R.register_config_from_args(p.parse_args(args + ["--scale-lr", "1,a,2"]))
-    with pytest.raises(ValueError, match="scale_shares has 2 entries"):
-        R.register_config_from_args(p.parse_args(args + ["--scales", "4,2,1", "--scale-shares", "1,1"]))
+    given = ["--levels", "4:4:1,2:2:0.5,1:1:0.3"]
+    cfg = R.register_config_from_args(p.parse_args(args + given)).local
+    assert cfg.levels == (R.Level(4, 4, 1), R.Level(2, 2, 0.5), R.Level(1, 1, 0.3)) and not cfg.optimizer.carry_moments
+    carry = ["--set", "register.local.optimizer.carry_moments=true"]
+    assert R.register_config_from_args(p.parse_args(args + carry)).local.optimizer.carry_moments
+    # --levels with factors alone: equal shares and one rate, whatever the preset's per-level values were
+    cfg = R.register_config_from_args(p.parse_args(args + ["--levels", "2,1"])).local
+    assert cfg.levels == R.levels(2, 1) and cfg.lr_per_level() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="factor:share:lr triples"):
+        R.register_config_from_args(p.parse_args(args + ["--levels", "1,a,2"]))
+    with pytest.raises(ValueError, match="share must be a positive number"):
+        R.register_config_from_args(p.parse_args(args + ["--levels", "4:1,2:-1"]))
 
 
 @pytest.mark.parametrize("fixed", [False, True])
@@ -322,7 +318,7 @@ def test_joint_modes(fixed):
         pm,
         # 200 iterations: at 100 the error is still in Adam's noisy phase, where a rounding change anywhere
         # (a float64 sum for a float32 one) moves one problem's result between 0.01 and 1.2 mm
-        R.RegisterConfig(iterations=200, schedule="step", mode="joint"),
+        R.register_preset("paper", {"local.iterations": 200, "local.optimizer.schedule": "step", "mode": "joint"}),
     )
     after = M.mtre_3d(T, res.T_world_from_cam, scene.points)
     assert (after < 0.3 * M.mtre_3d(T, pm.initial_poses(), scene.points)).all()
@@ -339,7 +335,7 @@ def test_divergence_and_leaving_the_volume_are_reported(problem):
     scene, vol, _eps, T, targets, T0, center = problem
     # an absurd learning rate and no best-pose fallback: the similarity falls, the pose flies off
     pm = R.PoseModel.independent(T0[:1], center)
-    cfg = R.RegisterConfig(iterations=15, lr_rot=0.5, lr_trans=400.0, return_best=False)
+    cfg = R.register_preset("paper", {"local.iterations": 15, "local.optimizer.lr_rot": 0.5, "local.optimizer.lr_trans": 400.0, "local.return_best": False})
     res = R.register(vol, scene.affine, scene.detector, targets[:1], pm, cfg)
     assert res.status[0] == ["failed", "failed"]
     assert all(r for r in res.reasons[0])
@@ -369,13 +365,13 @@ def test_bad_targets(problem):
     bad = targets.clone()
     bad[0, 1, 0, 3, 3] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
-        R.register(vol, scene.affine, scene.detector, bad, pm, R.RegisterConfig(iterations=2))
+        R.register(vol, scene.affine, scene.detector, bad, pm, R.register_preset("paper", {"local.iterations": 2}))
     with pytest.raises(ValueError, match="detector"):
         R.register(
-            vol, scene.affine, scene.detector, targets[..., :30, :], pm, R.RegisterConfig(iterations=2)
+            vol, scene.affine, scene.detector, targets[..., :30, :], pm, R.register_preset("paper", {"local.iterations": 2})
         )
     with pytest.raises(ValueError, match="schedule"):
-        R.RegisterConfig(schedule="cosine")
+        R.register_preset("paper", {"local.optimizer.schedule": "cosine"})
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -414,9 +410,9 @@ def test_cli_register_from_given_poses(tmp_path, capsys):
         "--detector", str(sim / "detector.json"),
         "--init-poses", str(sim / "init.json"),
         "--true-poses", str(sim / "truth.json"),
-        "--phantom-shape", "48", "--iterations", "80", "--schedule", "step", "--device", "cpu",
+        "--phantom-shape", "48", "--iterations", "80", "--set", "register.local.optimizer.schedule=step", "--device", "cpu",
         # the simulation's physics: μ DRRs, bone × 1, shutters within 6 % of each side
-        "--drr-intensity", "mu", "--bone-multiplier", "1", "--border", "0.06",
+        "--intensity", "mu", "--bone-multiplier", "1", "--border", "0.06",
         "--out", str(out),
     ]  # fmt: skip
     rc = R.main(args)
@@ -432,7 +428,7 @@ def test_cli_register_from_given_poses(tmp_path, capsys):
     assert "3D mTRE" in capsys.readouterr().out
     # the bone-contrast fit and the restarts, named per view in the result
     out2 = tmp_path / "r2.json"
-    args2 = [a if a != "80" else "10" for a in args[:-1]] + [str(out2), "--fit-bone", "--restarts", "1"]
+    args2 = [a if a != "80" else "10" for a in args[:-1]] + [str(out2), "--set", "register.local.similarity.fit_bone=true", "--restarts", "1"]
     R.main(args2)
     v = json.loads(out2.read_text())["views"][1]
     assert 0.25 <= v["bone_factor"] <= 4 and v["restarts"]["chosen_run"] in (0, 1)
@@ -631,30 +627,29 @@ def test_register_speed_benchmark_smoke(tmp_path):
 
 def test_presets_and_the_returned_iterate():
     # the paper's method returns the last iterate; presets set their recipe and options override single fields
-    assert R.RegisterConfig().return_best is False and R.RegisterConfig().returned_iterate == "last iterate"
+    paper = R.RegisterConfig()
+    assert paper.local.return_best is False and paper.local.returned_iterate == "last iterate"
     p = R.build_parser()
     cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json"]))
-    assert cfg == R.RegisterConfig(border=0.0, intensity="diffdrr", bone_multiplier=2.5)
+    assert cfg == R.register_preset("paper", {"local.similarity.border": 0.0, "drr.intensity": "diffdrr", "drr.bone_multiplier": 2.5})
     dp = R.register_config_from_args(p.parse_args(["--preset", "diffpose", "--iterations", "7"]))
-    assert (dp.similarity, dp.schedule, dp.lr_rot, dp.lr_trans, dp.iterations) == (
+    dp_local = dp.local
+    assert (dp_local.similarity.measure, dp_local.optimizer.schedule, dp_local.optimizer.lr_rot,
+            dp_local.optimizer.lr_trans, dp_local.iterations) == (  # fmt: skip
         "mncc",
         "step",
         7.5e-3,
         7.5,
         7,
     )
-    rb = R.register_config_from_args(p.parse_args(["--preset", "robust", "--return-iterate", "best"]))
-    assert rb.scales == R.register_preset("robust").scales and rb.return_best
-    assert rb.returned_iterate == "best-similarity iterate"
-    assert (
-        rb.fit_bone
-        and not R.register_config_from_args(p.parse_args(["--preset", "robust", "--no-fit-bone"])).fit_bone
-    )
-    assert (rb.restarts, rb.restart_rot_deg, rb.restart_trans_mm) == (3, 5.0, 25.0)
-    off = R.register_config_from_args(
-        p.parse_args(["--preset", "robust", "--restarts", "0", "--restart-noise", "1,2"])
-    )
-    assert (off.restarts, off.restart_rot_deg, off.restart_trans_mm) == (0, 1.0, 2.0)
+    rb = R.register_config_from_args(p.parse_args(["--preset", "robust", "--set", "register.local.return_best=true"]))
+    assert rb.local.levels == R.register_preset("robust").local.levels and rb.local.return_best
+    assert rb.local.returned_iterate == "best-similarity iterate"
+    no_fit = ["--preset", "robust", "--set", "register.local.similarity.fit_bone=false"]
+    assert rb.local.similarity.fit_bone and not R.register_config_from_args(p.parse_args(no_fit)).local.similarity.fit_bone
+    assert rb.restarts == R.Restarts(count=3, rot_deg=5.0, trans_mm=25.0)
+    off = R.register_config_from_args(p.parse_args(["--preset", "robust", "--restarts", "0"]))
+    assert off.restarts is None and off.local == rb.local
     with pytest.raises(ValueError, match="unknown registration preset"):
         R.register_preset("fast")
 
@@ -663,10 +658,10 @@ def test_last_iterate_differs_from_the_best_when_the_last_steps_overshoot(proble
     scene, vol, _eps, _T, targets, T0, center = problem
     pm = R.PoseModel.independent(T0[:1], center)
     # a learning rate that makes the iterates jump about: the last one is not the best one
-    kw = dict(iterations=12, lr_rot=0.05, lr_trans=60.0)
-    last = R.register(vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw))
+    kw = {"local.iterations": 12, "local.optimizer.lr_rot": 0.05, "local.optimizer.lr_trans": 60.0}
+    last = R.register(vol, scene.affine, scene.detector, targets[:1], pm, R.register_preset("paper", {**kw}))
     best = R.register(
-        vol, scene.affine, scene.detector, targets[:1], pm, R.RegisterConfig(**kw, return_best=True)
+        vol, scene.affine, scene.detector, targets[:1], pm, R.register_preset("paper", {**kw, "local.return_best": True})
     )
     assert (best.similarity >= last.similarity - 1e-6).all()
     assert not torch.allclose(last.T_world_from_cam, best.T_world_from_cam)
@@ -727,7 +722,7 @@ def test_gradient_correlation_registers(problem):
     scene, vol, _eps, T, targets, T0, center = problem
     pm = R.PoseModel.independent(T0, center)
     res = R.register(
-        vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(iterations=120, similarity="gc")
+        vol, scene.affine, scene.detector, targets, pm, R.register_preset("paper", {"local.iterations": 120, "local.similarity.measure": "gc"})
     )
     before, after = M.mtre_3d(T, T0, scene.points), M.mtre_3d(T, res.T_world_from_cam, scene.points)
     assert (after < 0.5 * before).all(), (before, after)
@@ -739,7 +734,7 @@ def test_restart_perturbations_have_the_asked_spread(problem):
 
     first = T[:1, :1]  # one view, 4000 restarts of it
     res = type("First", (), {"T_world_from_cam": first})()
-    cfg = R.RegisterConfig(restarts=4000, restart_rot_deg=2.0, restart_trans_mm=10.0, restart_seed=5)
+    cfg = R.Restarts(count=4000, rot_deg=2.0, trans_mm=10.0, seed=5)
     starts = _restart_model(res, R.PoseModel.independent(first, center), cfg).initial_poses()
     # the twists that lead from the first pose to each start, in its camera frame about the centre
     local = R.PoseModel.independent(first, center)
@@ -753,9 +748,9 @@ def test_restart_perturbations_have_the_asked_spread(problem):
 def test_restarts_keep_each_views_best_run(problem):
     scene, vol, _eps, _T, targets, T0, center = problem
     pm = R.PoseModel.independent(T0, center)
-    kw = {"iterations": 30, "lr_rot": 3e-3, "lr_trans": 3.0}
-    one = R.register(vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(**kw))
-    cfg = R.RegisterConfig(**kw, restarts=3, restart_rot_deg=2.0, restart_trans_mm=8.0)
+    kw = {"local.iterations": 30, "local.optimizer.lr_rot": 3e-3, "local.optimizer.lr_trans": 3.0}
+    one = R.register(vol, scene.affine, scene.detector, targets, pm, R.register_preset("paper", {**kw}))
+    cfg = R.register_preset("paper", {**kw, "restarts.count": 3, "restarts.rot_deg": 2.0, "restarts.trans_mm": 8.0})
     res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
     rs = res.restarts
     assert rs["similarity"].shape == (4, 2, 2) and rs["T_world_from_cam"].shape == (4, 2, 2, 4, 4)
@@ -805,7 +800,7 @@ def test_restarts_of_a_tied_model_choose_per_group():
     d = eps - eps[:, :1]
     eps_hat = eps + torch.tensor([0.03, -0.02, 0.02, 8.0, -6.0, 5.0], dtype=torch.float64)
     pm = R.PoseModel.tied_from_twists(eps_hat, scene.T_world_from_iso, scene.view_references(2), d)
-    cfg = R.RegisterConfig(iterations=20, mode="joint", restarts=2, restart_rot_deg=1.0, restart_trans_mm=5.0)
+    cfg = R.register_preset("paper", {"local.iterations": 20, "mode": "joint", "restarts.count": 2, "restarts.rot_deg": 1.0, "restarts.trans_mm": 5.0})
     res = R.register(vol, scene.affine, scene.detector, targets, pm, cfg)
     chosen = res.restarts["chosen"]
     assert chosen[0, 0] == chosen[0, 1] == res.restarts["similarity"].mean(2).argmax(0)[0]
@@ -841,19 +836,19 @@ def test_pose_model_for_a_scene_is_the_one_choice_of_every_caller():
 
 def test_restart_options():
     p = R.build_parser()
-    cfg = R.register_config_from_args(
-        p.parse_args(
-            ["--init-poses", "x.json", "--restarts", "2", "--restart-noise", "1.5,7", "--restart-seed", "4"]
-        )
-    )
-    assert (cfg.restarts, cfg.restart_rot_deg, cfg.restart_trans_mm, cfg.restart_seed) == (2, 1.5, 7.0, 4)
-    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).restarts == 0
-    with pytest.raises(ValueError, match="DEG,MM"):
-        R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--restart-noise", "3"]))
-    with pytest.raises(ValueError, match="restarts must be"):
-        R.RegisterConfig(restarts=-1)
+    argv = ["--init-poses", "x.json", "--restarts", "2", "--set", "register.restarts.rot_deg=1.5",
+            "--set", "restarts.trans_mm=7", "--set", "register.restarts.seed=4"]  # fmt: skip
+    cfg = R.register_config_from_args(p.parse_args(argv))
+    assert cfg.restarts == R.Restarts(count=2, rot_deg=1.5, trans_mm=7.0, seed=4)
+    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).restarts is None
+    with pytest.raises(ValueError, match="restarts.rot_deg must be float"):
+        R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--set", "restarts.rot_deg=3,1"]))
+    with pytest.raises(ValueError, match="restarts.count must be"):
+        R.register_preset("paper", {"restarts.count": -1})
+    with pytest.raises(ValueError, match="--restarts must be a non-negative integer"):
+        R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--restarts", "-1"]))
     with pytest.raises(ValueError, match="no perturbation"):
-        R.RegisterConfig(restarts=1, restart_rot_deg=0, restart_trans_mm=0)
+        R.register_preset("paper", {"restarts.count": 1, "restarts.rot_deg": 0, "restarts.trans_mm": 0})
 
 
 def test_bone_fit_recovers_the_factor_by_least_squares():
@@ -900,11 +895,11 @@ def test_fit_bone_removes_the_bias_of_a_wrong_bone_contrast():
     pm = R.PoseModel.independent(T, center)
     T0 = pm.poses(noise.expand(2, 2, 6))
     pm = R.PoseModel.independent(T0, center)
-    kw = {"iterations": 150, "schedule": "step", "intensity": "mu", "bone_multiplier": 1.0}
-    plain = R.register(vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(**kw))
+    kw = {"local.iterations": 150, "local.optimizer.schedule": "step", "drr.intensity": "mu", "drr.bone_multiplier": 1.0}
+    plain = R.register(vol, scene.affine, scene.detector, targets, pm, R.register_preset("paper", {**kw}))
     bone = R.registration_bone(scene)
     fit = R.register(
-        vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(**kw, fit_bone=True), bone=bone
+        vol, scene.affine, scene.detector, targets, pm, R.register_preset("paper", {**kw, "local.similarity.fit_bone": True}), bone=bone
     )
     torch.testing.assert_close(
         fit.bone_factor, torch.full((2, 2), 1.5, dtype=torch.float64), atol=0.05, rtol=0
@@ -914,14 +909,14 @@ def test_fit_bone_removes_the_bias_of_a_wrong_bone_contrast():
     assert e_fit.median() < 0.5 * e_plain.median(), (e_plain, e_fit)
     assert fit.group_json(0)["views"][0]["bone_factor"] == pytest.approx(float(fit.bone_factor[0, 0]))
     with pytest.raises(ValueError, match="bone voxels"):
-        R.register(vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(fit_bone=True))
+        R.register(vol, scene.affine, scene.detector, targets, pm, R.register_preset("paper", {"local.similarity.fit_bone": True}))
     with pytest.raises(ValueError, match="no bone voxel"):
         R.register(
-            vol, scene.affine, scene.detector, targets, pm, R.RegisterConfig(fit_bone=True),
+            vol, scene.affine, scene.detector, targets, pm, R.register_preset("paper", {"local.similarity.fit_bone": True}),
             bone=torch.zeros_like(bone),
         )  # fmt: skip
     with pytest.raises(ValueError, match="fit_bone_range"):
-        R.RegisterConfig(fit_bone_range=(1.2, 2.0))
+        R.register_preset("paper", {"local.similarity.fit_bone_range": (1.2, 2.0)})
 
 
 def test_implausible_registrations_are_warnings_not_ok(problem):
@@ -937,20 +932,20 @@ def test_implausible_registrations_are_warnings_not_ok(problem):
     far[..., :3, 3] += 600.0 * T[..., :3, 0]  # 600 mm along the camera's columns: the CT leaves the detector
     assert (field_fraction(far, shape, affine, det) < 0.5 * f).all()
     status, reasons = [["ok", "failed"], ["ok", "ok"]], [["", "the DRR is empty"], ["", ""]]
-    cfg = R.RegisterConfig()
+    cfg = R.RegisterConfig().checks
     ends = torch.stack([far[0], T[1]])
     warn_implausible(status, reasons, T, ends, shape, affine, det, cfg)
     assert status == [["warning", "failed"], ["ok", "ok"]] and reasons[0][1] == "the DRR is empty"
     assert "moved the CT 600 mm" in reasons[0][0] and "left most of the field" in reasons[0][0]
-    off = R.RegisterConfig(max_move_mm=0, min_field_fraction=0)
+    off = R.Checks(max_move_mm=0, min_field_fraction=0)
     status = [["ok", "ok"], ["ok", "ok"]]
     warn_implausible(status, [["", ""], ["", ""]], T, ends, shape, affine, det, off)
     assert status == [["ok", "ok"]] * 2
     with pytest.raises(ValueError, match="max_move_mm"):
-        R.RegisterConfig(max_move_mm=-1)
+        R.register_preset("paper", {"checks.max_move_mm": -1})
     # end to end: a bound below the ~12 mm the views move makes each a warning that names the move
     pm = R.PoseModel.independent(T0, center)
-    res = R.register(vol, scene.affine, det, targets, pm, R.RegisterConfig(iterations=20, max_move_mm=2.0))
+    res = R.register(vol, scene.affine, det, targets, pm, R.register_preset("paper", {"local.iterations": 20, "checks.max_move_mm": 2.0}))
     assert all(s == "warning" for row in res.status for s in row), res.status
     assert all("moved the CT" in r for row in res.reasons for r in row)
     assert res.group_json(0)["status"] == "warning"

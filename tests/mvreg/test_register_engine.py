@@ -48,16 +48,20 @@ def _tied(scene, eps, T0):
 
 CONFIGS = {
     "paper": {},
-    "mncc-step-scales-best": {"similarity": "mncc", "schedule": "step", "step_size": 4, "scales": (2, 1),
-                              "return_best": True},
+    "mncc-step-scales-best": {"local.similarity.measure": "mncc", "local.optimizer.schedule": "step",
+                              "local.optimizer.step_size": 4, "local.levels": (2, 1), "local.return_best": True},
     # plateaus hit within the first iterations, so the scale stops early at a check (check_every 3)
-    "plateau-stop": {"schedule": "plateau", "plateau_patience": 1, "max_plateaus": 1, "check_every": 3,
-                     "plateau_threshold": 0.5},
-    "gc-bone-trajectory": {"similarity": "gc", "fit_bone": True, "trajectory_every": 4, "border": 0.1},
-    "joint": {"mode": "joint", "schedule": "step", "step_size": 3},
+    "plateau-stop": {"local.optimizer.schedule": "plateau", "local.optimizer.plateau_patience": 1,
+                     "local.optimizer.max_plateaus": 1, "local.check_every": 3,
+                     "local.optimizer.plateau_threshold": 0.5},
+    "gc-bone-trajectory": {"local.similarity.measure": "gc", "local.similarity.fit_bone": True,
+                           "local.trajectory_every": 4, "local.similarity.border": 0.1},
+    "joint": {"mode": "joint", "local.optimizer.schedule": "step", "local.optimizer.step_size": 3},
     # Adam carried over the scales, the first scale stopped early (the carried step count is the executed one)
-    "carried-moments": {"scales": (2, 1), "carry_moments": True, "schedule": "plateau", "plateau_patience": 1,
-                        "max_plateaus": 1, "check_every": 2, "plateau_threshold": 0.5},
+    "carried-moments": {"local.levels": (2, 1), "local.optimizer.carry_moments": True,
+                        "local.optimizer.schedule": "plateau", "local.optimizer.plateau_patience": 1,
+                        "local.optimizer.max_plateaus": 1, "local.check_every": 2,
+                        "local.optimizer.plateau_threshold": 0.5},
 }  # fmt: skip
 
 
@@ -67,7 +71,7 @@ def test_static_iteration_equals_the_host_loop(pairs, name):
     kw = CONFIGS[name]
     out = {}
     for engine in ("loop", "static"):
-        cfg = R.RegisterConfig(iterations=8, engine=engine, **kw)
+        cfg = R.register_preset("paper", {"local.iterations": 8, "local.engine": engine, **kw})
         model = _tied(scene, eps[:2], T0[:2]) if kw.get("mode") == "joint" else R.PoseModel.independent(T0[:2], center)
         out[engine] = R.register(vol, scene.affine, scene.detector, targets[:2], model, cfg, bone=scene.hu > 350)
     loop, static = out["loop"], out["static"]
@@ -77,7 +81,7 @@ def test_static_iteration_equals_the_host_loop(pairs, name):
         assert max(loop.iterations) < 8 and len(static.trajectory["iteration"]) == len(loop.trajectory["iteration"])
     _same(loop, static)
     _same_trajectory(loop, static)
-    if kw.get("fit_bone"):
+    if kw.get("local.similarity.fit_bone"):
         torch.testing.assert_close(loop.bone_factor, static.bone_factor, rtol=1e-6, atol=1e-6)
 
 
@@ -110,7 +114,7 @@ def test_the_static_iteration_never_reads_a_value_back(pairs, monkeypatch, name)
     for method in ("__bool__", "__float__", "__int__", "item", "tolist", "nonzero", "cpu", "numpy"):
         forbid(method)
     monkeypatch.setattr(RG.StaticLevel, "step", guarded)
-    cfg = R.RegisterConfig(iterations=2, engine="static", **kw)
+    cfg = R.register_preset("paper", {"local.iterations": 2, "local.engine": "static", **kw})
     model = _tied(scene, eps[:1], T0[:1]) if kw.get("mode") == "joint" else R.PoseModel.independent(T0[:1], center)
     res = R.register(vol, scene.affine, scene.detector, targets[:1], model, cfg, bone=scene.hu > 350)
     assert res.engine == "static"
@@ -122,7 +126,7 @@ def test_a_diverging_group_goes_back_to_its_best_iterate_in_both_engines(pairs):
     scene, vol, eps, T, targets, T0, center = pairs
     out = {}
     for engine in ("loop", "static"):
-        cfg = R.RegisterConfig(iterations=12, lr_rot=1e300, check_every=4, engine=engine)
+        cfg = R.register_preset("paper", {"local.iterations": 12, "local.optimizer.lr_rot": 1e300, "local.check_every": 4, "local.engine": engine})
         out[engine] = R.register(vol, scene.affine, scene.detector, targets[:2], R.PoseModel.independent(T0[:2], center), cfg)
     loop = out["loop"]
     assert torch.isfinite(loop.T_world_from_cam).all() and loop.iterations == [4, 4]
@@ -136,7 +140,7 @@ def test_a_diverging_group_goes_back_to_its_best_iterate_in_both_engines(pairs):
 @pytest.mark.parametrize("engine", ["loop", "static"])
 def test_a_batch_of_pairs_equals_each_pair_alone(pairs, engine):
     scene, vol, eps, T, targets, T0, center = pairs
-    cfg = R.RegisterConfig(iterations=10, similarity="mncc", schedule="step", step_size=3, engine=engine)
+    cfg = R.register_preset("paper", {"local.iterations": 10, "local.similarity.measure": "mncc", "local.optimizer.schedule": "step", "local.optimizer.step_size": 3, "local.engine": engine})
     batch = R.register(vol, scene.affine, scene.detector, targets, R.PoseModel.independent(T0, center), cfg)
     for g in range(3):
         alone = R.register(vol, scene.affine, scene.detector, targets[g : g + 1], R.PoseModel.independent(T0[g : g + 1], center), cfg)
@@ -148,7 +152,7 @@ def test_a_batch_of_pairs_equals_each_pair_alone(pairs, engine):
 def test_a_batch_with_restarts_equals_each_pair_alone(pairs):
     """Restarts draw the same perturbations for every group, so a batched pair restarts as it would alone."""
     scene, vol, eps, T, targets, T0, center = pairs
-    cfg = R.RegisterConfig(iterations=6, restarts=2, restart_rot_deg=2.0, restart_trans_mm=8.0, engine="static")
+    cfg = R.register_preset("paper", {"local.iterations": 6, "restarts.count": 2, "restarts.rot_deg": 2.0, "restarts.trans_mm": 8.0, "local.engine": "static"})
     models = [R.PoseModel.independent(T0[g : g + 1], center) for g in range(2)]
     batch = R.register(vol, scene.affine, scene.detector, targets[:2], R.PoseModel.batch(models), cfg)
     for g in range(2):
@@ -184,24 +188,24 @@ def test_pose_model_batch(pairs):
 def test_engine_choice_and_a_failed_capture_falls_back(pairs, monkeypatch, caplog):
     scene, vol, eps, T, targets, T0, center = pairs
     with pytest.raises(ValueError, match="engine must be one of"):
-        R.RegisterConfig(engine="fast")
+        R.register_preset("paper", {"local.engine": "fast"})
     with pytest.raises(ValueError, match="needs a CUDA device"):
         RG.resolve_engine("graph", torch.device("cpu"))
     assert RG.resolve_engine("auto", torch.device("cpu")) == "loop"
     assert RG.resolve_engine("auto", torch.device("cuda", 0)) == "graph"
     p = R.build_parser()
     args = p.parse_args(["--init-poses", "x.json", "--engine", "static"])
-    assert R.register_config_from_args(args).engine == "static"
+    assert R.register_config_from_args(args).local.engine == "static"
     # a capture that fails (here on purpose) falls back to the eager step, says why, and changes no result
     monkeypatch.setattr(R.local, "resolve_engine", lambda engine, device: "graph")
     monkeypatch.setattr(RG.StaticLevel, "_capture", lambda self: (None, "RuntimeError: no capture here"))
     model = R.PoseModel.independent(T0[:1], center)
-    cfg = R.RegisterConfig(iterations=5, engine="graph")
+    cfg = R.register_preset("paper", {"local.iterations": 5, "local.engine": "graph"})
     with caplog.at_level(logging.WARNING, logger="mvreg.register"):
         res = R.register(vol, scene.affine, scene.detector, targets[:1], model, cfg)
     assert res.engine == "static (CUDA graph capture failed: RuntimeError: no capture here)"
     assert "CUDA graph capture failed (RuntimeError: no capture here)" in caplog.text
-    ref = R.register(vol, scene.affine, scene.detector, targets[:1], model, R.RegisterConfig(iterations=5, engine="loop"))
+    ref = R.register(vol, scene.affine, scene.detector, targets[:1], model, R.register_preset("paper", {"local.iterations": 5, "local.engine": "loop"}))
     _same(ref, res)
 
 
@@ -211,7 +215,7 @@ def test_cli_registers_a_folder_of_pairs_as_each_alone(tmp_path):
     for k, seed in enumerate((2, 3)):
         _simulate(root / f"p{k}", 32, 32, seed=seed)
     common = ["--phantom-shape", "32", "--iterations", "6", "--device", "cpu", "--engine", "static",
-              "--drr-intensity", "mu", "--bone-multiplier", "1", "--progress", "off"]  # fmt: skip
+              "--intensity", "mu", "--bone-multiplier", "1", "--progress", "off"]  # fmt: skip
     out = tmp_path / "batch.json"
     rc = R.main(["--pairs", str(root), "--out", str(out)] + common)
     doc = json.loads(out.read_text())
@@ -297,7 +301,7 @@ def test_cuda_graph_equals_the_eager_step_and_the_loop(pairs, name):
     kw = CONFIGS[name]
     out = {}
     for engine in ("loop", "static", "graph"):
-        cfg = R.RegisterConfig(iterations=12, engine=engine, **kw)
+        cfg = R.register_preset("paper", {"local.iterations": 12, "local.engine": engine, **kw})
         model = _tied(scene, eps, T0) if kw.get("mode") == "joint" else R.PoseModel.independent(T0, center)
         out[engine] = R.register(vol, affine, det, targets, model, cfg, bone=(scene.hu > 350).cuda())
     assert out["graph"].engine == "graph", out["graph"].engine  # the capture succeeded
@@ -318,14 +322,15 @@ def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
 
     vol, affine, det, targets, T0, center = _cuda_pairs(pairs)
     G, N = T0.shape[:2]
-    cfg = R.RegisterConfig(iterations=6, schedule="step", step_size=2)
+    cfg = R.register_preset("paper", {"local.iterations": 6, "local.optimizer.schedule": "step",
+                                      "local.optimizer.step_size": 2}).local  # fmt: skip
     drr = warp_drr.DRR(vol, affine, det, check=False)
     sim_fn = similarity_target(targets.reshape(G * N, 1, *targets.shape[-2:]), "ncc")
 
     def similarity(T):
         return sim_fn(drr(T.reshape(G * N, 4, 4))).view(G, N)
 
-    lr = torch.tensor([cfg.lr_rot] * 3 + [cfg.lr_trans] * 3, dtype=torch.float64, device="cuda")
+    lr = torch.tensor([cfg.optimizer.lr_rot] * 3 + [cfg.optimizer.lr_trans] * 3, dtype=torch.float64, device="cuda")
 
     def level(start):
         steps = LocalSteps(start, center, torch.device("cuda"))
@@ -355,8 +360,8 @@ def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
         torch.testing.assert_close(prog.best_state, eager.best_state, rtol=1e-6, atol=1e-5)
     for k in range(2):
         tg = targets.roll(k, 0)  # other targets for the same starts
-        ref = R.register(vol, affine, det, tg, R.PoseModel.independent(T0, center), R.RegisterConfig(iterations=8, engine="static"))
-        res = R.register(vol, affine, det, tg, R.PoseModel.independent(T0, center), R.RegisterConfig(iterations=8, engine="graph"))
+        ref = R.register(vol, affine, det, tg, R.PoseModel.independent(T0, center), R.register_preset("paper", {"local.iterations": 8, "local.engine": "static"}))
+        res = R.register(vol, affine, det, tg, R.PoseModel.independent(T0, center), R.register_preset("paper", {"local.iterations": 8, "local.engine": "graph"}))
         assert res.engine == "graph"
         _same(ref, res)
 
@@ -365,7 +370,7 @@ def test_cuda_graph_replays_with_new_poses_and_registers_new_targets(pairs):
 @pytest.mark.warp_cpu  # the pairs fixture renders its targets on the CPU kernels
 def test_cuda_graph_batch_equals_each_pair_alone(pairs):
     vol, affine, det, targets, T0, center = _cuda_pairs(pairs)
-    cfg = R.RegisterConfig(iterations=10, similarity="mncc", schedule="step", step_size=3, restarts=1, engine="graph")
+    cfg = R.register_preset("paper", {"local.iterations": 10, "local.similarity.measure": "mncc", "local.optimizer.schedule": "step", "local.optimizer.step_size": 3, "restarts.count": 1, "local.engine": "graph"})
     batch = R.register(vol, affine, det, targets, R.PoseModel.independent(T0, center), cfg)
     assert batch.engine == "graph"
     for g in range(3):

@@ -19,15 +19,16 @@ def far():
 
 
 # A global stage too narrow for a start 60 mm off: view 1 ends in a local optimum (similarity ~0.46).
-NARROW = {**GLOBAL, "global_candidates": 16, "global_keep": 1, "global_rot_deg": 0.5, "global_trans_mm": 2.0}
-RETRY = dict(retries=1, retry_widen=16.0, retry_below=0.99)  # the retry searches 8°, 32 mm
+NARROW = {**GLOBAL, "global_search.candidates": 16, "global_search.keep": 1, "global_search.rot_deg": 0.5,
+          "global_search.trans_mm": 2.0}  # fmt: skip
+RETRY = {"retries.count": 1, "retries.widen": 16.0, "retries.below": 0.99}  # the retry searches 8°, 32 mm
 
 
-def _register(far, T0=None, targets=None, **cfg):
+def _register(far, T0=None, targets=None, **cfg):  # cfg: settings by path, over LOCAL and NARROW
     scene, vol, _T, tg, start, center = far
     T0 = start if T0 is None else T0
     model = R.PoseModel.independent(T0, center)
-    conf = R.RegisterConfig(**LOCAL, **{**NARROW, **cfg})
+    conf = R.register_preset("paper", {**LOCAL, **{**NARROW, **cfg}})
     return R.register(vol, scene.affine, scene.detector, tg if targets is None else targets, model, conf)
 
 
@@ -47,7 +48,7 @@ def test_a_retry_recovers_the_view_a_narrow_global_stage_left_in_a_local_optimum
     torch.testing.assert_close(rt["chosen"], rt["similarity"].argmax(0))
     torch.testing.assert_close(res.similarity.double(), rt["similarity"].amax(0))
     torch.testing.assert_close(res.T_world_from_cam[0, 0], once.T_world_from_cam[0, 0], atol=0, rtol=0)
-    assert res.iterations == [2 * LOCAL["iterations"]] and res.status == [["ok", "ok"]]
+    assert res.iterations == [2 * LOCAL["local.iterations"]] and res.status == [["ok", "ok"]]
     torch.testing.assert_close(res.T_initial, T0)
     doc = res.group_json(0)
     want = {"chosen_run": 1, "similarity_per_run": rt["similarity"][:, 0, 1].tolist(),
@@ -59,7 +60,7 @@ def test_a_retry_recovers_the_view_a_narrow_global_stage_left_in_a_local_optimum
 def test_groups_above_the_threshold_are_not_retried_and_a_batch_retries_each_as_alone(far):
     scene, _vol, T, targets, T0, _c = far
     # retry_below -1: nothing is below it; the result is the first run's, to the last bit
-    none = _register(far, retries=2, retry_below=-1.0)
+    none = _register(far, **{"retries.count": 2, "retries.below": -1.0})
     once = _register(far)
     torch.testing.assert_close(none.T_world_from_cam, once.T_world_from_cam, atol=0, rtol=0)
     assert not none.retries["retried"].any() and none.retries["similarity"][1:].isnan().all()
@@ -77,8 +78,8 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     scene, _vol, T, targets, T0, _c = far
     # a retry as narrow as the first run cannot leave the optimum: the stuck view stays below and is flagged,
     # the group at the truth beside it is not
-    res = _register(far, T0=torch.cat([T, T0]), targets=torch.cat([targets, targets]), retries=1,
-                    retry_widen=1.0, retry_below=0.99)  # fmt: skip
+    res = _register(far, T0=torch.cat([T, T0]), targets=torch.cat([targets, targets]),
+                    **{"retries.count": 1, "retries.widen": 1.0, "retries.below": 0.99})  # fmt: skip
     assert _mtre(scene, T, res.T_world_from_cam[1:]).max() > 10.0
     assert res.retries["still_below"].tolist() == [[False, False], [False, True]]
     assert not any("low final similarity" in why for why in res.reasons[0])
@@ -88,7 +89,7 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     why = res.reasons[1][1]
     assert why.startswith("low final similarity: ")
     assert f"{float(res.similarity[1, 1]):.3f} (this view)" in why
-    assert "retry_below = 0.99 after 1 retries" in why
+    assert "retries.below = 0.99 after 1 retries" in why
     assert res.group_json(1)["status"] == "warning"
     assert [v["retries"]["still_below_threshold"] for v in res.group_json(1)["views"]] == [False, True]
     # without retries nothing is flagged for its similarity
@@ -106,18 +107,18 @@ def test_retry_groups_tied_by_the_mean_independent_by_the_worst_view():
 def test_retry_options_and_config_errors():
     p = R.build_parser()
     args = p.parse_args(["--init-poses", "x.json", "--preset", "global", "--retries", "2",
-                         "--retry-below", "0.8", "--retry-widen", "3"])  # fmt: skip
+                         "--set", "register.retries.below=0.8", "--set", "register.retries.widen=3"])  # fmt: skip
     cfg = R.register_config_from_args(args)
-    assert (cfg.retries, cfg.retry_below, cfg.retry_widen) == (2, 0.8, 3.0)
-    assert R.register_preset("paper").retries == 0
-    with pytest.raises(ValueError, match="global_candidates"):
-        R.RegisterConfig(retries=1)
-    with pytest.raises(ValueError, match="retries must be"):
-        R.RegisterConfig(global_candidates=8, retries=-1)
-    with pytest.raises(ValueError, match="retry_below"):
-        R.RegisterConfig(global_candidates=8, retries=1, retry_below=1.5)
-    with pytest.raises(ValueError, match="retry_widen"):
-        R.RegisterConfig(global_candidates=8, retries=1, retry_widen=0.5)
+    assert cfg.retries == R.Retries(count=2, below=0.8, widen=3.0)
+    assert R.register_preset("paper").retries is None
+    with pytest.raises(ValueError, match="need a global search"):
+        R.register_preset("paper", {"retries.count": 1})
+    with pytest.raises(ValueError, match="retries.count must be"):
+        R.register_preset("paper", {"global_search.candidates": 8, "retries.count": -1})
+    with pytest.raises(ValueError, match="retries.below"):
+        R.register_preset("paper", {"global_search.candidates": 8, "retries.count": 1, "retries.below": 1.5})
+    with pytest.raises(ValueError, match="retries.widen"):
+        R.register_preset("paper", {"global_search.candidates": 8, "retries.count": 1, "retries.widen": 0.5})
 
 
 def test_retries_under_auto_wait_for_the_views_kind_and_fail_where_the_preset_has_no_global_stage():
@@ -125,9 +126,9 @@ def test_retries_under_auto_wait_for_the_views_kind_and_fail_where_the_preset_ha
 
     p = R.build_parser()
     auto = p.parse_args(["--init-poses", "x.json", "--retries", "2"])  # rig (fixed views) has the global stage
-    assert check_register_options(auto).retries == 2
-    assert R.register_config_from_args(auto, fixed=True).retries == 2
-    with pytest.raises(ValueError, match="global_candidates"):
+    assert check_register_options(auto).retries.count == 2
+    assert R.register_config_from_args(auto, fixed=True).retries.count == 2
+    with pytest.raises(ValueError, match="need a global search"):
         R.register_config_from_args(auto, fixed=False)  # temporal views: paper, no global stage
-    with pytest.raises(ValueError, match="global_candidates"):
+    with pytest.raises(ValueError, match="need a global search"):
         check_register_options(p.parse_args(["--init-poses", "x.json", "--preset", "paper", "--retries", "2"]))

@@ -80,7 +80,7 @@ def test_training_and_registration_render_the_masked_volume(seg):
         assert float(part.drr(T).sum()) < 0.9 * float(full.drr(T).sum())  # other structures are gone
     reg = RegisterConfig()
     vol = registration_volume(part, reg)  # registration and evaluation
-    torch.testing.assert_close(vol, intensity_volume(full.hu, reg.intensity, reg.bone_multiplier) * keep)
+    torch.testing.assert_close(vol, intensity_volume(full.hu, reg.drr.intensity, reg.drr.bone_multiplier) * keep)
 
 
 def test_train_register_and_evaluate_take_mask_and_labels(seg, tmp_path):

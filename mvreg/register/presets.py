@@ -1,0 +1,70 @@
+"""The named fine-registration recipes (:data:`REGISTER_PRESETS`), each a small literal of the parts of
+:class:`~.config.RegisterConfig`, and what ``--preset auto`` means (:data:`AUTO_PRESET`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from .config import GlobalSearch, Grid, LocalConfig, Optimizer, RegisterConfig, Restarts, Retries, Similarity, levels
+
+#: Named fine-registration recipes (:func:`register_preset`); every part not named is the paper's default.
+#: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
+#: patches), Adam 7.5e-3 rad / 7.5 mm, StepLR(25, 0.9), 500 iterations (its single view needs no weighting).
+#: ``robust``: the best of the configurations measured on simulated X-rays with another physics than the DRRs'
+#: (docs/results.md): multiscale NCC, coarse-to-fine (4, 2, 1), StepLR, a quarter of the paper's learning rates
+#: (the larger ones threw outlier views off), the best-similarity iterate, the bone contrast fitted per view and
+#: three restarts (5°, 25 mm); on 50 views at 128² (H100) median 0.77 mm, 56 % under 1 mm, against the paper's
+#: 7.16 mm and 0 %: short of the 0.3 mm / 98 % goal. ``global``: ``robust``'s local stage without its restarts,
+#: after a global stage of 64 candidates × 3 rounds (4°, 30 mm, scored at half the image size): on 12 views at 64²
+#: (2-core CPU) views over 10 mm 17 % against ``robust``'s 25 %, worst view 54 against 336 mm, a median of 1.94
+#: against 2.13 mm, at a fifth of ``robust``'s time (docs/results.md). ``rig``: ``global``'s stages at
+#: the paper's learning rates, in the joint mode (one pose tied through the views' known relation): on 32
+#: views of a fixed PA + LAT rig from a regressor's estimates 107 mm off (128², 2-core CPU) median 0.57 mm,
+#: 62 % under 1 mm, 25 % over 10 mm, against the paper's 7.61 mm, 3 % and 44 %; with up to two retries of the
+#: pairs that end below a similarity of 0.85 (``retries``): 0.31 mm, 81 % and 6 % (DiffDRR's chest CT, 40
+#: views: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them); the retries starting with an 11³
+#: translation grid (``retries.grid``, its 4 best maxima refined): on the chest CT 0.10 mm, 100 % under 1 mm,
+#: 0 % over 10 mm. The default for such views.
+_ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` share
+    levels=levels(4, 2, 1),
+    optimizer=Optimizer(lr_rot=1.75e-3, lr_trans=1.75, schedule="step"),
+    similarity=Similarity("mncc", fit_bone=True),
+    return_best=True,
+)
+_GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)
+REGISTER_PRESETS: dict[str, RegisterConfig] = {
+    "paper": RegisterConfig(),
+    "diffpose": RegisterConfig(local=LocalConfig(
+        optimizer=Optimizer(lr_rot=7.5e-3, lr_trans=7.5, schedule="step"), similarity=Similarity("mncc"),
+        weighting="equal",
+    )),  # fmt: skip
+    "robust": RegisterConfig(local=_ROBUST_LOCAL, restarts=Restarts(count=3, rot_deg=5.0, trans_mm=25.0)),
+    "global": RegisterConfig(local=_ROBUST_LOCAL, global_search=_GLOBAL),
+    "rig": RegisterConfig(
+        # the paper's rates: a tied pose travels far without being thrown off
+        local=dataclasses.replace(_ROBUST_LOCAL, optimizer=Optimizer(schedule="step")),
+        global_search=_GLOBAL,
+        # a tied pair that ends below 0.85 runs again, from an 11³ translation grid (±250 mm) whose 4 best
+        # maxima are each refined: on the chest CT it recovered the one gross failure left (an estimate
+        # 200-280 mm off, its rotation 7°), +38 s per pair on a 2-core CPU (docs/results.md). Equal level
+        # shares and one rate: on the chest CT shares 6,3,1 with rates 1,0.3,0.1 (116 s per pair against 179
+        # s) and a short finest level (382 iterations, shares 166,166,50, rates 1,1,0.1: 104 s) met the CPU
+        # wall but lost pairs the default recovers (two and one) (docs/results.md)
+        retries=Retries(count=2, grid=Grid(points=11, keep=4)),
+        mode="joint",
+    ),
+}
+
+#: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT
+#: rig, whose relation the joint mode needs, else the paper's refinement.
+AUTO_PRESET = {"fixed": "rig", "temporal": "paper"}
+
+
+def register_preset(name: str, settings: Mapping[str, Any] | None = None) -> RegisterConfig:
+    """The :class:`RegisterConfig` of a named preset (:data:`REGISTER_PRESETS`), then ``settings`` (dotted
+    paths, :meth:`RegisterConfig.with_settings`)."""
+    if name not in REGISTER_PRESETS:
+        raise ValueError(f"unknown registration preset {name!r}; choose one of {sorted(REGISTER_PRESETS)}")
+    cfg = REGISTER_PRESETS[name]
+    return cfg.with_settings(settings, source=f"preset {name!r}") if settings else cfg
