@@ -12,6 +12,10 @@ an absent stage creates it with its defaults, a stage set to ``none`` removes it
 
 Adding a setting is one field of the part it belongs to (its default, its check in that part's
 ``__post_init__``); the paths, the config files and ``--set`` know it from the field itself.
+
+Over 500 lines: it is registration's one schema — every part with its defaults, checks and description, read
+top to bottom as the list of every setting; split, a setting's part and the rule between parts would sit in
+different files.
 """
 
 from __future__ import annotations
@@ -363,6 +367,24 @@ class Retries:
 
 
 @dataclass(frozen=True)
+class Partner:
+    """Temporal pairs (two frames near one view, independent poses): a view left below
+    ``checks.verify_below`` starts again from its partner view's registered pose when the partner scores above
+    it — both frames show one patient from nearly one view, so the partner's pose lies within their small
+    relative motion of the view's own — and runs the global stage (or the local stage alone, without a global
+    search) from there; the view keeps the new run only where its verification score is higher. ``rounds``:
+    how many times (each from the partners' latest poses)."""
+
+    rounds: int = 1
+
+    def __post_init__(self):
+        _positive_int("partner.rounds", self.rounds)
+
+    def describe(self) -> str:
+        return f"views below the verification threshold restarted from their partner's pose (x{self.rounds})"
+
+
+@dataclass(frozen=True)
 class Checks:
     """What flags a registered view.
 
@@ -374,14 +396,24 @@ class Checks:
             else.
         min_field_fraction: a view is a ``"warning"`` when the share of the CT projecting onto the detector fell
             below this fraction of its share at the start (0: off).
+        verify_measure, verify_below: every registered view is scored once more at its final pose, at full
+            resolution, by ``verify_measure`` (the local stage's similarity settings, its border and fitted bone
+            contrast, with this measure) — a verdict independent of what the optimisation ascended; a view
+            scoring below ``verify_below`` is a ``"warning"`` ("not verified"), never ``"ok"`` (-1: no check;
+            the score is recorded either way). The partner stage (:class:`Partner`) starts such views again.
     """
 
     fail_drop: float = 0.0
     max_move_mm: float = 100.0
     min_field_fraction: float = 0.5
+    verify_measure: str = "mncc"
+    verify_below: float = -1.0
 
     def __post_init__(self):
         _finite("max_move_mm", self.max_move_mm, 0, " (0: no check)")
+        _choice("verify_measure", self.verify_measure, ("ncc", "mncc", "gc"))
+        _check(isinstance(self.verify_below, (int, float)) and -1 <= self.verify_below <= 1,
+               f"verify_below must be a similarity in [-1, 1] (-1: no check), got {self.verify_below}")  # fmt: skip
         _check(0 <= self.min_field_fraction <= 1,
                f"min_field_fraction must be in [0, 1] (0: no check), got {self.min_field_fraction}")  # fmt: skip
 
@@ -412,6 +444,8 @@ class RegisterConfig:
         restarts: :class:`Restarts` after it, or ``None`` (the paper's).
         retries: :class:`Retries` of both stages for the groups that end low, or ``None``; needs the global
             search.
+        partner: :class:`Partner`, temporal views below the verification threshold restarted from their
+            partner's pose, or ``None``; needs ``checks.verify_below`` and independent views.
         checks: :class:`Checks`, what flags a view.
         drr: :class:`DRRModel`, what the DRRs integrate.
         mode: ``"independent"`` (one pose per view, the paper's) or ``"joint"`` (one pose per group, tied
@@ -427,6 +461,7 @@ class RegisterConfig:
     global_search: GlobalSearch | None = None
     restarts: Restarts | None = None
     retries: Retries | None = None
+    partner: Partner | None = None
     checks: Checks = field(default_factory=Checks)
     drr: DRRModel = field(default_factory=DRRModel)
     mode: str = "independent"
@@ -438,6 +473,9 @@ class RegisterConfig:
         _check(self.retries is None or self.global_search is not None,
                "retries run the global stage again, re-seeded: they need a global search (--set "
                "global_search.candidates=64, or --preset global / rig)")  # fmt: skip
+        _check(self.partner is None or (self.checks.verify_below > -1 and self.mode == "independent"),
+               "the partner stage restarts views below checks.verify_below from their partner's pose: it needs "
+               "a verification threshold (--set checks.verify_below=S) and independent views")  # fmt: skip
 
     @property
     def score_scale(self) -> int:
@@ -451,7 +489,10 @@ class RegisterConfig:
         if mode == "joint":
             mode = "joint through the fixed rig" if fixed else "joint, oracle twists"
         parts = [mode, self.local.describe()]
-        parts += [stage.describe() for stage in (self.restarts, self.global_search, self.retries) if stage]
+        parts += [stage.describe() for stage in (self.restarts, self.global_search, self.retries, self.partner)
+                  if stage]  # fmt: skip
+        if self.checks.verify_below > -1:
+            parts.append(f"verified by {self.checks.verify_measure} >= {self.checks.verify_below:g}")
         if self.local.similarity.fit_bone:
             parts.append("bone contrast fitted")
         if self.hypotheses == "cross":

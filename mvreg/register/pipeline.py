@@ -6,16 +6,18 @@ from __future__ import annotations
 import torch
 
 from .checks import warn_implausible
-from .config import Checks, RegisterConfig
+from .config import Checks, RegisterConfig, Similarity
 from .poses import PoseModel
 from .problem import RegistrationProblem
 from .result import RegistrationResult
-from .stages import GlobalStage, LocalStage, RestartStage, RetryStage, Stage
+from .stages import GlobalStage, LocalStage, PartnerStage, RestartStage, RetryStage, Stage
+from .verify import Verifier, flag_unverified
 
 
 def stages_of(cfg: RegisterConfig) -> list[Stage]:
     """The stages ``cfg`` asks for, in the order they run: the global stage (``cfg.global_search``) or the
-    local stage alone, then the restarts (``cfg.restarts``) and the retries (``cfg.retries``)."""
+    local stage alone, then the restarts (``cfg.restarts``), the retries (``cfg.retries``) and the partner
+    stage (``cfg.partner``)."""
     local, checks = cfg.local, cfg.checks
     search = None if cfg.global_search is None else GlobalStage(cfg.global_search, local, checks)
     stages: list[Stage] = [search or LocalStage(local, checks)]
@@ -23,6 +25,8 @@ def stages_of(cfg: RegisterConfig) -> list[Stage]:
         stages.append(RestartStage(cfg.restarts, local, checks))
     if cfg.retries is not None:
         stages.append(RetryStage(cfg.retries, search))
+    if cfg.partner is not None:
+        stages.append(PartnerStage(cfg.partner, stages[0], local.similarity, checks))
     return stages
 
 
@@ -82,12 +86,15 @@ def register(
     """
     cfg = RegisterConfig() if cfg is None else cfg
     problem = RegistrationProblem(volume, affine, detector, targets, method, bone)
-    return run_stages(problem, model, stages_of(cfg), cfg.checks, progress)
+    return run_stages(problem, model, stages_of(cfg), cfg.checks, cfg.local.similarity, progress)
 
 
-def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stage], checks: Checks, progress=None):
+def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stage], checks: Checks,
+               similarity: Similarity, progress=None) -> RegistrationResult:
     """Run ``stages`` (:func:`stages_of`) on ``problem`` from ``model``'s starts, then flag the implausible
-    views (:func:`~.checks.warn_implausible` by ``checks``) and let every stage flag its own."""
+    views (:func:`~.checks.warn_implausible` by ``checks``), let every stage flag its own, and score every view
+    once more at its final pose (:mod:`.verify`, ``similarity`` with ``checks.verify_measure``), flagging those
+    below ``checks.verify_below``."""
     first, *later = stages
     res = first.run(problem, model, progress)
     for stage in later:
@@ -98,4 +105,5 @@ def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stag
     )  # fmt: skip
     for stage in stages:
         stage.flag(res, model)
+    flag_unverified(res, Verifier(problem, similarity, checks)(res.T_world_from_cam), checks)
     return res

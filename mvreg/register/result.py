@@ -42,8 +42,13 @@ class RegistrationResult:
             (run 0 the first; NaN where a retry did not run), the run each returned pose comes from and the
             views below the threshold at the end (tied: by their group's mean; they are warnings:
             ``"low final similarity"``).
+        partner: ``None`` without the partner stage; else ``{"restarted": (R, G, N) bool, "score": (R + 1, G,
+            N), "chosen": (G, N)}``: the views each round restarted from their partner's pose, every run's
+            verification score (NaN where a view was not restarted) and the run each view kept.
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
+        verification: ``(G, N)`` float64 each view's verification score at the returned pose
+            (:mod:`mvreg.register.verify`), or ``None`` before the pipeline's checks.
         engine: what ran the iterations (``cfg.local.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
             ``"static (CUDA graph capture failed: ...)"``; several scales that ran differently are listed.
         engine_timing: ``None`` for ``"loop"``; else ``{"capture_s", "launch_s", "call_s", "device_s",
@@ -67,7 +72,9 @@ class RegistrationResult:
     restarts: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     global_search: dict[str, Any] | None = field(default=None, repr=False)
     retries: dict[str, torch.Tensor] | None = field(default=None, repr=False)
+    partner: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     bone_factor: torch.Tensor | None = None
+    verification: torch.Tensor | None = None
     engine: str = "loop"
     engine_timing: dict | None = field(default=None, repr=False)
 
@@ -93,6 +100,16 @@ class RegistrationResult:
         if self.bone_factor is not None:
             for i, view in enumerate(views):
                 view["bone_factor"] = float(self.bone_factor[g, i])
+        if self.partner is not None:
+            for i, view in enumerate(views):
+                sc = self.partner["score"][:, g, i].tolist()
+                view["partner"] = {
+                    "chosen_run": int(self.partner["chosen"][g, i]),
+                    "score_per_run": [None if math.isnan(x) else x for x in sc],
+                }
+        if self.verification is not None:
+            for i, view in enumerate(views):
+                view["verification_score"] = float(self.verification[g, i])
         if self.restarts is not None:
             for i, view in enumerate(views):
                 view["restarts"] = {

@@ -110,14 +110,16 @@ def best_of(parts, problem, model, checks, *, T_initial, sim0, record) -> Regist
     )
 
 
-def merge_runs(res: RegistrationResult, again: RegistrationResult, idx: torch.Tensor, tied: bool):
+def merge_runs(res: RegistrationResult, again: RegistrationResult, idx: torch.Tensor, tied: bool,
+               won: torch.Tensor | None = None):
     """``res`` with the groups ``idx`` replaced, view by view (group by group when tied), by ``again``'s
-    runs where those are better (:func:`choose_runs`); returns it and the ``(len(idx), N)`` bool of the
-    views won."""
+    runs where those are better (:func:`choose_runs`, by similarity; or where ``won``, ``(len(idx), N)``
+    bool, says so); returns it and the ``(len(idx), N)`` bool of the views won."""
     rows = idx.tolist()
-    cur_sim = res.similarity.double().cpu()[idx]
-    valid = torch.tensor([pose_usable([res.reasons[g] for g in rows]), pose_usable(again.reasons)])
-    won = choose_runs(torch.stack([cur_sim, again.similarity.double().cpu()]), valid, tied) == 1
+    if won is None:
+        cur_sim = res.similarity.double().cpu()[idx]
+        valid = torch.tensor([pose_usable([res.reasons[g] for g in rows]), pose_usable(again.reasons)])
+        won = choose_runs(torch.stack([cur_sim, again.similarity.double().cpu()]), valid, tied) == 1
 
     def put(old, new):  # old (G, N, ...) with rows idx taken from new (len(idx), N, ...) where won
         out = old.clone()

@@ -12,7 +12,7 @@ import math
 
 import torch
 
-from .config import Checks, GlobalSearch, Grid, LocalConfig, Restarts, Retries
+from .config import Checks, GlobalSearch, Grid, LocalConfig, Partner, Restarts, Retries, Similarity
 from .global_search import CandidateScorer, global_search
 from .local import run_local
 from .poses import PoseModel
@@ -135,6 +135,51 @@ class RetryStage(Stage):
     def flag(self, res: RegistrationResult, model: PoseModel) -> None:
         """After the plausibility checks: the views still below ``retries.below`` (:func:`warn_low_similarity`)."""
         warn_low_similarity(res, model.center is None, self.retries)
+
+
+class PartnerStage(Stage):
+    """Temporal pairs: each view below the verification threshold whose partner view scores above it starts
+    again from the partner's registered pose (the two frames show one patient from nearly one view), through
+    ``search`` (the :class:`GlobalStage`, or the :class:`LocalStage` without a global search); the view keeps
+    the new run only where its verification score is higher (the other views are left as they are). A pair
+    restarted in a batch ends as it does alone. ``partner.rounds`` times, each from the latest poses.
+    ``result.partner`` lists ``{"restarted": (R, G, N) bool, "score": (R + 1, G, N), "chosen": (G, N)}``."""
+
+    def __init__(self, partner: Partner, search: Stage, similarity: Similarity, checks: Checks):
+        self.partner, self.search, self.similarity, self.checks = partner, search, similarity, checks
+
+    def run(self, problem, model: PoseModel, res: RegistrationResult, progress=None) -> RegistrationResult:
+        from .verify import Verifier, unverified
+
+        G, N = model.shape
+        R = self.partner.rounds
+        score = Verifier(problem, self.similarity, self.checks)(res.T_world_from_cam)
+        scores = torch.full((R + 1, G, N), math.nan, dtype=torch.float64)
+        scores[0] = score
+        restarted = torch.zeros(R, G, N, dtype=torch.bool)
+        chosen = torch.zeros(G, N, dtype=torch.long)
+        for k in range(1, R + 1):
+            low = unverified(score, self.checks)
+            need = low & (~low).any(1, keepdim=True)  # a partner above the threshold to start from
+            if not need.any():
+                break
+            idx = need.any(1).nonzero().flatten()
+            T = res.T_world_from_cam.double()
+            best = torch.where(low, -torch.inf, score).argmax(1)  # each pair's best verified view
+            partner_pose = T[torch.arange(G), best][:, None].expand(G, N, 4, 4)
+            starts = torch.where(need[..., None, None], partner_pose, T)[idx]
+            sub = problem.select(idx)
+            again = self.search.run(sub, PoseModel.independent(starts, model.center.cpu()), progress)
+            new = Verifier(sub, self.similarity, self.checks)(again.T_world_from_cam)
+            won = need[idx] & (new > score[idx])
+            res, _ = merge_runs(res, again, idx, False, won=won)
+            restarted[k - 1, idx] = need[idx]
+            score = score.clone()
+            score[idx] = torch.where(won, new, score[idx])
+            scores[k, idx] = torch.where(need[idx], new, torch.full_like(new, math.nan))
+            chosen[idx] = torch.where(won, k, chosen[idx])
+        res.partner = {"restarted": restarted, "score": scores, "chosen": chosen}
+        return res
 
 
 def warn_low_similarity(res: RegistrationResult, tied: bool, retries: Retries) -> None:

@@ -371,7 +371,8 @@ def test_every_registration_setting_is_reachable_by_its_path():
     paths = dict(_setting_paths(RegisterConfig))
     assert {"local.optimizer.lr_rot", "local.similarity.measure", "global_search.grid.points",
             "retries.grid.keep", "checks.max_move_mm", "drr.intensity", "mode"} <= set(paths)  # fmt: skip
-    rig = register_preset("rig")
+    # every stage present and every rule between parts satisfied (the partner stage: verified, independent views)
+    rig = register_preset("rig", {"checks.verify_below": 0.5, "mode": "independent"})
     for path, default in paths.items():
         text = ",".join(str(x) for x in default) if isinstance(default, tuple) else str(default).lower() \
             if isinstance(default, bool) else str(default)  # fmt: skip
