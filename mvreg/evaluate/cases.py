@@ -73,18 +73,30 @@ class Case:
     fixed: bool = False
 
 
+def working_case(case: Case, size: int | None) -> Case:
+    """The case the fine registration sees at a working size: its X-rays resized to ``size²`` and their
+    detector with them (the same field, coarser pixels; the regressor and the metrics keep the full size);
+    ``None``: the case as it is."""
+    from ..preprocess import resize, resize_detector
+
+    H, W = case.images.shape[-2:]
+    if size is None or (size, size) == (H, W):
+        return case
+    return dataclasses.replace(case, images=resize(case.images, size), detector=resize_detector(case.detector, size, size))
+
+
 def _fine(
     case: Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
 ):
     """Fine registration of every pair of a case, ``batch`` pairs per call (each pair's result the one it gets
     alone); returns (T (P, 2, 4, 4), status (P, 2), similarity (P, 2, 2): initial / final, seconds per call,
     iterations per pair, the engine of each call, the start hypotheses (or ``None``) and, per pair and view,
-    whether it ended below the retries' threshold (``None`` without retries))."""
+    whether it ended below the retries' threshold (``None`` without retries) and its verification score)."""
     scene = case.scene
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.local.similarity.fit_bone else None
-    outs, status, sims, times, iters, engines, starts, low = [], [], [], [], [], [], [], []
+    outs, status, sims, times, iters, engines, starts, low, ver = [], [], [], [], [], [], [], [], []
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
         if reg_cfg.mode == "joint" and not case.fixed and case.eps_true is None:
@@ -122,7 +134,8 @@ def _fine(
         engines.append(res.engine)
         G, N = res.similarity.shape
         low += [[None] * N] * G if res.retries is None else res.retries["still_below"].tolist()
-    return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low
+        ver += res.verification.tolist()
+    return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low, ver
 
 
 def _hypotheses_record(start) -> list:
@@ -166,9 +179,10 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         t0 = time.perf_counter()
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
-        T_fine, status, sims, times, iters, engines, starts, low = _fine(
-            case, T0, eps_hat, cfg_m, args.batch_pairs, method, progress
-        )
+        T_fine, status, sims, times, iters, engines, starts, low, ver = _fine(
+            working_case(case, getattr(args, "work_size", None)), T0, eps_hat, cfg_m, args.batch_pairs, method,
+            progress,
+        )  # fmt: skip
         wall = time.perf_counter() - t0
         before = view_metrics(case.T_true, T0, pts, case.detector)
         after = view_metrics(case.T_true, T_fine, pts, case.detector)
@@ -203,6 +217,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "similarity": float(sims[p, i, 1]),
                         "iterations": iters[p],
                         "low_similarity": low[p][i],  # still below retries.below after the retries
+                        "verification_score": ver[p][i],
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                         **(starts[p][i] if starts else {}),

@@ -151,6 +151,11 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--out", default="runs/evaluate", metavar="DIR", help="results.json and tables.md go here")
     o.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together in one batch")
     o.add_argument(
+        "--work-size", type=int, metavar="N",
+        help="the fine registration's working size: the X-rays and their detector resized to N x N pixels "
+        "(the same field; the regressor and the metrics keep the images' size; default: the images' size)",
+    )  # fmt: skip
+    o.add_argument(
         "--figures",
         action="store_true",
         help="mtre_boxplot.png and, per method, overlays_<method>.png: the DRR edges at the estimated (orange) "
@@ -371,6 +376,8 @@ def run(args) -> dict[str, Any]:
             assert len(args.init_noise) == 2
         except (ValueError, AssertionError):
             raise ValueError(f"--init-noise must be DEG,MM, got {args.init_noise!r}") from None
+    if args.work_size is not None and args.work_size < 8:
+        raise ValueError(f"--work-size must be at least 8 pixels, got {args.work_size}")
     if args.pairs < 1 or args.batch_pairs < 1:
         raise ValueError("--pairs and --batch-pairs must be >= 1")
     device = _device(args.device)
@@ -420,6 +427,7 @@ def run(args) -> dict[str, Any]:
         "cts": {c.label: c.scene.source for c in cases},
         "metrics": {k: {"label": lab, "unit": u} for k, (lab, u) in METRICS.items()},
         "register": asdict(reg_cfg),
+        "work_size": args.work_size,
         "register_preset": args.preset,
         "registration_by_method": setting,
         "pairs_per_image": None if not args.deepfluoro else args.pairs_per_image,

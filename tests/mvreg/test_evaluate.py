@@ -179,3 +179,27 @@ def test_evaluate_on_deepfluoro_layout(tmp_path):
     assert all(a != b for a, b in names)
     with pytest.raises(ValueError, match="pairs-per-image"):
         E.deepfluoro_pairs(h5, "1", 32, 0, pairs_per_image=3)
+
+
+def test_evaluate_registers_at_a_working_size(tmp_path, capsys):
+    """--work-size: the fine stage sees the X-rays resized (the same field, coarser pixels); the poses and
+    metrics stay in mm on the images' own detector."""
+    out = tmp_path / "ws"
+    argv = ["--init-noise", "1,5", "--pairs", "1", "--size", "48", "--phantom-shape", "24", "--iterations", "60",
+            "--clean", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    assert E.main([*argv, "--work-size", "32"]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["work_size"] == 32
+    fine = [r for r in doc["views"] if r["stage"] == "fine"]
+    start = [r for r in doc["views"] if r["stage"] == "initial"]
+    assert len(fine) == 2 and sum(r["mtre_3d_mm"] for r in fine) < sum(r["mtre_3d_mm"] for r in start)
+    case = E.cases.Case("x", None, None, torch.zeros(1, 2, 1, 32, 32), None, None, None, [])
+    import warp_drr
+
+    case.detector = warp_drr.Detector(32, 32, sdd=1000.0, row_spacing=2.0, col_spacing=2.0)
+    small = E.cases.working_case(case, 16)
+    assert small.images.shape[-2:] == (16, 16) and small.detector.row_spacing == 4.0
+    assert E.cases.working_case(case, None) is case and E.cases.working_case(case, 32) is case
+    assert E.main([*argv, "--work-size", "4"]) == 2
+    assert "--work-size must be at least 8" in capsys.readouterr().err
+
