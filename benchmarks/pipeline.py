@@ -139,6 +139,7 @@ def summarize(records: list[dict]) -> list[dict]:
                 "pairs": len(pairs),
                 "wall_per_pair_s": rs[0].get("wall_per_pair_s"),
                 **(flag_counts(rs) if stage == "fine" else {}),
+                **(status_counts(rs) if stage == "fine" else {}),
             }
         )
     return rows
@@ -159,6 +160,37 @@ def flag_counts(records: list[dict]) -> dict:
         "flagged_under_1mm": sum(r["mtre_3d_mm"] < 1 for r in flagged),
         "over_10mm_unflagged": sum(not r["low_similarity"] for r in far),
     }
+
+
+def status_counts(records: list[dict]) -> dict:
+    """How well the fine stage's status (``ok`` / ``warning`` / ``failed``) tells the gross failures: views
+    over 10 mm reported ``ok``, views under 1 mm not ``ok`` (flagged though captured), and the verification
+    score's range over the views under 1 mm and over 10 mm (``None`` where a run has no such view)."""
+    far = [r for r in records if not r["mtre_3d_mm"] <= 10]  # NaN counts as far
+    near = [r for r in records if r["mtre_3d_mm"] < 1]
+    scores = {name: [r["verification_score"] for r in rs if r.get("verification_score") is not None]
+              for name, rs in (("under_1mm", near), ("over_10mm", far))}  # fmt: skip
+    return {
+        "over_10mm_ok": sum(r["status"] == "ok" for r in far),
+        "under_1mm_flagged": sum(r["status"] != "ok" for r in near),
+        "verification_under_1mm": [min(scores["under_1mm"]), max(scores["under_1mm"])] if scores["under_1mm"] else None,
+        "verification_over_10mm": [min(scores["over_10mm"]), max(scores["over_10mm"])] if scores["over_10mm"] else None,
+    }
+
+
+def status_line(fine: dict | None) -> str:
+    """The table's line on the status (:func:`status_counts`)."""
+    if fine is None or "over_10mm_ok" not in fine:
+        return ""
+
+    def rng(v):
+        return "-" if v is None else f"{v[0]:.3f}-{v[1]:.3f}"
+
+    return (
+        f"status: views over 10 mm reported ok: {fine['over_10mm_ok']}; views under 1 mm flagged: "
+        f"{fine['under_1mm_flagged']}; verification score under 1 mm {rng(fine['verification_under_1mm'])}, "
+        f"over 10 mm {rng(fine['verification_over_10mm'])}"
+    )
 
 
 def flag_line(fine: dict | None) -> str:
@@ -260,6 +292,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"fine registration (preset {args.preset}{' ' + ' '.join(extra) if extra else ''}): {setting}\n"
         + run_record.format_table(headers, body)
         + f"\n{flag_line(fine)}"
+        + f"\n{status_line(fine)}"
         + f"\nwall per pair, regressor + refinement: {_f(total, '.3g')} s ({doc['machine']['device_name']}, "
         f"{doc['machine']['torch_threads']} torch threads)\n{diffdrr_note}"
         + (f"\nregressor: trained here ({trained['steps']} steps, {trained['wall_s']:.0f} s)" if trained else "")

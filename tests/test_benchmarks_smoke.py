@@ -419,6 +419,17 @@ def test_pipeline_flag_counts_tell_flagged_failures_from_false_alarms_and_misses
     assert none["flagged"] is None and "no retries" in pipeline.flag_line(none)
 
 
+def test_pipeline_status_counts_tell_far_views_called_ok_and_captured_views_flagged():
+    pipeline = _load("pipeline")
+    rec = [(0.1, "ok", 0.9), (0.3, "warning", 0.55), (25.0, "ok", 0.4), (80.0, "warning", 0.5),
+           (float("nan"), "failed", None), (5.0, "ok", 0.7)]  # fmt: skip
+    got = pipeline.status_counts([{"mtre_3d_mm": e, "status": st, "verification_score": v} for e, st, v in rec])
+    assert got == {"over_10mm_ok": 1, "under_1mm_flagged": 1, "verification_under_1mm": [0.55, 0.9],
+                   "verification_over_10mm": [0.4, 0.5]}  # fmt: skip
+    line = pipeline.status_line(got)
+    assert "over 10 mm reported ok: 1" in line and "under 1 mm 0.550-0.900" in line
+
+
 def test_campaign_train_plan_uses_the_measured_rate_else_the_given_one(campaign, tmp_path):
     ctx = campaign.Context(device="cuda", rehearsal=False, work=tmp_path, python=sys.executable, pairs=2)
     assert campaign._train_plan(ctx, 100.0) == (300, 30)  # no rate known: 5 steps/s
