@@ -422,10 +422,15 @@ class Checks:
 class DRRModel:
     """What the registration's DRRs integrate: ``intensity`` ``"diffdrr"`` (DiffDRR's bone-weighted density,
     DiffPose's choice for real X-rays) or ``"mu"`` (linear attenuation, mm⁻¹) — see
-    :func:`mvreg.scene.intensity_volume` — with bone contrast ``bone_multiplier`` (DiffPose's test-time 2.5)."""
+    :func:`mvreg.scene.intensity_volume` — with bone contrast ``bone_multiplier`` (DiffPose's test-time 2.5).
+    ``pyramid``: every render at a downsampling factor ``f > 1`` (the coarse levels, the global search, its
+    grids, the cross-view hypotheses) integrates the volume averaged over ``f³`` voxels
+    (:func:`mvreg.register.problem.shrink_volume`), as ITK's multi-resolution registration shrinks both
+    images per level; the full-resolution levels and the verdicts use the volume as it is."""
 
     intensity: str = "diffdrr"
     bone_multiplier: float = 2.5
+    pyramid: bool = False
 
     def __post_init__(self):
         _choice("intensity", self.intensity, ("diffdrr", "mu"))
@@ -491,6 +496,8 @@ class RegisterConfig:
         parts = [mode, self.local.describe()]
         parts += [stage.describe() for stage in (self.restarts, self.global_search, self.retries, self.partner)
                   if stage]  # fmt: skip
+        if self.drr.pyramid:
+            parts.append("coarse renders from the shrunk volume (pyramid)")
         if self.checks.verify_below > -1:
             parts.append(f"verified by {self.checks.verify_measure} >= {self.checks.verify_below:g}")
         if self.local.similarity.fit_bone:

@@ -132,7 +132,7 @@ class CandidateScorer:
         self.targets = targets if factor == 1 else resize(targets, (h, w))
         self.patch = max(3, min(round(cfg.patch_size / factor), h, w))
         self.mask = border_mask(h, w, cfg.border, problem.device) if cfg.border > 0 else None
-        self.drr = problem.drr(det, labels)
+        self.drr = problem.drr(det, labels, factor)
         self.cfg = cfg
         self.fit = labels is not None
         self._sims: dict[int, object] = {}

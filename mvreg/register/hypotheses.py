@@ -156,7 +156,7 @@ def choose_twists(
     T = torch.as_tensor(poses_of(hyp), dtype=_F64).cpu()  # (G, N, J, 4, 4)
     if T.shape != (G, N, J, 4, 4):
         raise ValueError(f"poses_of gave {tuple(T.shape)}, expected {(G, N, J, 4, 4)}")
-    problem = RegistrationProblem(volume, affine, detector, targets, method)
+    problem = RegistrationProblem(volume, affine, detector, targets, method, pyramid=cfg.drr.pyramid)
     scorer = CandidateScorer(problem, problem.checked_targets(), cfg.local.similarity, cfg.score_scale, labels)
     score = scorer(T.permute(2, 0, 1, 3, 4).reshape(J, G * N, 4, 4)).view(J, G, N).permute(1, 2, 0)
     score = score.nan_to_num(-math.inf)

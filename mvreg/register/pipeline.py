@@ -85,7 +85,7 @@ def register(
     them are warnings (:func:`~.stages.warn_low_similarity`).
     """
     cfg = RegisterConfig() if cfg is None else cfg
-    problem = RegistrationProblem(volume, affine, detector, targets, method, bone)
+    problem = RegistrationProblem(volume, affine, detector, targets, method, bone, pyramid=cfg.drr.pyramid)
     return run_stages(problem, model, stages_of(cfg), cfg.checks, cfg.local.similarity, progress)
 
 

@@ -4,7 +4,7 @@ built. Every stage (:mod:`.stages`) takes a problem instead of these six values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -23,6 +23,9 @@ class RegistrationProblem:
         targets: ``(G, N, 1, H, W)`` X-rays in the line-integral domain (any scale: NCC is affine-invariant).
         method: the renderer, ``"siddon"`` or ``"trilinear"``.
         bone: ``(X, Y, Z)`` bool bone voxels, or ``None``; needed by ``fit_bone`` only.
+        pyramid: a render at a downsampling factor ``f > 1`` integrates the volume shrunk ``f`` times per axis
+            (:func:`shrink_volume`), as ITK's multi-resolution registration shrinks both images per level:
+            the coarse levels, the global search and its grids cost about ``f³`` times fewer voxel steps.
     """
 
     volume: torch.Tensor
@@ -31,6 +34,8 @@ class RegistrationProblem:
     targets: torch.Tensor
     method: str = "siddon"
     bone: torch.Tensor | None = None
+    pyramid: bool = False
+    _shrunk: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -71,14 +76,23 @@ class RegistrationProblem:
         """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``fit_bone``, checked against the volume."""
         return bone_labels(self.bone, self.volume)
 
-    def drr(self, detector=None, labels: torch.Tensor | None = None):
+    def drr(self, detector=None, labels: torch.Tensor | None = None, factor: int = 1):
         """A ``warp_drr.DRR`` of the volume on ``detector`` (default: the problem's); with ``labels`` (the
-        :meth:`bone_labels`) it renders bone and the rest as two channels."""
+        :meth:`bone_labels`) it renders bone and the rest as two channels. ``factor``: the render's
+        downsampling factor; with :attr:`pyramid` the volume (and labels) shrunk by it."""
         import warp_drr
 
+        volume, affine = self.volume, self.affine
+        if self.pyramid and factor > 1:
+            if factor not in self._shrunk:
+                shrunk = shrink_volume(volume, affine, factor)
+                bone = None if labels is None else shrink_volume(labels.float(), affine, factor, reduce="max")[0]
+                self._shrunk[factor] = (*shrunk, bone)
+            volume, affine, shrunk_labels = self._shrunk[factor]
+            labels = None if labels is None else shrunk_labels.to(torch.uint8)
         label_kw = {} if labels is None else {"labels": labels, "channels": (0, 1)}
         det = self.detector if detector is None else detector
-        return warp_drr.DRR(self.volume, self.affine, det, method=self.method, check=False, **label_kw)
+        return warp_drr.DRR(volume, affine, det, method=self.method, check=False, **label_kw)
 
 
 def bone_labels(bone, volume) -> torch.Tensor:
@@ -113,3 +127,24 @@ def registration_volume(scene, cfg) -> torch.Tensor:
     volume = intensity_volume(scene.hu, cfg.drr.intensity, cfg.drr.bone_multiplier)
     structure = scene.contrast.structure
     return volume if structure is None else volume * structure
+
+
+def shrink_volume(volume: torch.Tensor, affine: torch.Tensor, factor: int, reduce: str = "mean"):
+    """``volume (X, Y, Z)`` averaged (``reduce="max"``: maximum) over blocks of ``factor³`` voxels, zero-padded
+    to whole blocks (outside the CT is air), and its ``(4, 4)`` voxel → world affine (mm): the block ``i`` is
+    centred on the original voxels ``f·i … f·i + f − 1``. The mean keeps every line integral through the
+    blocks (a ray crossing a block at length ``L`` integrates its mean over ``L``)."""
+    f = int(factor)
+    if f < 1:
+        raise ValueError(f"the shrink factor must be a positive integer, got {factor!r}")
+    x = volume[None, None].float()
+    pad = [(-n) % f for n in volume.shape]
+    x = torch.nn.functional.pad(x, (0, pad[2], 0, pad[1], 0, pad[0]))
+    pool = torch.nn.functional.avg_pool3d if reduce == "mean" else torch.nn.functional.max_pool3d
+    small = pool(x, f)[0, 0].to(volume.dtype).contiguous()
+    A = torch.as_tensor(affine, dtype=torch.float64)
+    scale = torch.eye(4, dtype=torch.float64)
+    scale[:3, :3] *= f
+    scale[:3, 3] = (f - 1) / 2
+    return small, (A.to(scale.device) @ scale).to(A.device)
+

@@ -27,8 +27,8 @@ class Scales:
         self.sim_cfg, self.fitted = sim, {}
         labels = problem.bone_labels() if sim.fit_bone else None
 
-        def make_drr(det):
-            return problem.drr(det, labels)
+        def make_drr(det, factor=1):
+            return problem.drr(det, labels, factor)
 
         def mask(h, w):
             return border_mask(h, w, sim.border, device) if sim.border > 0 else None
@@ -44,7 +44,7 @@ class Scales:
             # the patch window scales with the image (13 px at full size → 7 at half size), at least 3 px
             patch = max(3, min(round(sim.patch_size / factor), h, w))
             sim_s = self._similarity_of(resize(targets, (h, w)), patch, mask(h, w))
-            self.levels.append((make_drr(resize_detector(detector, h, w)), sim_s, n_it, factor))
+            self.levels.append((make_drr(resize_detector(detector, h, w), factor), sim_s, n_it, factor))
 
     def _similarity_of(self, tgt, patch, msk):
         cfg = self.sim_cfg
