@@ -522,7 +522,7 @@ def _run_batch(args) -> dict[str, Any]:
         "device": str(device),
         "engine": res.engine,
         "time_s": res.time_s,
-        "status": "ok" if all(d["status"] == "ok" for d in docs) else "failed",
+        "status": next((st for st in ("failed", "warning") if any(d["status"] == st for d in docs)), "ok"),
         "pairs": docs,
     }
     write_json_atomic(args.out, batch)
@@ -558,12 +558,17 @@ def _summary(doc: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Exit status 0: registered (every view "ok", or "warning": registered, but implausibly — the result file
-    says why); 1: a view's registration failed (reported in the result file); 2: bad input."""
+    """Exit status (:data:`EXIT_STATUS`): 0 every view registered and ``"ok"``; 3 registered, but a view is
+    flagged (``"warning"``: implausible or not verified — the result file says why; check it before use); 1 a
+    view's registration failed (reported in the result file); 2 bad input."""
     args, doc = parse_and_run(build_parser(), argv, "register", run)
     if doc is None:
         return 2
     print(_summary(doc))
     print(f"[mvreg.register] wrote {args.out}")
-    return 1 if doc["status"] == "failed" else 0
+    return EXIT_STATUS[doc["status"]]
+
+
+#: ``mvreg.register``'s exit status by the result's status: a flagged view is never a plain success.
+EXIT_STATUS = {"ok": 0, "failed": 1, "warning": 3}
 

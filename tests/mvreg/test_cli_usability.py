@@ -156,9 +156,9 @@ def test_progress_lines_only_on_a_terminal():
 
 def test_register_and_evaluate_report_progress(sim24, tmp_path, capsys):
     args = _register_args(sim24, tmp_path / "r.json", "--iterations", "3")
-    assert R.main([*args, "--progress", "on"]) in (0, 1)
+    assert R.main([*args, "--progress", "on"]) in (0, 1, 3)
     assert "[mvreg.register] iteration 3/3" in capsys.readouterr().err
-    assert R.main(args) in (0, 1)  # auto: captured output is not a terminal
+    assert R.main(args) in (0, 1, 3)  # auto: captured output is not a terminal
     assert "iteration" not in capsys.readouterr().err
     ev = ["--init-noise", "1,5", "--pairs", "1", "--size", "24", "--phantom-shape", "24", "--iterations", "2",
           "--device", "cpu", "--out", str(tmp_path / "ev")]  # fmt: skip
@@ -183,7 +183,7 @@ def test_register_config_file_and_precedence(sim24, tmp_path, capsys):
         "[register.local]\nreturn_best = false\n[register.local.optimizer]\nlr_rot = 0.002\n"
     )
     out = tmp_path / "r.json"
-    assert R.main(["--config", str(cfg), "--iterations", "2", "--out", str(out)]) in (0, 1)
+    assert R.main(["--config", str(cfg), "--iterations", "2", "--out", str(out)]) in (0, 1, 3)
     doc = json.loads(out.read_text())
     c = doc["config"]["local"]
     assert c["iterations"] == 2 and c["optimizer"]["lr_rot"] == 0.002  # the command line wins
@@ -196,7 +196,7 @@ def test_register_config_file_and_precedence(sim24, tmp_path, capsys):
     # a flag on the command line wins over the file's table too
     table = tmp_path / "table.toml"
     table.write_text(cfg.read_text().replace("return_best = false", "return_best = false\niterations = 5"))
-    assert R.main(["--config", str(table), "--iterations", "2", "--out", str(out)]) in (0, 1)
+    assert R.main(["--config", str(table), "--iterations", "2", "--out", str(out)]) in (0, 1, 3)
     assert json.loads(out.read_text())["config"]["local"]["iterations"] == 2
     bad = tmp_path / "bad.toml"
     bad.write_text("[register.local]\nrate = 3\n")
@@ -232,11 +232,11 @@ def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
     truth = json.loads((sim24 / "truth.json").read_text())
     assert truth["physics"]["intensity"] == "mu" and truth["physics"]["bone_multiplier"] == 1.0
     out = tmp_path / "r.json"
-    assert R.main(_register_args(sim24, out, "--iterations", "1")) in (0, 1)
+    assert R.main(_register_args(sim24, out, "--iterations", "1")) in (0, 1, 3)
     c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("mu", 1.0)
     # given options win over the record
-    assert R.main(_register_args(sim24, out, "--iterations", "1", "--bone-multiplier", "2")) in (0, 1)
+    assert R.main(_register_args(sim24, out, "--iterations", "1", "--bone-multiplier", "2")) in (0, 1, 3)
     c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("mu", 2.0)
     # poses without a physics record: the paper's DRRs (DiffDRR density, bone x 2.5)
@@ -244,7 +244,7 @@ def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
     bare.write_text(json.dumps({"T_world_from_cam": truth["T_world_from_cam"]}))
     args = _register_args(sim24, out, "--iterations", "1")
     args[args.index("--init-poses") + 1] = str(bare)
-    assert R.main(args) in (0, 1)
+    assert R.main(args) in (0, 1, 3)
     c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("diffdrr", 2.5)
     broken = tmp_path / "broken.json"

@@ -44,14 +44,14 @@ def test_register_cli_names_the_preset_it_chose(sim_dir, tiny_models, tmp_path, 
             "--device", "cpu"]  # fmt: skip
     out = tmp_path / "f.json"
     fixed, temporal = ["--checkpoint", str(tiny_models["fixed"])], ["--checkpoint", str(tiny_models["cross"])]
-    assert R.main(base + fixed + ["--out", str(out)]) in (0, 1)
+    assert R.main(base + fixed + ["--out", str(out)]) in (0, 1, 3)
     doc = json.loads(out.read_text())
     assert doc["preset"] == "rig" and doc["config"]["mode"] == "joint"
     assert doc["views_relation"] == "fixed PA+LAT rig"
-    assert R.main(base + fixed + ["--preset", "paper", "--out", str(out)]) in (0, 1)
+    assert R.main(base + fixed + ["--preset", "paper", "--out", str(out)]) in (0, 1, 3)
     doc = json.loads(out.read_text())
     assert doc["preset"] == "paper" and doc["config"]["mode"] == "independent"
-    assert R.main(base + temporal + ["--out", str(out)]) in (0, 1)
+    assert R.main(base + temporal + ["--out", str(out)]) in (0, 1, 3)
     assert json.loads(out.read_text())["preset"] == "paper"
     # the rig preset's joint mode needs the temporal views' relation: a clear error, naming the preset
     assert R.main(base + temporal + ["--preset", "rig", "--out", str(out)]) == 2

@@ -33,7 +33,7 @@ def test_yaml_config_for_register(sim, tmp_path):
         "  phantom_shape: 24\n  iterations: 3\n  device: cpu\n"
     )
     out = tmp_path / "r.json"
-    assert R.main(["--config", str(cfg), "--out", str(out)]) in (0, 1)
+    assert R.main(["--config", str(cfg), "--out", str(out)]) in (0, 1, 3)
     assert json.loads(out.read_text())["config"]["local"]["iterations"] == 3
 
 
@@ -44,7 +44,7 @@ def test_register_and_evaluate_figures(sim, tmp_path):
             "--init-poses", str(sim / "truth.json"), "--true-poses", str(sim / "truth.json"),
             "--phantom-shape", "24", "--iterations", "2", "--device", "cpu", "--out", str(tmp_path / "r.json"),
             "--figures", str(fig)]  # fmt: skip
-    assert R.main(args) in (0, 1)
+    assert R.main(args) in (0, 1, 3)
     pngs = sorted(fig.glob("*.png"))
     assert pngs and all(p.stat().st_size > 1000 for p in pngs)
     out = tmp_path / "ev"

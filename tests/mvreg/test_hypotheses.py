@@ -163,7 +163,7 @@ def test_register_cli_records_the_hypotheses(sim_dir, tiny_models, tmp_path, cap
     out = tmp_path / "f.json"
     fixed = ["--checkpoint", str(tiny_models["fixed"]), "--preset", "paper", "--mode", "joint",
              "--out", str(out)]  # fmt: skip
-    assert R.main(base + fixed) in (0, 1)
+    assert R.main(base + fixed) in (0, 1, 3)
     views = json.loads(out.read_text())["views"]
     assert len(views[0]["hypotheses"]["scores"]) == 3
     assert views[0]["hypotheses"]["start_hypothesis"] == views[1]["hypotheses"]["start_hypothesis"]

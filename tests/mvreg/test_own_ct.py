@@ -44,7 +44,7 @@ def test_non_pelvis_ct_through_every_cli(tmp_path, capsys):
     rc = R.main(["--checkpoint", str(run / "model.pt"), "--images", str(sim / "view0.npy"), str(sim / "view1.npy"),
                  "--true-poses", str(sim / "truth.json"), "--iterations", "5", "--device", "cpu", "--out", str(out)])  # fmt: skip
     doc = json.loads(out.read_text())
-    assert rc in (0, 1) and doc["ct"] == str(ct) and doc["config"]["drr"]["intensity"] == "mu"
+    assert rc in (0, 1, 3) and doc["ct"] == str(ct) and doc["config"]["drr"]["intensity"] == "mu"
     assert "errors" in doc["views"][0]
     ev = tmp_path / "ev"
     assert E.main(["--cross", str(run / "model.pt"), "--pairs", "1", "--iterations", "2", "--device", "cpu",
@@ -78,7 +78,7 @@ def test_walkthrough_from_another_directory_after_moving_the_run_and_ct(tmp_path
     assert S.main(["--checkpoint", model, "--out", "sim"]) == 0
     rc = R.main(["--checkpoint", model, "--images", "sim/view0.npy", "sim/view1.npy", "--true-poses",
                  "sim/truth.json", "--iterations", "3", "--device", "cpu", "--out", "result.json"])  # fmt: skip
-    assert rc in (0, 1) and json.loads((elsewhere / "result.json").read_text())["ct"] == str(moved / "chest.nii.gz")
+    assert rc in (0, 1, 3) and json.loads((elsewhere / "result.json").read_text())["ct"] == str(moved / "chest.nii.gz")
     assert E.main(["--cross", model, "--pairs", "1", "--iterations", "2", "--device", "cpu", "--out", "ev"]) == 0
     # the checkpoint alone: the error says which path, from where, and the option
     lone = elsewhere / "lone"

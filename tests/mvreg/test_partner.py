@@ -86,3 +86,24 @@ def test_the_verification_check_and_its_options():
         R.Checks(verify_below=2.0)
     with pytest.raises(ValueError, match="verify_measure"):
         R.Checks(verify_measure="ssim")
+
+
+def test_the_command_line_exits_3_when_a_view_is_flagged(tmp_path):
+    """A flagged view (a warning: implausible or not verified) is never a plain success: exit status 3."""
+    from mvreg.register.cli import EXIT_STATUS, main
+
+    assert EXIT_STATUS == {"ok": 0, "failed": 1, "warning": 3}
+    from .test_register import _simulate
+
+    sim = _simulate(tmp_path / "sim", 32, 32)
+    base = ["--images", str(sim / "view0.npy"), str(sim / "view1.npy"), "--detector", str(sim / "detector.json"),
+            "--init-poses", str(sim / "init.json"), "--phantom-shape", "32", "--iterations", "2", "--device", "cpu",
+            "--preset", "paper"]  # fmt: skip
+    out = tmp_path / "r.json"
+    # every view is held to an impossible verification score: each is flagged, and the exit says so
+    assert main([*base, "--set", "checks.verify_below=1", "--out", str(out)]) == 3
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "warning" and all(v["reason"].startswith("not verified") or "not verified" in v["reason"]
+                                              for v in doc["views"])  # fmt: skip
+    assert all("verification_score" in v for v in doc["views"])
+

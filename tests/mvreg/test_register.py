@@ -417,7 +417,7 @@ def test_cli_register_from_given_poses(tmp_path, capsys):
     ]  # fmt: skip
     rc = R.main(args)
     doc = json.loads(out.read_text())
-    assert rc == (0 if doc["status"] == "ok" else 1)
+    assert rc == {"ok": 0, "failed": 1, "warning": 3}[doc["status"]]
     assert doc["format"] == "mvreg-registration-v1" and len(doc["views"]) == 2
     v = doc["views"][0]
     assert np.array(v["T_world_from_cam"]).shape == (4, 4) and v["errors"]["mtre_3d_mm"] >= 0
@@ -443,7 +443,7 @@ def test_cli_register_from_a_checkpoint(sim_dir, tiny_models, tmp_path):
         "--true-poses", str(sim_dir / "truth.json"),
         "--iterations", "5", "--device", "cpu", "--out", str(out), "--figures", str(tmp_path / "fig"),
     ]  # fmt: skip
-    assert R.main(args) in (0, 1)
+    assert R.main(args) in (0, 1, 3)
     doc = json.loads(out.read_text())
     assert doc["initialisation"].startswith("regressor") and "twist_regressor" in doc["views"][0]
     # fixed PA + LAT checkpoint, joint mode: both views share one pose
@@ -453,7 +453,7 @@ def test_cli_register_from_a_checkpoint(sim_dir, tiny_models, tmp_path):
         "--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"),
         "--iterations", "3", "--device", "cpu", "--out", str(out2),
     ]  # fmt: skip
-    assert R.main(args) in (0, 1)
+    assert R.main(args) in (0, 1, 3)
     doc = json.loads(out2.read_text())
     assert doc["views_relation"] == "fixed PA+LAT rig"
 
@@ -588,7 +588,7 @@ def test_cli_deepfluoro_projections(tmp_path):
         str(tmp_path / "init.json"),
     ]
     args += ["--size", "64", "--iterations", "3", "--device", "cpu", "--out", str(out)]
-    assert R.main(args) in (0, 1)
+    assert R.main(args) in (0, 1, 3)
     doc = json.loads(out.read_text())
     assert doc["world"] == "LPS" and doc["images"] == ["17-1882/000", "17-1882/002"]
     assert "centre crop 1436" in doc["preprocess"] and doc["detector"]["height"] == 64

@@ -219,7 +219,7 @@ def test_cli_registers_a_folder_of_pairs_as_each_alone(tmp_path):
     out = tmp_path / "batch.json"
     rc = R.main(["--pairs", str(root), "--out", str(out)] + common)
     doc = json.loads(out.read_text())
-    assert rc == (0 if doc["status"] == "ok" else 1) and len(doc["pairs"]) == 2
+    assert rc == {"ok": 0, "failed": 1, "warning": 3}[doc["status"]] and len(doc["pairs"]) == 2
     assert doc["format"] == "mvreg-registration-v1-batch" and doc["engine"] == "static"
     for k in range(2):
         pair = root / f"p{k}"
@@ -248,7 +248,7 @@ def test_cli_pairs_from_a_checkpoint(tmp_path, tiny_models):
         (root / f"p{k}" / "init.json").unlink()
     common = ["--checkpoint", str(tiny_models["cross"]), "--iterations", "3", "--device", "cpu", "--progress", "off"]
     out = tmp_path / "batch.json"
-    assert R.main(["--pairs", str(root / "p0"), str(root / "p1"), "--out", str(out)] + common) in (0, 1)
+    assert R.main(["--pairs", str(root / "p0"), str(root / "p1"), "--out", str(out)] + common) in (0, 1, 3)
     doc = json.loads(out.read_text())
     for k, b in enumerate(doc["pairs"]):
         pair = root / f"p{k}"
