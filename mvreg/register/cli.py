@@ -93,8 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--pairs",
         nargs="+",
         metavar="DIR",
-        help="register many pairs in one batch: pair folders (view*.npy / .png / .tif / .dcm, the initial poses "
-        "init.json, optional truth.json and detector.json, as mvreg.simulate writes them), or a folder of such "
+        help="register many pairs in one batch: pair folders (view*.npy / .png / .tif / .dcm, optional truth.json "
+        "and detector.json, as mvreg.simulate writes them, and without --checkpoint the initial poses init.json), "
+        "or a folder of such "
         "folders; --init-poses / --true-poses / --twists / --detector then name files inside each pair folder. "
         "Writes one document with every pair's result; each pair's result is the one it gets alone",
     )
