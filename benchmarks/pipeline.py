@@ -2,8 +2,8 @@
 
 For a trained cross-view checkpoint (``--checkpoint``; without one, a short training on the built-in phantom made
 here first, stated in the output and the JSON), ``--pairs`` random pairs of simulated X-rays of the checkpoint's
-CT are made with another physics than the DRRs': physical attenuation (μ) with Beer–Lambert instead of the
-training's bone-weighted density, bone contrast ``--sim-bone``, Poisson noise (``--photons``), detector blur
+CT are made with another physics than the DRRs': by default physical attenuation (μ) with Beer–Lambert instead
+of the training's bone-weighted density (``--sim-intensity``), bone contrast ``--sim-bone``, Poisson noise (``--photons``), detector blur
 (``--blur``), a gamma and contrast change (``--gamma``, ``--contrast``) and collimator shutters
 (``--collimation``), as :mod:`mvreg.degrade` makes them. The regressor predicts each view's pose from its X-ray;
 the fine registration (``--preset``, by default ``rig`` for a fixed PA + LAT checkpoint and ``paper``
@@ -61,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--pairs", type=int, default=10, help="simulated pairs (2 X-rays each)")
     p.add_argument("--seed", type=int, default=2024, help="seed of the pairs, degradations and noise")
+    p.add_argument(
+        "--sim-intensity", choices=("mu", "diffdrr"), default="mu",
+        help="what the X-rays integrate: mu (physical attenuation, Beer-Lambert) or diffdrr (the training "
+        "DRRs' bone-weighted density; with --drr-intensity mu the physics still differ)",
+    )  # fmt: skip
     p.add_argument("--sim-bone", type=float, default=1.5, help="bone contrast of the X-rays")
     p.add_argument("--photons", type=float, default=2.0e4, help="photons per unattenuated pixel (0: no noise)")
     p.add_argument("--blur", type=float, default=0.7, help="detector blur sigma, px (0: none)")
@@ -247,7 +252,7 @@ def main(argv: list[str] | None = None) -> dict:
         ckpt = Path(args.checkpoint)
     ev_argv = [
         "--cross", str(ckpt), "--pairs", str(args.pairs), "--seed", str(args.seed),
-        "--sim-intensity", "mu", "--sim-bone", str(args.sim_bone), "--photons", str(args.photons),
+        "--sim-intensity", args.sim_intensity, "--sim-bone", str(args.sim_bone), "--photons", str(args.photons),
         "--blur", str(args.blur), "--gamma", args.gamma, "--contrast", args.contrast,
         "--collimation", str(args.collimation), "--intensity", args.drr_intensity,
         "--bone-multiplier", str(args.bone_multiplier), "--preset", args.preset,
@@ -286,7 +291,7 @@ def main(argv: list[str] | None = None) -> dict:
         total = fine["wall_per_pair_s"] + coarse["wall_per_pair_s"]
     setting = doc["registration_by_method"].get("cross-view", "")
     table = (
-        f"pipeline: {doc['cts']['CT1']} | {args.pairs} pairs | X-rays μ, bone {args.sim_bone:g}, "
+        f"pipeline: {doc['cts']['CT1']} | {args.pairs} pairs | X-rays {'μ' if args.sim_intensity == 'mu' else 'density'}, bone {args.sim_bone:g}, "
         f"{args.photons:g} photons, blur {args.blur:g} px, gamma {args.gamma}, contrast {args.contrast}, "
         f"shutters ≤ {args.collimation:g} | DRRs {args.drr_intensity}, bone {args.bone_multiplier:g}\n"
         f"fine registration (preset {args.preset}{' ' + ' '.join(extra) if extra else ''}): {setting}\n"

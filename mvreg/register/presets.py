@@ -6,7 +6,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from .config import GlobalSearch, Grid, LocalConfig, Optimizer, RegisterConfig, Restarts, Retries, Similarity, levels
+from .config import (
+    Checks, GlobalSearch, Grid, LocalConfig, Optimizer, Partner, RegisterConfig, Restarts, Retries, Similarity, levels,
+)
 
 #: Named fine-registration recipes (:func:`register_preset`); every part not named is the paper's default.
 #: ``paper``: the paper's §3B.3. ``diffpose``: DiffPose's test-time optimisation — multiscale NCC (global + 13 × 13
@@ -53,6 +55,16 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         # wall but lost pairs the default recovers (two and one) (docs/results.md)
         retries=Retries(count=2, grid=Grid(points=11, keep=4)),
         mode="joint",
+    ),
+    "temporal": RegisterConfig(
+        local=_ROBUST_LOCAL,
+        global_search=_GLOBAL,
+        # Temporal pairs show one patient from nearly one view: a view that fails verification starts again
+        # from its partner's registered pose. mncc at 0.9 separated the captured from the failed views of the
+        # chest CT's temporal pairs (docs/results.md); max_move is off because a regressor estimate far off
+        # must move far to be corrected, which flagged nearly every view there.
+        checks=Checks(verify_below=0.9, max_move_mm=0.0),
+        partner=Partner(rounds=1),
     ),
 }
 
