@@ -50,6 +50,8 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         summary = _stage_summary(vals)
         summary["failed"] = sum(r.get("status") == "failed" for r in rows)
         summary["warnings"] = sum(r.get("status") == "warning" for r in rows)
+        # how well the status tells the gross failures: views over 10 mm (or not finite) reported "ok"
+        summary["over_10mm_ok"] = sum(r.get("status") == "ok" and not r["mtre_3d_mm"] <= 10 for r in rows)
         summary["n"] = len(rows)
         # what a row rests on: the registered pairs with a counted view, and the distinct X-rays counted
         summary["pairs"] = len({(r["ct"], r.get("pair")) for r in rows})
@@ -73,7 +75,8 @@ def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = 
     """Markdown tables shaped like the paper's Tables I (before) and II (after fine registration): per CT and
     in total, how many pairs and X-rays the row rests on, for each method 3D mTRE mean ± std (mm) and its SMRSR;
     then the same shape for DiffPose's evaluator figure (×0.194) and the mean projection distance, each with its
-    own SMRSR, and the median 3D mTRE, rotation and translation errors and failures."""
+    own SMRSR, and the median 3D mTRE, rotation and translation errors, failures, views flagged (status not
+    ``ok``) and views over 10 mm that were reported ``ok`` (after fine registration)."""
     methods, cts = summary["methods"], summary["cts"]
     labels = ct_labels or {c: c for c in cts}
     stage_titles = {
@@ -137,8 +140,11 @@ def markdown_tables(summary: dict[str, Any], ct_labels: dict[str, str] | None = 
                     _pm(d[s]["rot_deg"]),
                     _pm(d[s]["trans_mm"]),
                     f"{d[s]['failed']}/{d[s]['n']}",
+                    f"{d[s]['failed'] + d[s]['warnings']}/{d[s]['n']}" if s == "fine" else "–",
+                    f"{d[s]['over_10mm_ok']}/{d[s]['n']}" if s == "fine" else "–",
                 ),
-                ("median 3D mTRE (mm)", "rotation (deg)", "translation (mm)", "failed"),
+                ("median 3D mTRE (mm)", "rotation (deg)", "translation (mm)", "failed", "flagged (not ok)",
+                 "over 10 mm reported ok"),
                 stage,
             )
         )

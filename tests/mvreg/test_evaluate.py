@@ -47,6 +47,23 @@ def test_aggregate_and_tables_by_hand():
     assert "1.12 ± 1.11" in md  # CT2 cross-view after: mean 1.125, population std 1.1122
 
 
+
+def test_tables_count_flagged_views_and_far_views_reported_ok():
+    def row(mm, status, stage="fine"):
+        return {"ct": "CT1", "method": "cross-view", "stage": stage, "counted": True, "status": status, "pair": 0,
+                "image": f"{mm}{status}", "mtre_3d_mm": mm, "mrpe_mm": mm, "diffpose_error": mm, "rot_deg": 0.0,
+                "trans_mm": mm}  # fmt: skip
+
+    rows = [row(300.0, "ok", stage="coarse"), row(0.1, "ok"), row(0.2, "warning"), row(40.0, "ok"),
+            row(math.nan, "ok"), row(300.0, "failed")]  # fmt: skip
+    s = E.aggregate(rows)
+    fine = s["total"]["cross-view"]["fine"]
+    assert (fine["n"], fine["failed"], fine["warnings"], fine["over_10mm_ok"]) == (5, 1, 1, 2)  # NaN is far
+    md = E.markdown_tables(s)
+    assert "flagged (not ok) | cross-view: over 10 mm reported ok |" in md.split("Other errors, after fine")[1]
+    last = [line for line in md.splitlines() if line.startswith("| **Total**")][-1]  # other errors, fine
+    assert last.endswith("| 1/5 | 2/5 | 2/5 |")  # failed, flagged (not ok), over 10 mm reported ok
+
 def test_sampled_pairs_and_simulated_images():
     from mvreg import training_config as C
     from mvreg.scene import build_scene_from_config
