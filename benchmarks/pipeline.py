@@ -6,7 +6,7 @@ CT are made with another physics than the DRRs': by default physical attenuation
 of the training's bone-weighted density (``--sim-intensity``), bone contrast ``--sim-bone``, Poisson noise (``--photons``), detector blur
 (``--blur``), a gamma and contrast change (``--gamma``, ``--contrast``) and collimator shutters
 (``--collimation``), as :mod:`mvreg.degrade` makes them. The regressor predicts each view's pose from its X-ray;
-the fine registration (``--preset``, by default ``rig`` for a fixed PA + LAT checkpoint and ``paper``
+the fine registration (``--preset``, by default ``rig`` for a fixed PA + LAT checkpoint and ``temporal``
 otherwise; any registration option after ``--``) refines it with DRRs of
 ``--drr-intensity`` at bone contrast ``--bone-multiplier`` (by default μ at 1: another bone contrast than the
 X-rays'). The run is ``python -m mvreg.evaluate`` on these settings; this script adds the distributions:
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", metavar="PT", help="cross-view checkpoint (default: train a small one first)")
     p.add_argument(
         "--preset", choices=("auto", *REGISTER_PRESETS), default="auto",
-        help="fine-registration preset (auto: rig for a fixed PA + LAT checkpoint, paper otherwise)",
+        help="fine-registration preset (auto: rig for a fixed PA + LAT checkpoint, temporal otherwise)",
     )  # fmt: skip
     p.add_argument("--pairs", type=int, default=10, help="simulated pairs (2 X-rays each)")
     p.add_argument("--seed", type=int, default=2024, help="seed of the pairs, degradations and noise")

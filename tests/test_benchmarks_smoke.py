@@ -438,3 +438,54 @@ def test_campaign_train_plan_uses_the_measured_rate_else_the_given_one(campaign,
     ctx.results["train_speed"] = {"records": [{"rows": [{"loss": "cross-view", "median_ms": 10.0}]}]}
     assert campaign._train_plan(ctx, 100.0) == (6000, 600)  # a measurement beats the given rate
     assert campaign._train_plan(ctx, 1e6)[0] == 25_000  # never beyond the paper's schedule
+
+
+def test_temporal_pairs_rows_sweep_and_variant_parsing():
+    tp = _load("temporal_pairs")
+    fine = [(0.1, "ok", 0.95), (0.5, "warning", 0.81), (30.0, "warning", 0.6), (400.0, "ok", 0.85),
+            (float("nan"), "failed", None), (3.0, "ok", 0.9)]  # fmt: skip
+    recs = [{"stage": "fine", "counted": True, "pair": k // 2, "mtre_3d_mm": e, "status": st,
+             "verification_score": v, "wall_per_pair_s": 2.0} for k, (e, st, v) in enumerate(fine)]  # fmt: skip
+    recs += [{**r, "stage": "coarse", "mtre_3d_mm": 50.0, "status": "ok"} for r in recs]
+    row = tp.variant_row("x", ["--preset", "global"], recs, 9.0)
+    assert (row["views"], row["pairs"], row["flagged"], row["over_10mm_ok"], row["under_1mm_flagged"]) == (6, 3, 3, 1, 1)
+    assert row["coarse"]["median"] == 50.0 and row["fine"]["under_1mm_pct"] == pytest.approx(100 * 2 / 6)
+    sweep = {s["threshold"]: s for s in row["sweep"]}
+    # far views: 0.6, 0.85 and the NaN one (no score); captured: 0.95, 0.81
+    assert (sweep[0.8]["over_10mm_passed"], sweep[0.8]["under_1mm_flagged"]) == (1, 0)
+    assert (sweep[0.9]["over_10mm_passed"], sweep[0.9]["under_1mm_flagged"]) == (0, 1)
+    assert sweep[0.9]["over_10mm"] == 3 and sweep[0.9]["under_1mm"] == 2
+    table = tp.format_tables([row], [{"variant": "y", "status": "not run (budget)"}])
+    assert "not run (budget)" in table and "0/3 missed, 1/2 false" in table
+    got = tp.parse_variants("default,global", ["g2=--preset global --set retries.count=1"])
+    assert [n for n, _ in got] == ["default", "global", "g2"] and got[2][1][-1] == "retries.count=1"
+    for bad, extra in (("nope", []), ("default", ["noequals"]), ("global", ["global=--preset paper"])):
+        with pytest.raises(SystemExit):
+            tp.parse_variants(bad, extra)
+    args = tp.build_parser().parse_args(["--checkpoint", "m.pt", "--volume", "ct.nii", "--sim-bone", "2.5"])
+    cmd = tp.pipeline_command(args, "g2", got[2][1], ["--work-size", "32"], Path("o"))
+    k = cmd.index("--")
+    assert cmd[cmd.index("--preset") + 1] == "global" and cmd.index("--preset") < k
+    assert cmd[cmd.index("--sim-bone") + 1] == "2.5" and "--gamma" not in cmd  # only the physics given
+    assert cmd[k + 1 :] == ["--volume", "ct.nii", "--set", "retries.count=1", "--work-size", "32"]
+
+
+def test_temporal_pairs_tiny_cpu_run_compares_variants_on_the_same_pairs(tmp_path):
+    ckpt = _load("pipeline").quick_train(tmp_path / "train", steps=2, size=32, phantom=32, batch=2, device="cpu")
+    out = tmp_path / "tp"
+    tiny = ["--iterations", "4", "--levels", "1", "--set", "global_search.candidates=4", "--set",
+            "global_search.rounds=1", "--set", "local.similarity.patch_size=5"]  # fmt: skip
+    got = _load("temporal_pairs").main(
+        ["--checkpoint", str(ckpt), "--pairs", "1", "--device", "cpu", "--threads", "1", "--out", str(out),
+         "--variants", "default", "--variant", "loose=--preset global --set checks.verify_below=-1", "--", *tiny]
+    )  # fmt: skip
+    assert [r["variant"] for r in got["rows"]] == ["default", "loose"] and not got["skipped"]
+    doc = json.loads((out / "temporal_pairs.json").read_text())
+    assert doc["schema"] == "temporal_pairs/1" and doc["pairs"] == 1
+    a, b = doc["rows"]
+    assert a["coarse"] == b["coarse"]  # the same pairs and estimates for every variant
+    assert a["views"] == b["views"] == 2 and b["flagged"] >= 0
+    views = [json.loads(line) for line in (out / "views.jsonl").read_text().splitlines()]
+    assert {v["variant"] for v in views} == {"default", "loose"} and len(views) == 8  # 2 views x 2 stages x 2
+    assert all(v["verification_score"] is not None for v in views if v["stage"] == "fine")
+    assert "verification threshold" in (out / "summary.md").read_text()

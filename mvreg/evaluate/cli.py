@@ -398,7 +398,7 @@ def run(args) -> dict[str, Any]:
     fixed = any(c.fixed for c in cases)
     if args.preset == "auto" and fixed and not all(c.fixed for c in cases):
         raise ValueError(
-            "--preset auto means rig for fixed PA + LAT checkpoints and paper for temporal ones, and these "
+            "--preset auto means rig for fixed PA + LAT checkpoints and temporal for temporal ones, and these "
             "checkpoints mix both: name a --preset"
         )
     reg_cfg = register_config_from_args(args, fixed=fixed)

@@ -40,12 +40,14 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "--preset",
         choices=("auto", *REGISTER_PRESETS),
         default="auto",
-        help="auto (default): rig for fixed PA + LAT views, paper otherwise; paper: the paper's refinement "
+        help="auto (default): rig for fixed PA + LAT views, temporal otherwise; paper: the paper's refinement "
         "(reproducible); diffpose: DiffPose's (mncc, StepLR, 7.5e-3 / 7.5); robust: measured best on X-rays "
         "whose physics differ from the DRRs'; global: robust's local stage after a global search instead of "
         "restarts; rig: global's stages at the paper's learning rates, joint through the views' known "
         "relation, retrying the pairs that end at a low similarity (measured best from a regressor's "
-        "estimates on a fixed rig)",
+        "estimates on a fixed rig); temporal: global's stages, retrying the pairs with a view below the "
+        "verification threshold (mncc 0.82) and flagging those still below it (measured best on temporal "
+        "pairs)",
     )
     g.add_argument(
         "--set", dest="register_set", action="append", default=[], metavar="PATH=VALUE",
@@ -111,7 +113,7 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
 
 def chosen_preset(args: argparse.Namespace, fixed: bool) -> str:
     """``--preset`` by name: as given, or for ``auto`` the users' default (:data:`AUTO_PRESET`): ``rig``
-    where the views are a fixed PA + LAT rig (``fixed``), else ``paper``."""
+    where the views are a fixed PA + LAT rig (``fixed``), else ``temporal``."""
     preset = getattr(args, "preset", "paper")
     if preset != "auto":
         return preset

@@ -7,7 +7,7 @@ import dataclasses
 from typing import Any, Mapping
 
 from .config import (
-    Checks, GlobalSearch, Grid, LocalConfig, Optimizer, Partner, RegisterConfig, Restarts, Retries, Similarity, levels,
+    Checks, GlobalSearch, Grid, LocalConfig, Optimizer, RegisterConfig, Restarts, Retries, Similarity, levels,
 )
 
 #: Named fine-registration recipes (:func:`register_preset`); every part not named is the paper's default.
@@ -27,7 +27,10 @@ from .config import (
 #: pairs that end below a similarity of 0.85 (``retries``): 0.31 mm, 81 % and 6 % (DiffDRR's chest CT, 40
 #: views: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them); the retries starting with an 11³
 #: translation grid (``retries.grid``, its 4 best maxima refined): on the chest CT 0.10 mm, 100 % under 1 mm,
-#: 0 % over 10 mm. The default for such views.
+#: 0 % over 10 mm. The default for such views. ``temporal``: ``global``'s stages with up to two retries of the
+#: pairs that end below a verification threshold, and the views still below it flagged: on 100 views of the chest
+#: CT's temporal pairs (H100, 256²) ``global``'s stages put 85 % under 1 mm against the paper's 0 %, and the
+#: threshold flagged every view left over 10 mm (docs/results.md). The default for temporal views.
 _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` share
     levels=levels(4, 2, 1),
     optimizer=Optimizer(lr_rot=1.75e-3, lr_trans=1.75, schedule="step"),
@@ -35,6 +38,10 @@ _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` s
     return_best=True,
 )
 _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)
+#: ``temporal``'s verification threshold (mncc at the final pose): on the chest CT's temporal pairs the views
+#: left over 10 mm scored at most 0.765 (256², 12 views) and 0.817 (128², 5 views), the views under 1 mm at
+#: least 0.676 and 0.842 (docs/results.md).
+TEMPORAL_VERIFY_BELOW = 0.82
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
     "paper": RegisterConfig(),
     "diffpose": RegisterConfig(local=LocalConfig(
@@ -57,20 +64,21 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         mode="joint",
     ),
     "temporal": RegisterConfig(
+        # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
+        # the paper's 0 %. A pair with a view below the verification threshold runs again, its global search
+        # widened, and a view still below it is a warning: mncc 0.82 flagged every view left over 10 mm there
+        # (at 256² and at 128²). max_move is off: an estimate far off must move far to be corrected, and the
+        # check flagged nearly every such view (docs/results.md).
         local=_ROBUST_LOCAL,
         global_search=_GLOBAL,
-        # Temporal pairs show one patient from nearly one view: a view that fails verification starts again
-        # from its partner's registered pose. mncc at 0.9 separated the captured from the failed views of the
-        # chest CT's temporal pairs (docs/results.md); max_move is off because a regressor estimate far off
-        # must move far to be corrected, which flagged nearly every view there.
-        checks=Checks(verify_below=0.9, max_move_mm=0.0),
-        partner=Partner(rounds=1),
+        retries=Retries(count=2, below=TEMPORAL_VERIFY_BELOW),
+        checks=Checks(verify_below=TEMPORAL_VERIFY_BELOW, max_move_mm=0.0),
     ),
 }
 
 #: What ``--preset auto`` (the command lines' default) means: ``rig`` where the views are a fixed PA + LAT
-#: rig, whose relation the joint mode needs, else the paper's refinement.
-AUTO_PRESET = {"fixed": "rig", "temporal": "paper"}
+#: rig, whose relation the joint mode needs, else ``temporal``.
+AUTO_PRESET = {"fixed": "rig", "temporal": "temporal"}
 
 
 def register_preset(name: str, settings: Mapping[str, Any] | None = None) -> RegisterConfig:

@@ -72,16 +72,16 @@ def _commands(bad: Path, sim: Path, out: Path) -> dict:
     """Each checkpoint-reading command, given ``bad``: ``name → the call`` (its exit status)."""
     views = [str(sim / "view0.npy"), str(sim / "view1.npy")]
     return {
-        "mvreg.register": lambda: R.main(["--checkpoint", str(bad), "--images", *views, "--iterations", "1",
+        "mvreg.register": lambda: R.main(["--checkpoint", str(bad), "--images", *views, "--preset", "paper", "--iterations", "1",
                                           "--device", "cpu", "--out", str(out / "r.json")]),
-        "mvreg.evaluate": lambda: E.main(["--cross", str(bad), "--pairs", "1", "--iterations", "1",
+        "mvreg.evaluate": lambda: E.main(["--cross", str(bad), "--pairs", "1", "--preset", "paper", "--iterations", "1",
                                           "--device", "cpu", "--out", str(out)]),
         "mvreg.simulate": lambda: S.main(["--checkpoint", str(bad), "--out", str(out)]),
         "mvreg.train --resume": lambda: T.main([*TINY, "--steps", "2", "--out", str(out),
                                                 "--resume", str(bad)]),
         "benchmarks/pipeline.py": lambda: _pipeline_main(["--checkpoint", str(bad), "--pairs", "1",
                                                           "--device", "cpu", "--out", str(out),
-                                                          "--", "--iterations", "1"]),
+                                                          "--preset", "paper", "--", "--iterations", "1"]),
     }  # fmt: skip
 
 

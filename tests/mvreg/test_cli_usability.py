@@ -160,7 +160,7 @@ def test_register_and_evaluate_report_progress(sim24, tmp_path, capsys):
     assert "[mvreg.register] iteration 3/3" in capsys.readouterr().err
     assert R.main(args) in (0, 1, 3)  # auto: captured output is not a terminal
     assert "iteration" not in capsys.readouterr().err
-    ev = ["--init-noise", "1,5", "--pairs", "1", "--size", "24", "--phantom-shape", "24", "--iterations", "2",
+    ev = ["--init-noise", "1,5", "--pairs", "1", "--size", "24", "--phantom-shape", "24", "--preset", "paper", "--iterations", "2",
           "--device", "cpu", "--out", str(tmp_path / "ev")]  # fmt: skip
     assert E.main([*ev, "--progress", "on"]) == 0
     err = capsys.readouterr().err
@@ -232,17 +232,17 @@ def test_simulate_records_physics_and_register_uses_it(sim24, tmp_path):
     truth = json.loads((sim24 / "truth.json").read_text())
     assert truth["physics"]["intensity"] == "mu" and truth["physics"]["bone_multiplier"] == 1.0
     out = tmp_path / "r.json"
-    assert R.main(_register_args(sim24, out, "--iterations", "1")) in (0, 1, 3)
+    assert R.main(_register_args(sim24, out, "--preset", "paper", "--iterations", "1")) in (0, 1, 3)
     c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("mu", 1.0)
     # given options win over the record
-    assert R.main(_register_args(sim24, out, "--iterations", "1", "--bone-multiplier", "2")) in (0, 1, 3)
+    assert R.main(_register_args(sim24, out, "--preset", "paper", "--iterations", "1", "--bone-multiplier", "2")) in (0, 1, 3)
     c = json.loads(out.read_text())["config"]["drr"]
     assert (c["intensity"], c["bone_multiplier"]) == ("mu", 2.0)
     # poses without a physics record: the paper's DRRs (DiffDRR density, bone x 2.5)
     bare = tmp_path / "bare.json"
     bare.write_text(json.dumps({"T_world_from_cam": truth["T_world_from_cam"]}))
-    args = _register_args(sim24, out, "--iterations", "1")
+    args = _register_args(sim24, out, "--preset", "paper", "--iterations", "1")
     args[args.index("--init-poses") + 1] = str(bare)
     assert R.main(args) in (0, 1, 3)
     c = json.loads(out.read_text())["config"]["drr"]
@@ -263,7 +263,7 @@ def test_evaluate_writes_its_tables_under_an_ascii_locale(tmp_path):
            "PYTHONPATH": str(Path(__file__).resolve().parents[2])}  # fmt: skip
     out = tmp_path / "ev"
     cmd = [sys.executable, "-m", "mvreg.evaluate", "--init-noise", "1,5", "--pairs", "1", "--size", "16",
-           "--phantom-shape", "16", "--iterations", "1", "--device", "cpu", "--out", str(out)]  # fmt: skip
+           "--phantom-shape", "16", "--preset", "paper", "--iterations", "1", "--device", "cpu", "--out", str(out)]  # fmt: skip
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, encoding="utf-8", errors="replace")
     assert proc.returncode == 0, proc.stderr
     assert "±" in (out / "tables.md").read_text(encoding="utf-8")

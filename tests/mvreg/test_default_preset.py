@@ -1,6 +1,6 @@
 """The users' default registration (``--preset auto``): ``rig`` (joint through the rig) for fixed PA + LAT
-views, the paper's refinement for temporal views, each named in the result documents; ``--preset paper`` stays
-the paper's everywhere."""
+views, ``temporal`` (global search, retries, verification) for temporal views, each named in the result
+documents; ``--preset paper`` stays the paper's everywhere."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def _cfg(argv, fixed):
     return R.register_config_from_args(args, fixed=fixed)
 
 
-def test_auto_is_the_rig_preset_for_fixed_views_and_the_papers_otherwise():
+def test_auto_is_the_rig_preset_for_fixed_views_and_the_temporal_one_otherwise():
     rig = R.register_preset("rig")
     local = rig.local
     assert (rig.mode, local.optimizer.lr_rot, local.optimizer.lr_trans, local.similarity.measure) == (
@@ -26,7 +26,12 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_papers_otherwise():
     assert rig.retries == R.Retries(count=2, below=0.85, widen=2.0, grid=R.Grid(points=11, spacing_mm=50.0, keep=4))
     physics = {"local.similarity.border": 0.0, "drr.intensity": "diffdrr", "drr.bone_multiplier": 2.5}
     assert _cfg([], fixed=True) == R.register_preset("rig", {**physics})
-    assert _cfg([], fixed=False) == R.register_preset("paper", {**physics})
+    assert _cfg([], fixed=False) == R.register_preset("temporal", {**physics})
+    temporal = R.register_preset("temporal")
+    assert (temporal.mode, temporal.global_search, temporal.local) == ("independent", rig.global_search,
+                                                                      R.register_preset("global").local)
+    assert temporal.retries == R.Retries(count=2, below=0.82) and temporal.partner is None
+    assert (temporal.checks.verify_below, temporal.checks.max_move_mm) == (0.82, 0.0)
     assert _cfg(["--preset", "paper"], fixed=True).mode == "independent"  # the reproducible setting
     # options still override single fields of the chosen preset, the mode among them
     over = _cfg(["--mode", "independent", "--iterations", "9"], fixed=True)
@@ -35,7 +40,7 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_papers_otherwise():
     p = R.build_parser()
     given = ["--init-poses", "x.json"]
     assert R.chosen_preset(p.parse_args(given), fixed=True) == "rig"
-    assert R.chosen_preset(p.parse_args(given), fixed=False) == "paper"
+    assert R.chosen_preset(p.parse_args(given), fixed=False) == "temporal"
     assert R.chosen_preset(p.parse_args([*given, "--preset", "robust"]), fixed=True) == "robust"
 
 
@@ -52,7 +57,7 @@ def test_register_cli_names_the_preset_it_chose(sim_dir, tiny_models, tmp_path, 
     doc = json.loads(out.read_text())
     assert doc["preset"] == "paper" and doc["config"]["mode"] == "independent"
     assert R.main(base + temporal + ["--out", str(out)]) in (0, 1, 3)
-    assert json.loads(out.read_text())["preset"] == "paper"
+    assert json.loads(out.read_text())["preset"] == "temporal"
     # the rig preset's joint mode needs the temporal views' relation: a clear error, naming the preset
     assert R.main(base + temporal + ["--preset", "rig", "--out", str(out)]) == 2
     assert "--preset rig" in capsys.readouterr().err

@@ -123,10 +123,11 @@ def test_evaluate_coarse_then_fine_with_both_models(tmp_path, tiny_models):
     tot = doc["summary"]["total"]
     assert set(tot) == {E.DIFFPOSE_METHOD, E.ABLATION_METHOD, "cross-view"}
     assert set(tot["cross-view"]) == {"coarse", "fine"}
-    # DiffPose's baseline is refined with DiffPose's recipe, the others with the evaluation's (the paper's)
+    # DiffPose's baseline is refined with DiffPose's recipe, the others with the evaluation's (auto: temporal)
     by = doc["registration_by_method"]
     assert "mncc, schedule step" in by[E.DIFFPOSE_METHOD] and "lr 0.0075 / 7.5" in by[E.DIFFPOSE_METHOD]
-    assert "independent, ncc, schedule none" in by["cross-view"] and "returns the last iterate" in by["cross-view"]
+    assert "global stage" not in by[E.DIFFPOSE_METHOD] and "verified by mncc >= 0.82" in by[E.DIFFPOSE_METHOD]
+    assert "global stage 64 x 3 rounds" in by["cross-view"] and "up to 2 retries below" in by["cross-view"]
     md = (out / "tables.md").read_text()
     assert f"{E.ABLATION_METHOD}: 3D mTRE (mm)" in md and "cross-view: SMRSR" in md
     assert f"{E.DIFFPOSE_METHOD}: 3D mTRE (mm)" in md and "| 2 / 4 |" in md
@@ -154,7 +155,7 @@ def test_evaluate_fixed_views_and_errors(tmp_path, tiny_models, capsys):
     assert E.main(["--cross", str(tiny_models["fixed"]), "--pairs", "1", "--iterations", "3", "--mode", "joint",
                    "--device", "cpu", "--out", str(out)]) == 0  # fmt: skip
     assert E.main(["--cross", str(tiny_models["cross"]), "--single", str(tiny_models["fixed"]), "--pairs", "1",
-                   "--iterations", "1", "--device", "cpu", "--out", str(out)]) == 2  # fmt: skip
+                   "--preset", "paper", "--iterations", "1", "--device", "cpu", "--out", str(out)]) == 2  # fmt: skip
     assert "views" in capsys.readouterr().err
     assert E.main(["--cross", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
     assert "not found" in capsys.readouterr().err
@@ -169,7 +170,7 @@ def test_evaluate_on_deepfluoro_layout(tmp_path):
     fx.write_deepfluoro(h5, specimens=("17-1882", "18-1109"))
     out = tmp_path / "ev4"
     rc = E.main(["--deepfluoro", str(h5), "--specimens", "1,2", "--init-noise", "0.5,2", "--size", "32",
-                 "--iterations", "2", "--device", "cpu", "--out", str(out)])  # fmt: skip
+                 "--preset", "paper", "--iterations", "2", "--device", "cpu", "--out", str(out)])  # fmt: skip
     assert rc == 0
     doc = json.loads((out / "results.json").read_text())
     views = [v for v in doc["views"] if v["stage"] == "fine"]
@@ -186,7 +187,7 @@ def test_evaluate_on_deepfluoro_layout(tmp_path):
     # disjoint pairing: one pair plus the odd one paired again and counted once
     out0 = tmp_path / "ev5"
     assert E.main(["--deepfluoro", str(h5), "--specimens", "1", "--init-noise", "0.5,2", "--size", "32",
-                   "--iterations", "1", "--pairs-per-image", "0", "--device", "cpu", "--out", str(out0)]) == 0  # fmt: skip
+                   "--preset", "paper", "--iterations", "1", "--pairs-per-image", "0", "--device", "cpu", "--out", str(out0)]) == 0  # fmt: skip
     v0 = [v for v in json.loads((out0 / "results.json").read_text())["views"] if v["stage"] == "fine"]
     assert len(v0) == 4 and sum(v["counted"] for v in v0) == 3
     # two pairs per X-ray: 6 pairs, each X-ray counted twice

@@ -42,14 +42,16 @@ def test_register_and_evaluate_figures(sim, tmp_path):
     fig = tmp_path / "fig"
     args = ["--images", str(sim / "view0.npy"), str(sim / "view1.npy"), "--detector", str(sim / "detector.json"),
             "--init-poses", str(sim / "truth.json"), "--true-poses", str(sim / "truth.json"),
-            "--phantom-shape", "24", "--iterations", "2", "--device", "cpu", "--out", str(tmp_path / "r.json"),
+            "--phantom-shape", "24", "--preset", "paper", "--iterations", "2", "--device", "cpu",
+            "--out", str(tmp_path / "r.json"),
             "--figures", str(fig)]  # fmt: skip
     assert R.main(args) in (0, 1, 3)
     pngs = sorted(fig.glob("*.png"))
     assert pngs and all(p.stat().st_size > 1000 for p in pngs)
     out = tmp_path / "ev"
     assert E.main(["--init-noise", "1,5", "--pairs", "2", "--size", "24", "--phantom-shape", "24",
-                   "--iterations", "2", "--device", "cpu", "--out", str(out), "--figures"]) == 0  # fmt: skip
+                   "--preset", "paper", "--iterations", "2", "--device", "cpu", "--out", str(out),
+                   "--figures"]) == 0  # fmt: skip
     assert (out / "mtre_boxplot.png").stat().st_size > 1000
     # the overlays --help promises: worst and best cases, DRR edges over the X-ray
     assert (out / "overlays_perturbed_truth.png").stat().st_size > 1000

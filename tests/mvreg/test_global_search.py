@@ -152,7 +152,9 @@ def test_global_options_and_config_errors():
     args = p.parse_args(["--init-poses", "x.json", *[a for s in sets for a in ("--set", s)]])
     search = R.register_config_from_args(args).global_search
     assert search == R.GlobalSearch(candidates=16, rounds=4, keep=2, rot_deg=4.0, trans_mm=20.0, scale=2, seed=7)
-    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).global_search is None
+    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--preset", "paper"])).global_search is None
+    assert R.register_config_from_args(p.parse_args(["--init-poses", "x.json"])).global_search == R.GlobalSearch(
+        candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)  # auto on temporal views: temporal's
     assert R.register_preset("paper").global_search is None
     with pytest.raises(ValueError, match="global_search.trans_mm must be float"):
         R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--set", "global_search.trans_mm=3,4"]))

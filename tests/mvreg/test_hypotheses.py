@@ -148,7 +148,7 @@ def test_hypothesis_errors_and_options(pair):
 
 
 def test_register_cli_records_the_hypotheses(sim_dir, tiny_models, tmp_path, capsys):
-    base = ["--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"), "--iterations", "2",
+    base = ["--images", str(sim_dir / "view0.npy"), str(sim_dir / "view1.npy"), "--preset", "paper", "--iterations", "2",
             "--device", "cpu", "--hypotheses", "cross"]  # fmt: skip
     # temporal views: their relation is the known twists
     out = tmp_path / "t.json"
@@ -179,7 +179,7 @@ def test_evaluate_records_each_views_start_hypothesis(tiny_models, tmp_path, cap
     from mvreg import evaluate as E
 
     out = tmp_path / "ev"
-    assert E.main(["--cross", str(tiny_models["cross"]), "--pairs", "2", "--iterations", "2",
+    assert E.main(["--cross", str(tiny_models["cross"]), "--pairs", "2", "--preset", "paper", "--iterations", "2",
                    "--device", "cpu", "--hypotheses", "cross", "--out", str(out)]) == 0  # fmt: skip
     fine = [r for r in json.loads((out / "results.json").read_text())["views"] if r["stage"] == "fine"]
     assert len(fine) == 4

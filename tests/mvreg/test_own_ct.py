@@ -47,7 +47,7 @@ def test_non_pelvis_ct_through_every_cli(tmp_path, capsys):
     assert rc in (0, 1, 3) and doc["ct"] == str(ct) and doc["config"]["drr"]["intensity"] == "mu"
     assert "errors" in doc["views"][0]
     ev = tmp_path / "ev"
-    assert E.main(["--cross", str(run / "model.pt"), "--pairs", "1", "--iterations", "2", "--device", "cpu",
+    assert E.main(["--cross", str(run / "model.pt"), "--pairs", "1", "--preset", "paper", "--iterations", "2", "--device", "cpu",
                    "--out", str(ev)]) == 0  # fmt: skip
     assert str(ct) in json.loads((ev / "results.json").read_text())["cts"]["CT1"]
 
@@ -79,7 +79,7 @@ def test_walkthrough_from_another_directory_after_moving_the_run_and_ct(tmp_path
     rc = R.main(["--checkpoint", model, "--images", "sim/view0.npy", "sim/view1.npy", "--true-poses",
                  "sim/truth.json", "--iterations", "3", "--device", "cpu", "--out", "result.json"])  # fmt: skip
     assert rc in (0, 1, 3) and json.loads((elsewhere / "result.json").read_text())["ct"] == str(moved / "chest.nii.gz")
-    assert E.main(["--cross", model, "--pairs", "1", "--iterations", "2", "--device", "cpu", "--out", "ev"]) == 0
+    assert E.main(["--cross", model, "--pairs", "1", "--preset", "paper", "--iterations", "2", "--device", "cpu", "--out", "ev"]) == 0
     # the checkpoint alone: the error says which path, from where, and the option
     lone = elsewhere / "lone"
     lone.mkdir()
@@ -91,7 +91,7 @@ def test_walkthrough_from_another_directory_after_moving_the_run_and_ct(tmp_path
     ct, lm = str(moved / "chest.nii.gz"), str(moved / "chest.mrk.json")
     assert S.main(["--checkpoint", str(lone / "model.pt"), "--volume", ct, "--landmarks", lm, "--out", "s2"]) == 0
     assert E.main(["--cross", str(lone / "model.pt"), "--volume", ct, "--landmarks", lm, "--pairs", "1",
-                   "--iterations", "1", "--device", "cpu", "--out", "ev3"]) == 0  # fmt: skip
+                   "--preset", "paper", "--iterations", "1", "--device", "cpu", "--out", "ev3"]) == 0  # fmt: skip
     # another CT at the recorded place is refused (its fingerprint differs)
     img = nib.load(ct)
     nib.save(nib.Nifti1Image(np.asarray(img.dataobj) + 5.0, img.affine), ct)

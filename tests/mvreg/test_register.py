@@ -465,6 +465,8 @@ def test_cli_errors(sim_dir, tiny_models, tmp_path, capsys):
         str(sim_dir / "view1.npy"),
         "--device",
         "cpu",
+        "--preset",
+        "paper",
         "--iterations",
         "2",
     ]
@@ -631,7 +633,7 @@ def test_presets_and_the_returned_iterate():
     assert paper.local.return_best is False and paper.local.returned_iterate == "last iterate"
     p = R.build_parser()
     cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json"]))
-    assert cfg == R.register_preset("paper", {"local.similarity.border": 0.0, "drr.intensity": "diffdrr", "drr.bone_multiplier": 2.5})
+    assert cfg == R.register_preset("temporal", {"local.similarity.border": 0.0, "drr.intensity": "diffdrr", "drr.bone_multiplier": 2.5})
     dp = R.register_config_from_args(p.parse_args(["--preset", "diffpose", "--iterations", "7"]))
     dp_local = dp.local
     assert (dp_local.similarity.measure, dp_local.optimizer.schedule, dp_local.optimizer.lr_rot,

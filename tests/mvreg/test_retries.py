@@ -122,13 +122,13 @@ def test_retry_options_and_config_errors():
 
 
 def test_retries_under_auto_wait_for_the_views_kind_and_fail_where_the_preset_has_no_global_stage():
+    # auto is rig (fixed views) or temporal (temporal views): both have the global stage; paper has none
     from mvreg.register.options import check_register_options
 
     p = R.build_parser()
     auto = p.parse_args(["--init-poses", "x.json", "--retries", "2"])  # rig (fixed views) has the global stage
     assert check_register_options(auto).retries.count == 2
     assert R.register_config_from_args(auto, fixed=True).retries.count == 2
-    with pytest.raises(ValueError, match="need a global search"):
-        R.register_config_from_args(auto, fixed=False)  # temporal views: paper, no global stage
+    assert R.register_config_from_args(auto, fixed=False).retries.count == 2  # temporal views: temporal's
     with pytest.raises(ValueError, match="need a global search"):
         check_register_options(p.parse_args(["--init-poses", "x.json", "--preset", "paper", "--retries", "2"]))

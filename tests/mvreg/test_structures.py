@@ -107,11 +107,11 @@ def test_train_register_and_evaluate_take_mask_and_labels(seg, tmp_path):
     assert _scene_config(args, ck).data.labels is None
     ev = tmp_path / "eval"
     rc = evaluate_main(["--init-noise", "1,2", "--pairs", "1", "--size", "32", "--phantom-shape", "32",
-                        "--iterations", "2", "--device", "cpu", "--mask", str(path), "--labels", "7",
+                        "--preset", "paper", "--iterations", "2", "--device", "cpu", "--mask", str(path), "--labels", "7",
                         "--out", str(ev)])
     assert rc == 2  # label 7 is absent: a clear error, not an empty render
     rc = evaluate_main(["--init-noise", "1,2", "--pairs", "1", "--size", "32", "--phantom-shape", "32",
-                        "--iterations", "2", "--device", "cpu", "--mask", str(path), "--labels", "2",
+                        "--preset", "paper", "--iterations", "2", "--device", "cpu", "--mask", str(path), "--labels", "2",
                         "--out", str(ev)])
     assert rc == 0 and (ev / "results.json").is_file()
     assert "structures [2]" in (ev / "results.json").read_text()
