@@ -66,7 +66,8 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
     "temporal": RegisterConfig(
         # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
         # the paper's 0 %. A pair with a view below the verification threshold runs again, its global search
-        # widened, and a view still below it is a warning: mncc 0.82 flagged every view left over 10 mm there
+        # widened (this local stage's final similarity is the verification score: mncc at full resolution, the
+        # bone contrast fitted), and a view still below it is a warning: mncc 0.82 flagged every view left over 10 mm there
         # (at 256² and at 128²). max_move is off: an estimate far off must move far to be corrected, and the
         # check flagged nearly every such view (docs/results.md).
         local=_ROBUST_LOCAL,
