@@ -107,3 +107,30 @@ def test_the_command_line_exits_3_when_a_view_is_flagged(tmp_path):
                                               for v in doc["views"])  # fmt: skip
     assert all("verification_score" in v for v in doc["views"])
 
+
+
+def test_the_default_on_temporal_views_flags_a_view_left_far_off_and_exits_non_zero(tmp_path):
+    """The users' default for temporal views (``--preset auto`` = ``temporal``): a view whose start is far beyond
+    what its search reaches ends below the verification threshold, is retried, and is still flagged — never
+    ``ok`` — and the command's exit status says so; its partner, started near the truth, is ``ok``."""
+    from mvreg.register.cli import main
+
+    from .test_register import _simulate
+
+    sim = _simulate(tmp_path / "sim", 48, 32)
+    T = torch.tensor(json.loads((sim / "truth.json").read_text())["T_world_from_cam"], dtype=torch.float64)
+    T0 = T.clone()
+    T0[1, :3, 3] += torch.tensor([120.0, -90.0, 60.0], dtype=torch.float64)  # view 1: ~160 mm off
+    (sim / "far.json").write_text(json.dumps({"T_world_from_cam": T0.tolist()}))
+    out = tmp_path / "r.json"
+    argv = ["--images", str(sim / "view0.npy"), str(sim / "view1.npy"), "--detector", str(sim / "detector.json"),
+            "--init-poses", str(sim / "far.json"), "--true-poses", str(sim / "truth.json"), "--phantom-shape", "32",
+            "--iterations", "30", "--set", "global_search.candidates=8", "--set", "global_search.rounds=1",
+            "--device", "cpu", "--out", str(out)]  # fmt: skip
+    rc = main(argv)
+    doc = json.loads(out.read_text())
+    assert doc["preset"] == "temporal" and rc in (1, 3), (rc, doc["status"])
+    near, far = doc["views"]
+    assert far["status"] != "ok" and far["verification_score"] < 0.82, far
+    assert near["status"] == "ok" and near["verification_score"] >= 0.82, near
+    assert far["retries"]["still_below_threshold"] is True and len(far["retries"]["similarity_per_run"]) == 3
