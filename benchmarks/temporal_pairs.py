@@ -143,12 +143,16 @@ def threshold_sweep(fine: list[dict], thresholds=THRESHOLDS) -> list[dict]:
     it would flag (false alarms), from the recorded verification scores."""
     far = [r for r in fine if not r["mtre_3d_mm"] <= 10]  # NaN counts as far
     near = [r for r in fine if r["mtre_3d_mm"] < 1]
+    def score(r):  # a view without a score (a failed one) passes no threshold
+        v = r.get("verification_score")
+        return -math.inf if v is None or not math.isfinite(v) else v
+
     rows = []
     for t in thresholds:
         rows.append({
             "threshold": t,
-            "over_10mm_passed": sum((r.get("verification_score") or -1) >= t for r in far),
-            "under_1mm_flagged": sum((r.get("verification_score") or -1) < t for r in near),
+            "over_10mm_passed": sum(score(r) >= t for r in far),
+            "under_1mm_flagged": sum(score(r) < t for r in near),
             "over_10mm": len(far),
             "under_1mm": len(near),
         })  # fmt: skip
