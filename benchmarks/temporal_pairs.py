@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shlex
 import subprocess
 import sys
@@ -43,7 +42,7 @@ if str(HERE.parent) not in sys.path:  # a fresh clone runs without `pip install 
     sys.path.append(str(HERE.parent))
 
 import _record as run_record
-from pipeline import distribution
+from pipeline import distribution, status_counts
 
 from mvreg.files.atomic import write_json_atomic, write_text_atomic
 
@@ -163,8 +162,7 @@ def variant_row(name: str, options: list[str], records: list[dict], wall_s: floa
     """One variant's row from ``mvreg.evaluate``'s per-view records."""
     coarse = [r for r in records if r["stage"] == "coarse" and r["counted"]]
     fine = [r for r in records if r["stage"] == "fine" and r["counted"]]
-    far = [r for r in fine if not r["mtre_3d_mm"] <= 10]
-    near = [r for r in fine if r["mtre_3d_mm"] < 1]
+    told = status_counts(fine)  # views over 10 mm reported ok, views under 1 mm flagged
     return {
         "variant": name,
         "options": options,
@@ -173,8 +171,8 @@ def variant_row(name: str, options: list[str], records: list[dict], wall_s: floa
         "coarse": distribution([r["mtre_3d_mm"] for r in coarse]),
         "fine": distribution([r["mtre_3d_mm"] for r in fine]),
         "flagged": sum(r["status"] != "ok" for r in fine),
-        "over_10mm_ok": sum(r["status"] == "ok" for r in far),
-        "under_1mm_flagged": sum(r["status"] != "ok" for r in near),
+        "over_10mm_ok": told["over_10mm_ok"],
+        "under_1mm_flagged": told["under_1mm_flagged"],
         "wall_per_pair_s": fine[0]["wall_per_pair_s"] if fine else None,
         "command_wall_s": wall_s,
         "sweep": threshold_sweep(fine),
@@ -241,7 +239,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"[temporal_pairs] {name}: {' '.join(shlex.quote(c) for c in cmd)}", flush=True)
         t0 = time.perf_counter()
         try:
-            proc = subprocess.run(cmd, timeout=None if math.isinf(left) else left, env=dict(os.environ))
+            proc = subprocess.run(cmd, timeout=None if math.isinf(left) else left)
             status = "ok" if proc.returncode == 0 else f"exit {proc.returncode}"
         except subprocess.TimeoutExpired:
             status = "cut off (budget)"
