@@ -46,8 +46,8 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "restarts; rig: global's stages at the paper's learning rates, joint through the views' known "
         "relation, retrying the pairs that end at a low similarity (measured best from a regressor's "
         "estimates on a fixed rig); temporal: global's stages, retrying the pairs with a view below the "
-        "verification threshold (mncc 0.82) and flagging those still below it (measured best on temporal "
-        "pairs)",
+        "verification threshold (mncc 0.82) and flagging those still below it (what auto gives temporal "
+        "pairs; docs/results.md)",
     )
     g.add_argument(
         "--set", dest="register_set", action="append", default=[], metavar="PATH=VALUE",

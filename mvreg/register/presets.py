@@ -29,8 +29,8 @@ from .config import (
 #: translation grid (``retries.grid``, its 4 best maxima refined): on the chest CT 0.10 mm, 100 % under 1 mm,
 #: 0 % over 10 mm. The default for such views. ``temporal``: ``global``'s stages with up to two retries of the
 #: pairs that end below a verification threshold, and the views still below it flagged: on 100 views of the chest
-#: CT's temporal pairs (H100, 256²) ``global``'s stages put 85 % under 1 mm against the paper's 0 %, and the
-#: threshold flagged every view left over 10 mm (docs/results.md). The default for temporal views.
+#: CT's temporal pairs (H100, 256²) ``global``'s stages put 85 % under 1 mm against the paper's 0 %, and every
+#: view they left over 10 mm scored below the threshold (docs/results.md). The default for temporal views.
 _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` share
     levels=levels(4, 2, 1),
     optimizer=Optimizer(lr_rot=1.75e-3, lr_trans=1.75, schedule="step"),
@@ -67,8 +67,8 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
         # the paper's 0 %. A pair with a view below the verification threshold runs again, its global search
         # widened (this local stage's final similarity is the verification score: mncc at full resolution, the
-        # bone contrast fitted), and a view still below it is a warning: mncc 0.82 flagged every view left over 10 mm there
-        # (at 256² and at 128²). max_move is off: an estimate far off must move far to be corrected, and the
+        # bone contrast fitted), and a view still below it is a warning: every view left over 10 mm there scored
+        # below mncc 0.82 (global's at 256², temporal's at 128²). max_move is off: an estimate far off must move far to be corrected, and the
         # check flagged nearly every such view (docs/results.md).
         local=_ROBUST_LOCAL,
         global_search=_GLOBAL,
