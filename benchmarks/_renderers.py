@@ -1,7 +1,8 @@
 """The workload and the renderers that benchmarks/drr_speed.py times side by side: the volume (DiffDRR's bundled
 chest CT, a CT of the user's, or a synthetic one of its shape), distinct poses, warp_drr's adapters (``DRR`` and
-``project()``), DiffDRR 0.6.1's, and the sanity check that both render the same rays to float32 precision.
-Timing, tables and JSON are drr_speed.py's."""
+``project()``), DiffDRR 0.6.1's, ASTRA Toolbox's forward projector (``AstraRenderer``, CUDA only), the sanity check
+that warp_drr and DiffDRR render the same rays to float32 precision, and ASTRA's image agreement with warp_drr's
+Siddon. Timing, tables and JSON are drr_speed.py's."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ if str(HERE) not in sys.path:
 if str(HERE.parent) not in sys.path:  # a fresh clone runs without `pip install -e .`
     sys.path.append(str(HERE.parent))
 
+import _astra_geometry as astra_geometry
 import _measure as measure
 import _record as run_record
 import numpy as np
@@ -296,8 +298,136 @@ class DiffDRRRenderer:
         return self.drr(self._rigid(pose), **self.kwargs)
 
 
+def astra_status(device=None) -> tuple[bool, str]:
+    """(usable, version or the reason it is not): ``import astra`` works, ``astra.use_cuda()`` is true and, when
+    ``device`` is given, it is a CUDA device (ASTRA's FP3D_CUDA runs on the GPU only)."""
+    ok, detail = _astra_import()
+    if device is not None and device.type != "cuda":
+        return False, f"ASTRA's FP3D_CUDA needs a CUDA device (--device {device.type})" + ("" if ok else f"; {detail}")
+    return ok, detail
+
+
+def _astra_import() -> tuple[bool, str]:
+    try:
+        import astra
+    except Exception as exc:  # noqa: BLE001 - any import failure means "no ASTRA rows"
+        if isinstance(exc, ModuleNotFoundError) and exc.name == "astra":
+            return False, "astra-toolbox is not installed"
+        return False, f"astra-toolbox fails to import ({type(exc).__name__}: {exc})"
+    version = getattr(astra, "__version__", None) or run_record.package_versions(["astra-toolbox"])["astra-toolbox"]
+    version = version or "unknown"
+    try:
+        cuda = bool(astra.use_cuda())
+    except Exception as exc:  # noqa: BLE001
+        return False, f"astra {version}: astra.use_cuda() failed ({type(exc).__name__}: {exc})"
+    if not cuda:
+        return False, f"astra {version} is installed but astra.use_cuda() is false (no CUDA build or no GPU)"
+    return True, str(version)
+
+
+class AstraViews:
+    """One batch of views made for ASTRA: its projector (``cone_vec`` geometry of the batch's poses), the output
+    projection buffer ``(rows, views, cols)`` on the GPU and its ``GPULink``. Deleting it frees the projector."""
+
+    def __init__(self, astra, projector_id: int, proj: torch.Tensor, link, vectors: np.ndarray):
+        self._astra = astra
+        self.projector_id = projector_id
+        self.proj = proj
+        self.link = link
+        self.vectors = vectors
+        self.shape = (vectors.shape[0], 4, 4)  # as a (B, 4, 4) pose batch reads
+
+    def __del__(self):
+        try:
+            self._astra.projector3d.delete(self.projector_id)
+        except Exception:  # noqa: BLE001 - interpreter shutdown, or already gone
+            pass
+
+
+class AstraRenderer:
+    """ASTRA Toolbox's cone-beam GPU forward projector (``FP3D_CUDA`` through ``astra.experimental.direct_FP3D``,
+    projector ``cuda3d``, geometry ``cone_vec``) on the rays warp_drr traces: a peer row beside warp_drr's Siddon,
+    forward only (ASTRA has no gradient to a pose).
+
+    ASTRA's projector is its own: ray-driven, one sample per volume slice along the ray's dominant axis, bilinear
+    within the slice (its texture unit's interpolation), times the ray length per slice — an interpolating
+    line integral, not Siddon's exact one; images agree by correlation, not to float32 round-off (the sanity check
+    prints both).
+
+    Geometry (benchmarks/_astra_geometry.py, tested on the CPU): the volume stays on the GPU, the very ``(X, Y, Z)``
+    float32 tensor warp_drr renders, linked as ASTRA's ``(slices, rows, cols)`` array —
+    ``GPULink(ptr, Z, Y, X, Z * 4)`` — so ASTRA ``x`` = our axis 2, ``y`` = axis 1, ``z`` = axis 0, no transpose
+    copy. The volume geometry is given in **millimetres**: ``create_vol_geom(Y, Z, X, -Z sz/2, Z sz/2, -Y sy/2,
+    Y sy/2, -X sx/2, X sx/2)`` (rows, cols, slices, then min/max x, y, z; ``sx, sy, sz`` the voxel spacing along our
+    axes 0, 1, 2), centred on the volume centre; the ``cone_vec`` rows (source, detector centre, column step, row
+    step) are ``DRR.rays(T)``'s source and pixel grid mapped into that frame through the inverse affine. ASTRA's
+    projection is then the line integral in volume units x mm, as warp_drr's. This needs an affine without shear
+    (orthogonal columns; flips and anisotropic spacing are fine), which every workload here has.
+
+    The output is ASTRA's ``(rows, views, cols)`` buffer; ``render`` returns it as ``(B, 1, H, W)`` (a permuted view,
+    no copy). Building a batch (rays on the CPU in float64, the ``cone_vec`` rows, ASTRA's projector) happens in
+    ``pose``, outside the timed call. Memory: ASTRA copies the volume into a CUDA texture array on every call and
+    allocates it outside torch's allocator, so torch's peak counter misses about one volume's bytes.
+    """
+
+    name = "astra"
+    require_cuda = True  # tests drive the adapter on the CPU with a stand-in astra module
+
+    def __init__(self, wl: Workload, device, size, spacing, sdd, method: str = "siddon"):
+        if method != "siddon":
+            raise ValueError("the ASTRA row is ASTRA's forward projector compared with warp_drr's Siddon only")
+        if device.type != "cuda" and self.require_cuda:
+            raise RuntimeError(f"ASTRA's FP3D_CUDA needs a CUDA device, not {device}")
+        import astra
+        import astra.experimental  # noqa: F401 - direct_FP3D lives there
+        import warp_drr
+
+        self._astra = astra
+        self.device = device
+        if device.type == "cuda":
+            astra.set_gpu_index(device.index if device.index is not None else torch.cuda.current_device())
+        self.volume = wl.density.to(device=device, dtype=torch.float32).contiguous()
+        self.frame = astra_geometry.astra_frame(wl.affine, tuple(self.volume.shape), "mm")
+        self.vol_geom = astra.create_vol_geom(*self.frame.vol_geom_args)
+        x, y, z = self.frame.link_dims
+        self.vol_link = astra.data3d.GPULink(self.volume.data_ptr(), x, y, z, x * 4)
+        self.detector = warp_drr.Detector(size, size, sdd, spacing, spacing)
+        # warp_drr's own rays, made on the CPU in float64 by a DRR that only serves DRR.rays (a 1-voxel volume)
+        self._rays = warp_drr.DRR(
+            torch.zeros(1, 1, 1), torch.as_tensor(wl.affine, dtype=torch.float64), self.detector, check=False
+        )
+
+    def vectors(self, E: np.ndarray) -> np.ndarray:
+        """The ``cone_vec`` rows ``(B, 12)`` of DiffDRR poses ``E`` (the rays warp_drr traces for them)."""
+        T = torch.as_tensor(warp_poses(E), dtype=torch.float64)
+        rows = []
+        for b in range(T.shape[0]):  # one pose at a time: the (H, W, 3) float64 targets of 1536² are 57 MB
+            sources, targets = self._rays.rays(T[b : b + 1])
+            rows.append(astra_geometry.cone_vec_rows(sources.reshape(1, 3).numpy(), targets.numpy(), self.frame))
+        return np.concatenate(rows)
+
+    def pose(self, E: np.ndarray) -> AstraViews:
+        astra = self._astra
+        vectors = self.vectors(E)
+        H, W = self.detector.height, self.detector.width
+        proj_geom = astra.create_proj_geom("cone_vec", H, W, vectors)
+        projector_id = astra.create_projector("cuda3d", proj_geom, self.vol_geom)
+        # zeros, not empty: were ASTRA to fail without raising, the image would be 0, which the sanity check flags
+        proj = torch.zeros((H, len(vectors), W), dtype=torch.float32, device=self.device)
+        link = astra.data3d.GPULink(proj.data_ptr(), W, len(vectors), H, W * 4)
+        return AstraViews(astra, projector_id, proj, link, vectors)
+
+    def render(self, views: AstraViews) -> torch.Tensor:
+        self._astra.experimental.direct_FP3D(views.projector_id, self.vol_link, views.link)
+        return astra_geometry.image_from_projection(views.proj)
+
+
 def render_calls(renderer, pose: torch.Tensor):
-    """The two timed callables: forward without grad, forward + backward to the (B, 4, 4) pose."""
+    """The two timed callables: forward without grad, forward + backward to the (B, 4, 4) pose (ASTRA: forward
+    only, ``pose`` being its ``AstraViews``)."""
+
+    if isinstance(renderer, AstraRenderer):
+        return {"forward": lambda: renderer.render(pose)}
 
     def forward():
         with torch.no_grad():
@@ -382,3 +512,81 @@ def sanity_check(wl: Workload, args, device, methods) -> list[dict]:
         results.append(res)
         measure.free_memory(device)
     return results
+
+
+# --------------------------------------------------------------------------------------------------------------
+# ASTRA's image against warp_drr's Siddon: agreement by correlation and after a fitted scale
+# --------------------------------------------------------------------------------------------------------------
+
+# ASTRA interpolates (a sample per slice, bilinear in it) where Siddon is exact: the images agree by correlation
+# (seen: >= 0.9999 on the chest CT), and, both being line integrals in mm, to a fitted scale near 1.
+ASTRA_MIN_CORRELATION = 0.999
+ASTRA_MAX_SCALE_ERROR = 0.02
+
+
+def image_agreement(ref: torch.Tensor, img: torch.Tensor) -> dict:
+    """How far ``img`` is from ``ref`` (same shape ``(B, 1, H, W)``): Pearson correlation over all pixels (and the
+    worst view's), the least-squares scale ``s`` with ``s * img ~ ref``, relative L2 ``||ref - img|| / ||ref||`` as is
+    and after the scale, and ``max |ref - img| / max |ref|``."""
+    a, b = ref.double().reshape(ref.shape[0], -1), img.double().reshape(img.shape[0], -1)
+
+    def corr(x, y):
+        x, y = x - x.mean(), y - y.mean()
+        return float((x * y).sum() / (x.norm() * y.norm()).clamp_min(1e-30))
+
+    scale = float((a * b).sum() / (b * b).sum().clamp_min(1e-30))
+    norm = a.norm().clamp_min(1e-30)
+    return {
+        "correlation": corr(a.ravel(), b.ravel()),
+        "min_view_correlation": min(corr(a[i], b[i]) for i in range(a.shape[0])),
+        "scale": scale,
+        "rel_l2": float((a - b).norm() / norm),
+        "rel_l2_scaled": float((a - scale * b).norm() / norm),
+        "max_abs_rel": float((a - b).abs().max() / a.abs().max().clamp_min(1e-30)),
+    }
+
+
+def astra_sanity_check(wl: Workload, args, device) -> dict:
+    """ASTRA's image of 2 poses at the sanity size beside warp_drr's Siddon (``check=True``): their agreement, the
+    means, and which flip or transpose of ASTRA's image matches best (a convention error would show there)."""
+    size = args.sanity_size or min(min(args.sizes), 256)
+    spacing = args.fov / size
+    E = diffdrr_poses(2, args.sdr, args.seed, args.jitter_deg, args.jitter_mm)
+    res = {"renderer": "astra", "method": "siddon", "size": size, "batch": 2}
+    try:
+        w = WarpRenderer(wl, device, size, spacing, args.sdd, "siddon", torch.float32, args.samples_per_voxel, check=True)
+        with torch.no_grad():
+            a = w.render(w.pose(E)).double().cpu()
+        del w
+        r = AstraRenderer(wl, device, size, spacing, args.sdd)
+        views = r.pose(E)
+        b = r.render(views).double().cpu()
+        del views, r
+    except Exception as exc:
+        if args.fail_on_error:
+            raise
+        res.update(status="error", message=f"{type(exc).__name__}: {exc}"[:500])
+        return res
+    flips = {
+        "none": b,
+        "cols reversed": b.flip(-1),
+        "rows reversed": b.flip(-2),
+        "both reversed": b.flip(-1, -2),
+        "transposed": b.transpose(-1, -2),
+    }
+    corrs = {k: image_agreement(a, v)["correlation"] for k, v in flips.items()}
+    agree = image_agreement(a, b)
+    res.update(
+        status="ok",
+        shape=list(b.shape),
+        **agree,
+        warp_mean=float(a.mean()),
+        astra_mean=float(b.mean()),
+        best_alignment=max(corrs, key=corrs.get),
+        alignment_correlation=corrs,
+        min_correlation=ASTRA_MIN_CORRELATION,
+        max_scale_error=ASTRA_MAX_SCALE_ERROR,
+        passed=agree["correlation"] >= ASTRA_MIN_CORRELATION and abs(agree["scale"] - 1) <= ASTRA_MAX_SCALE_ERROR,
+    )
+    measure.free_memory(device)
+    return res

@@ -4,14 +4,19 @@ For every (method, detector size, batch) it times, on one device:
   * warp_drr forward under ``torch.no_grad`` and forward + backward to the pose (loss = image mean, gradient
     w.r.t. a ``(B, 4, 4)`` pose tensor with ``requires_grad``);
   * the same for DiffDRR 0.6.1 when it is importable, with the same rays, the same volume values and the same
-    poses, and the ratio DiffDRR / warp_drr per row.
+    poses, and the ratio DiffDRR / warp_drr per row;
+  * on CUDA, ASTRA Toolbox's cone-beam forward projector (FP3D_CUDA, cone_vec geometry) on the same rays where
+    astra-toolbox is installed with CUDA: a forward-only peer of warp_drr's Siddon (its own interpolating
+    projector), with the ratio ASTRA / warp_drr.
 Before timing it renders one configuration with both and prints their relative difference, so the two provably
-render the same geometry. See benchmarks/README.md for the methodology and the JSON fields.
+render the same geometry (ASTRA: correlation and the fitted scale). See benchmarks/README.md for the methodology
+and the JSON fields.
 
 Examples:
     python benchmarks/drr_speed.py --device cpu                 # CPU defaults: 128², batch 1 (a few minutes)
     python benchmarks/drr_speed.py --device cuda --json runs/drr_speed_cuda.json
     python benchmarks/drr_speed.py --device cuda --methods siddon --sizes 256 --batches 8
+    python benchmarks/drr_speed.py --device cuda --renderers warp_drr,astra --methods siddon
 """
 
 from __future__ import annotations
@@ -35,9 +40,12 @@ import _record as run_record
 import torch
 from _renderers import (
     MU_WATER,
+    AstraRenderer,
     DiffDRRRenderer,
     ProjectRenderer,
     WarpRenderer,
+    astra_sanity_check,
+    astra_status,
     diffdrr_poses,
     diffdrr_status,
     load_workload,
@@ -49,7 +57,12 @@ from _renderers import (
 SCHEMA = "drr_speed/1"
 METHODS = ("siddon", "trilinear")
 MODES = ("forward", "forward+backward")
-RENDERERS = ("warp_drr", "warp_drr.project", "warp_drr.project+check", "diffdrr")
+RENDERERS = ("warp_drr", "warp_drr.project", "warp_drr.project+check", "diffdrr", "astra")
+# Without --renderers: these, and astra where `import astra` works, astra.use_cuda() is true and the device is CUDA.
+DEFAULT_RENDERERS = ("warp_drr", "warp_drr.project", "warp_drr.project+check", "diffdrr")
+ASTRA_METHOD = "siddon"  # ASTRA's row is its forward projector beside warp_drr's Siddon
+ASTRA_ONLY_SIDDON = "ASTRA's forward projector is compared with warp_drr's Siddon only (--methods siddon)"
+ASTRA_NO_BACKWARD = "ASTRA's FP3D_CUDA is a forward projector: no gradient to the pose"
 
 # Defaults per device. The CPU row the issue targets is 128², batch 1; DiffDRR takes ~2-3 s per call there on two
 # cores, so the CPU defaults stop at that one configuration (a few minutes with both methods and both renderers).
@@ -143,6 +156,8 @@ def run_config(renderer, E, mode, args, device, base: dict, read_ms: float | Non
             measure.sync(device)
             del out
         row.update(pm.as_dict())
+        if renderer.name == "astra" and device.type == "cuda":
+            row["peak_exact"] = False  # ASTRA's texture copy of the volume is allocated outside torch's allocator
         if read_ms is not None:
             batch = pose.shape[0]
             row["floor_ms"] = batch * read_ms
@@ -235,9 +250,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--renderers",
         type=_csv(str),
-        default=list(RENDERERS),
+        default=None,
         help="comma list of warp_drr (the DRR module), warp_drr.project (project() on explicit rays, "
-        "check=False), warp_drr.project+check (project() with check=True), diffdrr (default: all four)",
+        "check=False), warp_drr.project+check (project() with check=True), diffdrr, astra (ASTRA Toolbox's "
+        "FP3D_CUDA forward projector, --device cuda, Siddon rows, forward only) (default: the first four, and "
+        "astra where astra-toolbox imports with CUDA on a CUDA device)",
     )
     p.add_argument(
         "--dtypes",
@@ -344,7 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="detector size of the sanity check (default: smallest size, at most 256)",
     )
-    p.add_argument("--no-sanity", action="store_true", help="skip the warp_drr vs DiffDRR image comparison")
+    p.add_argument(
+        "--no-sanity", action="store_true", help="skip the warp_drr vs DiffDRR (and vs ASTRA) image comparisons"
+    )
     p.add_argument("--json", default=None, help="output JSON (default: runs/drr_speed_<device>.json)")
     p.add_argument(
         "--fail-on-error", action="store_true", help="raise on a non-OOM failure instead of recording it"
@@ -354,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _finish_args(args):
     device = measure.resolve_device(args.device)
+    if args.renderers is None:
+        args.renderers = list(DEFAULT_RENDERERS) + (["astra"] if astra_status(device)[0] else [])
     d = DEFAULTS[device.type]
     args.sizes = args.sizes or _csv(int)(d["sizes"])
     args.batches = args.batches or _csv(int)(d["batches"])
@@ -377,7 +398,7 @@ def _finish_args(args):
     return device
 
 
-def _print_context(device, gpu, machine, versions, git, wl, args, status) -> None:
+def _print_context(device, gpu, machine, versions, git, wl, args, status, astra=(False, None)) -> None:
     """What the run measures on what: device, machine, versions, workload, and why rows will be missing."""
     (have_warp, warp_ver), (have_dd, dd_ver) = status
     print(f"drr_speed: device {device}" + (f" ({gpu['name']})" if gpu else ""))
@@ -405,6 +426,17 @@ def _print_context(device, gpu, machine, versions, git, wl, args, status) -> Non
         print(f"  DiffDRR rows skipped: {reason}; pip install -e .[bench] brings DiffDRR 0.6.1 and its needs")
     elif "diffdrr" in args.renderers and not str(dd_ver).startswith("0.6.1"):
         print(f"  warning: DiffDRR {dd_ver} is not the 0.6.1 this benchmark was written against")
+    have_astra, astra_detail = astra
+    if "astra" in args.renderers and not have_astra:
+        hint = "; pip install -e .[astra] brings astra-toolbox (its CUDA build)" if "not installed" in astra_detail else ""
+        print(f"  ASTRA rows skipped: {astra_detail}{hint}")
+    elif "astra" in args.renderers:
+        print(
+            f"  ASTRA {astra_detail}: FP3D_CUDA forward projector on warp_drr's Siddon rays (its own interpolating "
+            "projector), forward rows only"
+        )
+        if ASTRA_METHOD not in args.methods:
+            print(f"  note: {ASTRA_ONLY_SIDDON}: no ASTRA timings in this run")
     if args.repeats < 5:
         print(f"  note: {args.repeats} repeats (< 5): the spread is not meaningful")
 
@@ -426,17 +458,22 @@ def _print_sanity(sanity: list[dict]) -> None:
 
 
 def _renderer_list(args, have_warp: bool, have_dd: bool) -> list[tuple[str, str]]:
-    """(renderer, storage dtype) pairs to time, in table order; DiffDRR stores float32 only."""
+    """(renderer, storage dtype) pairs to time, in table order; DiffDRR and ASTRA store float32 only. ASTRA is
+    listed whenever asked for: where it cannot run its rows are recorded as skipped, with the reason."""
     out = []
     for name in ("warp_drr", "warp_drr.project", "warp_drr.project+check"):
         if name in args.renderers and have_warp:
             out += [(name, dt) for dt in args.dtypes]
     if "diffdrr" in args.renderers and have_dd:
         out.append(("diffdrr", "float32"))
+    if "astra" in args.renderers:
+        out.append(("astra", "float32"))
     return out
 
 
 def _make_renderer(name, wl, device, size, spacing, method, dtype, args):
+    if name == "astra":
+        return AstraRenderer(wl, device, size, spacing, args.sdd, method)
     if name.startswith("warp_drr"):
         extra = {} if name == "warp_drr" else {"project_check": name.endswith("+check")}
         cls = WarpRenderer if name == "warp_drr" else ProjectRenderer
@@ -444,9 +481,22 @@ def _make_renderer(name, wl, device, size, spacing, method, dtype, args):
     return DiffDRRRenderer(wl, device, size, spacing, args.sdd, method, args.diffdrr_n_points)
 
 
-def _grid_rows(args, wl, device, renderers, bandwidth) -> list[dict]:
+def _astra_skip(method: str, mode: str, unavailable: str | None) -> tuple[str, str] | None:
+    """(status, reason) of an ASTRA row that is not timed, else None."""
+    if unavailable:
+        return "skipped", unavailable
+    if method != ASTRA_METHOD:
+        return "skipped", ASTRA_ONLY_SIDDON
+    if mode != "forward":
+        return "not supported", ASTRA_NO_BACKWARD
+    return None
+
+
+def _grid_rows(args, wl, device, renderers, bandwidth, astra_unavailable: str | None = None) -> list[dict]:
     """Every (method, size, renderer, batch, mode) row, a renderer built once per (method, size, dtype); build
-    failures, OOM and DiffDRR rows that would not fit the CPU's memory recorded as rows, not raised."""
+    failures, OOM and DiffDRR rows that would not fit the CPU's memory recorded as rows, not raised. ASTRA rows it
+    cannot time (``astra_unavailable``: why ASTRA cannot run; trilinear; forward + backward) are recorded with
+    their reason."""
     rows: list[dict] = []
     shape = tuple(wl.density.shape)
     mem_avail = measure.mem_available_bytes()
@@ -475,8 +525,10 @@ def _grid_rows(args, wl, device, renderers, bandwidth) -> list[dict]:
                 }
                 renderer = None
                 build_error = None
+                timed = name != "astra" or any(_astra_skip(method, m, astra_unavailable) is None for m in args.modes)
                 try:
-                    renderer = _make_renderer(name, wl, device, size, spacing, method, dtype, args)
+                    if timed:
+                        renderer = _make_renderer(name, wl, device, size, spacing, method, dtype, args)
                 except Exception as exc:
                     if args.fail_on_error and not measure.is_oom(exc):
                         raise
@@ -485,7 +537,10 @@ def _grid_rows(args, wl, device, renderers, bandwidth) -> list[dict]:
                     E = diffdrr_poses(batch, args.sdr, args.seed, args.jitter_deg, args.jitter_mm)
                     for mode in args.modes:
                         b = dict(base, batch=batch, rays=batch * size * size)
-                        if build_error:
+                        skip = _astra_skip(method, mode, astra_unavailable) if name == "astra" else None
+                        if skip:
+                            row = new_row(b, mode, *skip)
+                        elif build_error:
                             row = new_row(b, mode, build_error[0], build_error[1])
                         elif (
                             name == "diffdrr"
@@ -532,6 +587,9 @@ def _workload_record(wl, args) -> dict:
             "warp_drr": "Detector(size, size, sdd, fov/size, fov/size), pose T_world_from_cam = E @ REORIENT_AP @ "
             "diag(-1, -1, 1, 1)",
             "jitter": {"deg": args.jitter_deg, "mm": args.jitter_mm, "seed": args.seed},
+            "astra": "cone_vec rows (source, detector centre, column and row steps) of warp_drr's rays "
+            "(DRR.rays of the warp_drr pose) in ASTRA's volume frame in mm: the (X, Y, Z) volume linked as ASTRA's "
+            "(slices, rows, cols) array, create_vol_geom(Y, Z, X, -Z*s2/2, Z*s2/2, -Y*s1/2, Y*s1/2, -X*s0/2, X*s0/2)",
         },
     }
 
@@ -545,14 +603,16 @@ def main(argv=None) -> dict:
     t_start = time.perf_counter()
 
     (have_warp, warp_ver), (have_dd, dd_ver) = status = (warp_status(), diffdrr_status())
+    have_astra, astra_detail = astra = astra_status(device)
     wl = load_workload(args)
     machine = run_record.machine_info()
     gpu = run_record.gpu_info(device)
     versions = run_record.package_versions(["torch", "warp-lang", "numpy", "nibabel", "torchio", "diffdrr"])
     versions["warp_drr"] = warp_ver if have_warp else None
     versions["diffdrr_module"] = dd_ver if have_dd else None
+    versions["astra"] = astra_detail if have_astra else None
     git = run_record.git_info()
-    _print_context(device, gpu, machine, versions, git, wl, args, status)
+    _print_context(device, gpu, machine, versions, git, wl, args, status, astra)
 
     bandwidth = None
     if args.floor == "on" or (args.floor == "auto" and device.type == "cuda"):
@@ -565,10 +625,16 @@ def main(argv=None) -> dict:
     if "warp_drr" in args.renderers and have_warp and "diffdrr" in args.renderers and have_dd and not args.no_sanity:
         sanity = sanity_check(wl, args, device, args.methods)
         _print_sanity(sanity)
+    astra_sanity = None
+    if "astra" in args.renderers and have_astra and have_warp and ASTRA_METHOD in args.methods and not args.no_sanity:
+        astra_sanity = astra_sanity_check(wl, args, device)
+        print(_astra_sanity_line(astra_sanity))
 
-    rows = _grid_rows(args, wl, device, _renderer_list(args, have_warp, have_dd), bandwidth)
+    renderers = _renderer_list(args, have_warp, have_dd)
+    rows = _grid_rows(args, wl, device, renderers, bandwidth, None if have_astra else astra_detail)
     comparisons = _pair(rows)
-    table = _table(comparisons, device, floor=bandwidth is not None)
+    table = _table(comparisons, device, floor=bandwidth is not None, astra="astra" in args.renderers,
+                   astra_sanity=astra_sanity)
     print()
     print(table)
     result = {
@@ -586,7 +652,9 @@ def main(argv=None) -> dict:
         "bandwidth": bandwidth,
         "diffdrr": {"available": have_dd, "detail": dd_ver},
         "warp_drr": {"available": have_warp, "detail": warp_ver},
+        "astra": {"available": have_astra, "detail": astra_detail, "requested": "astra" in args.renderers},
         "sanity": sanity,
+        "astra_sanity": astra_sanity,
         "rows": rows,
         "comparisons": comparisons,
         "table": table,
@@ -616,10 +684,11 @@ def _print_progress(row):
 
 
 def _pair(rows: list[dict]) -> list[dict]:
-    """One entry per warp_drr row, module or project() (or per DiffDRR row when warp_drr did not run): both results
-    and the ratios; a project() row also carries its time over the module's on the same rays."""
+    """One entry per warp_drr row, module or project() (or per DiffDRR or ASTRA row when warp_drr did not run): the
+    results and the ratios; a project() row also carries its time over the module's on the same rays."""
     key = lambda r: (r["method"], r["size"], r["batch"], r["mode"])
     dd = {key(r): r for r in rows if r["renderer"] == "diffdrr"}
+    ast = {key(r): r for r in rows if r["renderer"] == "astra"}
     module = {}
     for r in rows:  # the first module row of each key (its default variant) is what project() rows compare to
         if r["renderer"] == "warp_drr":
@@ -630,19 +699,23 @@ def _pair(rows: list[dict]) -> list[dict]:
     for w in warp:
         d = dd.get(key(w))
         seen.add(key(w))
-        c = _compare(w, d)
+        c = _compare(w, d, ast.get(key(w)))
         m = module.get(key(w) + (w["dtype"],)) if w["renderer"] != "warp_drr" else None
         ok = m is not None and m["status"] == "ok" and c["warp_median_ms"]
         c["vs_module"] = c["warp_median_ms"] / m["median_ms"] if ok else None
         out.append(c)
     for k, d in dd.items():
         if k not in seen:
-            out.append(_compare(None, d))
+            out.append(_compare(None, d, ast.get(k)))
+            seen.add(k)
+    for k, a in ast.items():
+        if k not in seen:
+            out.append(_compare(None, None, a))
     return out
 
 
-def _compare(w, d) -> dict:
-    ref = w or d
+def _compare(w, d, a=None) -> dict:
+    ref = w or d or a
     c = {k: ref[k] for k in ("method", "size", "batch", "mode")}
     c["renderer"] = w["renderer"] if w else None
     c["vs_module"] = None
@@ -662,10 +735,34 @@ def _compare(w, d) -> dict:
     c["speedup"] = c["diffdrr_median_ms"] / c["warp_median_ms"] if both else None
     pw, pd = c["warp_peak_bytes"], c["diffdrr_peak_bytes"]
     c["memory_ratio"] = pd / pw if (pw and pd) else None
+    # ASTRA beside the warp_drr row: its forward projector on the same rays (Siddon rows; fwd+bwd "not supported")
+    c["astra_status"] = a["status"] if a else "not run"
+    c["astra_message"] = a.get("message") if a else None
+    ok = a is not None and a["status"] == "ok"
+    for f in ("median_ms", "min_ms", "max_ms", "peak_bytes"):
+        c[f"astra_{f}"] = a.get(f) if ok else None
+    c["astra_ratio"] = c["astra_median_ms"] / c["warp_median_ms"] if (c["astra_median_ms"] and c["warp_median_ms"]) else None
     return c
 
 
-def _table(comparisons: list[dict], device, floor: bool) -> str:
+def _astra_sanity_line(s: dict) -> str:
+    if s["status"] != "ok":
+        return f"  sanity astra: {s['status']}: {s.get('message')}"
+    verdict = "OK" if s["passed"] else "MISMATCH"
+    line = (
+        f"  sanity astra {s['size']}² x{s['batch']} poses: ASTRA FP3D_CUDA vs warp_drr Siddon correlation "
+        f"{s['correlation']:.6f} (worst view {s['min_view_correlation']:.6f}), fitted scale {s['scale']:.4f}, relative "
+        f"L2 {s['rel_l2']:.2e} ({s['rel_l2_scaled']:.2e} after the scale) (needs correlation >= "
+        f"{s['min_correlation']:g}, |scale - 1| <= {s['max_scale_error']:g}) {verdict}"
+    )
+    if s["best_alignment"] != "none":
+        line += f"; best match with ASTRA's image {s['best_alignment']} ({s['alignment_correlation'][s['best_alignment']]:.6f})"
+    return line
+
+
+def _table(comparisons: list[dict], device, floor: bool, astra: bool = False, astra_sanity: dict | None = None) -> str:
+    """The printed table; ``astra``: with ASTRA's columns (and, given ``astra_sanity``, its image agreement
+    under the table)."""
     gpu = device.type == "cuda"
     headers = ["method", "entry", "size", "batch", "mode", "dtype", "warp_drr median [min-max]", "peak", "/DRR"]
     if floor:
@@ -673,6 +770,8 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
     if gpu:
         headers += ["pipelined", "host"]
     headers += ["DiffDRR median [min-max]", "peak", "DiffDRR/warp time", "mem"]
+    if astra:
+        headers += ["ASTRA FP3D median [min-max]", "ASTRA/warp time"]
 
     def cell(c, tag):
         st = c[f"{tag}_status"]
@@ -710,8 +809,22 @@ def _table(comparisons: list[dict], device, floor: bool) -> str:
             f"{c['speedup']:.1f}x" if c["speedup"] else "-",
             f"{c['memory_ratio']:.1f}x" if c["memory_ratio"] else "-",
         ]
+        if astra:
+            r += [cell(c, "astra"), f"{c['astra_ratio']:.2f}x" if c["astra_ratio"] else "-"]
         body.append(r)
-    return run_record.format_table(headers, body, align="llrrll" + "r" * (len(headers) - 6))
+    table = run_record.format_table(headers, body, align="llrrll" + "r" * (len(headers) - 6))
+    if astra:
+        notes = [
+            "ASTRA: its own FP3D_CUDA cone-beam forward projector (one bilinear sample per slice, interpolating) "
+            "on warp_drr's Siddon rays; timed on Siddon rows, forward only (forward + backward: not supported, "
+            "no pose gradient); ASTRA/warp time > 1 means ASTRA is slower."
+        ]
+        skipped = {c["astra_message"] for c in comparisons if c["astra_status"] == "skipped" and c["astra_message"]}
+        notes += [f"ASTRA skipped: {m}" for m in sorted(skipped)]
+        if astra_sanity is not None:
+            notes.append(_astra_sanity_line(astra_sanity).strip())
+        table += "\n" + "\n".join(notes)
+    return table
 
 
 if __name__ == "__main__":
