@@ -16,7 +16,7 @@ missing-CUDA-driver line (for command lines run on the CPU).
 from . import interop, io, pose, settings
 from .attenuation import MU_WATER_70KEV, beer_lambert, hu_to_diffdrr_density, hu_to_mu
 from .camera import Detector
-from .functional import METHODS, project
+from .functional import APPROXIMATE_METHODS, METHODS, project
 from .drr import DRR
 from ._runtime import init_warp
 
@@ -25,6 +25,7 @@ __version__ = "0.1.0"
 __all__ = [
     "project",
     "METHODS",
+    "APPROXIMATE_METHODS",
     "Detector",
     "DRR",
     "hu_to_mu",

@@ -21,14 +21,14 @@ from ._runtime import (
     launch,
     segments_struct,
     vec3i,
+    volume_arg,
     volume_struct,
     wp_arg,
     wp_arg_or_none,
 )
+from ._textures import choose_layout
 from .camera import camera_points
 from .settings import Settings
-
-
 
 
 @dataclass(frozen=True)
@@ -165,15 +165,21 @@ def _volume_grad_to_storage(grad: torch.Tensor, volume: torch.Tensor) -> torch.T
     return out
 
 
-def _segment_args(volume, inv_affine, src_rows, tgt_rows, plan: RayPlan) -> list:
+def _volume_read(tuning: Settings, volume, inv_affine, method: str, want_vol: bool):
+    """``(the kernels' Volume, its layout)`` for a forward: a texture or the array (_textures.choose_layout),
+    kept on ``ctx`` so the backward reads what the forward read."""
+    layout = choose_layout(tuning, volume, want_vol, linear=method == "trilinear_texture")
+    return volume_arg(volume, inv_affine, layout)
+
+
+def _segment_args(vol_arg, src_rows, tgt_rows, plan: RayPlan) -> list:
     """The leading kernel arguments of the project kernels: volume, rays, samples_per_voxel."""
-    rays = segments_struct(src_rows, tgt_rows, plan)
-    return [volume_struct(volume, inv_affine), rays, plan.samples_per_voxel]
+    return [vol_arg, segments_struct(src_rows, tgt_rows, plan), plan.samples_per_voxel]
 
 
-def _image_args(volume, inv_affine, poses, intrinsics, plan) -> list:
+def _image_args(vol_arg, poses, intrinsics, plan) -> list:
     """The leading kernel arguments of the render kernels: volume, camera, samples_per_voxel."""
-    return [volume_struct(volume, inv_affine), camera_struct(poses, intrinsics, plan), plan.samples_per_voxel]
+    return [vol_arg, camera_struct(poses, intrinsics, plan), plan.samples_per_voxel]
 
 
 class ProjectFunction(torch.autograd.Function):
@@ -192,7 +198,8 @@ class ProjectFunction(torch.autograd.Function):
         want_vol = ctx.needs_input_grad[0]
         jacobian = _use_jacobian(tuning, grad_enabled, want_vol, want_rays, plan.num_rays, 6, dtype)
         out = torch.empty(plan.num_rays, device=device, dtype=dtype)
-        inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
+        vol_arg, layout = _volume_read(tuning, volume, inv_affine, plan.method, want_vol)
+        inputs = _segment_args(vol_arg, src_rows, tgt_rows, plan)
         order = None
         if _wants_order(tuning, device, plan.num_rays):
             order = locality_order(volume, inv_affine, src_rows, tgt_rows, plan, tuning)
@@ -203,11 +210,12 @@ class ProjectFunction(torch.autograd.Function):
             inputs.append(wp_arg(jac))
         inputs += [plan.grid_h, plan.grid_w, _fast_axis(tuning, volume), wp_arg_or_none(order)]
         name = "project_forward_jacobian" if jacobian else "project_forward"
-        launch(kernels(plan.method, dtype, volume)[name], plan.num_rays, inputs, device, tuning)
+        launch(kernels(plan.method, dtype, volume, layout)[name], plan.num_rays, inputs, device, tuning)
         if jacobian:
             ctx.save_for_backward(jac)
         else:
             ctx.save_for_backward(volume, inv_affine, src_rows, tgt_rows, order)
+            ctx.vol_arg, ctx.layout = vol_arg, layout
         ctx.plan, ctx.jacobian, ctx.tuning = plan, jacobian, tuning
         return out
 
@@ -231,10 +239,10 @@ class ProjectFunction(torch.autograd.Function):
         if want_vol:
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(plan.num_rays, volume, dtype, want_src or want_tgt, want_vol)
-        inputs = _segment_args(volume, inv_affine, src_rows, tgt_rows, plan)
+        inputs = _segment_args(ctx.vol_arg, src_rows, tgt_rows, plan)
         inputs += [wp_arg(grad_out), *grad_args, plan.grid_h, plan.grid_w, _fast_axis(ctx.tuning, volume),
                    wp_arg_or_none(order)]
-        kernel = kernels(plan.method, dtype, volume)["project_backward"]
+        kernel = kernels(plan.method, dtype, volume, ctx.layout)["project_backward"]
         launch(kernel, plan.num_rays, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_volume = _volume_grad_to_storage(grads["vol"], volume) if want_vol else None
         d_src = _sum_rows(grads["src"], plan.src_rep, plan.src_count) if want_src else None
@@ -273,19 +281,21 @@ class RenderFunction(torch.autograd.Function):
         jacobian = _use_jacobian(tuning, grad_enabled, want_vol, want_pose, num, 12, dtype)
         out = torch.empty(num, device=device, dtype=dtype)
         tile = _pixel_tile(tuning, device)
-        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan) + [None, wp_arg(out)]
+        vol_arg, layout = _volume_read(tuning, volume, inv_affine, plan.method, want_vol)
+        inputs = _image_args(vol_arg, poses, intrinsics, plan) + [None, wp_arg(out)]
         jac = None
         if jacobian:
             jac = torch.empty((num, 12), device=device, dtype=dtype)
             inputs.append(wp_arg(jac))
         inputs += [_fast_axis(tuning, volume), tile]
         name = "render_forward_jacobian" if jacobian else "render_forward"
-        kernel = kernels(plan.method, dtype, volume)[name]
+        kernel = kernels(plan.method, dtype, volume, layout)[name]
         launch(kernel, _image_threads(batch, plan, tile), inputs, device, tuning)
         if jacobian:
             ctx.save_for_backward(jac)
         else:
             ctx.save_for_backward(volume, inv_affine, poses, intrinsics)
+            ctx.vol_arg, ctx.layout = vol_arg, layout
         ctx.plan, ctx.jacobian, ctx.batch, ctx.tuning = plan, jacobian, batch, tuning
         return out
 
@@ -307,9 +317,9 @@ class RenderFunction(torch.autograd.Function):
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
         tile = _pixel_tile(ctx.tuning, volume.device)
-        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        inputs = _image_args(ctx.vol_arg, poses, intrinsics, plan)
         inputs += [wp_arg(grad_out), *grad_args, _fast_axis(ctx.tuning, volume), tile]
-        kernel = kernels(plan.method, dtype, volume)["render_backward"]
+        kernel = kernels(plan.method, dtype, volume, ctx.layout)["render_backward"]
         threads = _image_threads(batch, plan, tile)
         launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_pose = _pose_grad(grads, poses, intrinsics, plan) if want_pose else None
@@ -347,12 +357,14 @@ class LabelRenderFunction(torch.autograd.Function):
         out = torch.zeros(num * channels, device=device, dtype=dtype)  # the kernel accumulates into it
         tuning = settings.current()
         tile = _pixel_tile(tuning, device)
-        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        vol_arg, layout = _volume_read(tuning, volume, inv_affine, plan.method, ctx.needs_input_grad[0])
+        inputs = _image_args(vol_arg, poses, intrinsics, plan)
         inputs += [None, wp_arg(chan_of), channels, wp_arg(out), _fast_axis(tuning, volume), tile]
-        kernel = kernels(plan.method, dtype, volume)["render_labels_forward"]
+        kernel = kernels(plan.method, dtype, volume, layout)["render_labels_forward"]
         launch(kernel, _image_threads(poses.shape[0], plan, tile), inputs, device, tuning)
         ctx.save_for_backward(volume, inv_affine, poses, intrinsics, chan_of)
         ctx.plan, ctx.channels, ctx.tuning = plan, channels, tuning
+        ctx.vol_arg, ctx.layout = vol_arg, layout
         return out
 
     @staticmethod
@@ -370,10 +382,10 @@ class LabelRenderFunction(torch.autograd.Function):
             alert_nondeterministic_volume_grad(volume.device)
         grads, grad_args = _grad_buffers(num, volume, dtype, want_pose, want_vol)
         tile = _pixel_tile(ctx.tuning, volume.device)
-        inputs = _image_args(volume, inv_affine, poses, intrinsics, plan)
+        inputs = _image_args(ctx.vol_arg, poses, intrinsics, plan)
         inputs += [wp_arg(chan_of), ctx.channels, wp_arg(grad_out), *grad_args]
         inputs += [_fast_axis(ctx.tuning, volume), tile]
-        kernel = kernels(plan.method, dtype, volume)["render_labels_backward"]
+        kernel = kernels(plan.method, dtype, volume, ctx.layout)["render_labels_backward"]
         threads = _image_threads(batch, plan, tile)
         launch(kernel, threads, inputs, volume.device, ctx.tuning, threads_ok=not want_vol)
         d_pose = None

@@ -23,6 +23,7 @@ import warp as wp
 from . import settings
 from ._kernels import get_kernels
 from ._kernels.structs import make_camera, make_segments, make_volume
+from ._textures import texture_entry
 from .settings import Settings
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
@@ -196,24 +197,27 @@ _observers_lock = threading.Lock()
 
 
 @contextlib.contextmanager
-def launches_seen():
+def launches_seen(layouts: bool = False):
     """Yields a list that collects the names of the kernels launched inside the block (``"render_forward"``,
-    ``"project_backward"``, ...), in order, from any thread: which path ran, for tests and benchmarks."""
-    seen: list[str] = []
+    ``"project_backward"``, ...), in order, from any thread: which path ran, for tests and benchmarks.
+    ``layouts=True``: ``(name, layout)`` pairs, the layout the kernel read the volume from (``"array"``,
+    ``"texture"``, ``"texture_linear"``)."""
+    seen: list = []
     with _observers_lock:
-        _observers.append(seen)
+        _observers.append((seen, layouts))
     try:
         yield seen
     finally:
         with _observers_lock:
-            _observers[:] = [o for o in _observers if o is not seen]
+            _observers[:] = [o for o in _observers if o[0] is not seen]
 
 
 def _notify(kernel) -> None:
     name = kernel.key.rsplit("__", 1)[-1]  # Warp's key of a kernel made in a factory ends in "__<name>"
+    layout = _KERNEL_LAYOUTS.get(kernel, "array")
     with _observers_lock:
-        for seen in _observers:
-            seen.append(name)
+        for seen, with_layout in _observers:
+            seen.append((name, layout) if with_layout else name)
 
 
 def launch(kernel, num: int, inputs: list, device: torch.device, tuning: Settings, *,
@@ -357,6 +361,37 @@ def volume_struct(volume: torch.Tensor, inv_affine: torch.Tensor):
     return inst
 
 
+def volume_arg(volume: torch.Tensor, inv_affine: torch.Tensor, layout: str):
+    """``(the kernels' Volume, the layout it reads)`` for a launch that asked for ``layout`` (_textures.
+    choose_layout): a texture's struct where one is had; the array's where none can be made now (inside a CUDA
+    graph capture before any texture of this volume was made, or the device refused one), except for
+    ``"texture_linear"``, whose hardware filter nothing else gives (it raises)."""
+    if layout == "array":
+        return volume_struct(volume, inv_affine), "array"
+    entry = texture_entry(volume, linear=layout == "texture_linear")
+    if entry is None:
+        if layout == "texture_linear":
+            raise RuntimeError("method 'trilinear_texture' needs a texture of the volume, and none can be made now "
+                               "(inside a CUDA graph capture, or the device refused it): render once before a "
+                               "capture, or use method 'trilinear'")
+        return volume_struct(volume, inv_affine), "array"
+    key = (inv_affine.data_ptr(), inv_affine.shape, inv_affine.stride(), inv_affine.dtype, layout)
+    # the entry is this tensor's at this version (texture_entry checked): its storage is the one described here
+    inst = entry.structs.get(key)
+    if inst is None:
+        inst = make_volume(_WP_SCALAR[inv_affine.dtype], _WP_STORAGE[volume.dtype], layout)()
+        inst.tex = entry.texture  # the struct keeps the texture alive for as long as a launch holds it
+        inst.shape = wp.vec3i(*volume.shape)
+        inst.strides = wp.vec3i(*volume.stride())
+        span = 1 + sum((n - 1) * st for n, st in zip(volume.shape, volume.stride()))
+        inst.__ctype__().data = _descriptor(volume.as_strided((span,), (1,)))
+        inst.__ctype__().index_from_world = _descriptor(inv_affine)
+        if len(entry.structs) >= 16:
+            entry.structs.clear()
+        entry.structs[key] = inst
+    return inst, layout
+
+
 def camera_struct(poses: torch.Tensor, intrinsics: torch.Tensor, plan):
     """The kernels' ``Camera``: poses ``(B, 4, 4)``, intrinsics ``(1 | B, 4)`` and the plan's image size and sdd."""
     key = ("camera", poses.data_ptr(), poses.shape, poses.stride(), poses.dtype, poses.device,
@@ -389,5 +424,14 @@ def segments_struct(src_rows: torch.Tensor, tgt_rows: torch.Tensor, plan):
     return inst
 
 
-def kernels(method: str, dtype: torch.dtype, volume: torch.Tensor) -> dict:
-    return get_kernels(method, _WP_SCALAR[dtype], _WP_STORAGE[volume.dtype])
+def kernels(method: str, dtype: torch.dtype, volume: torch.Tensor, layout: str = "array") -> dict:
+    """The kernels of ``method`` (``"trilinear_texture"`` is trilinear's march with the hardware filter) for
+    rays of ``dtype`` through ``volume`` read from ``layout``."""
+    traversal = "trilinear" if method == "trilinear_texture" else method
+    found = get_kernels(traversal, _WP_SCALAR[dtype], _WP_STORAGE[volume.dtype], layout)
+    if layout != "array" and next(iter(found.values())) not in _KERNEL_LAYOUTS:
+        _KERNEL_LAYOUTS.update(dict.fromkeys(found.values(), layout))
+    return found
+
+
+_KERNEL_LAYOUTS: dict = {}  # the texture layouts' kernels -> their layout (launches_seen(layouts=True))

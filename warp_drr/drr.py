@@ -6,7 +6,7 @@ from torch import nn
 from . import _checks
 from ._autograd import ImagePlan, LabelRenderFunction, RenderFunction
 from .camera import Detector, camera_points
-from .functional import METHODS, affine_inverse
+from .functional import affine_inverse, check_method
 
 __all__ = ["DRR"]
 
@@ -32,7 +32,8 @@ class DRR(nn.Module):
         volume: ``(X, Y, Z)`` attenuation (float16/32/64; any units, e.g. mm⁻¹ from ``hu_to_mu``).
         affine: ``(4, 4)`` voxel -> world matrix, mm (see docs/conventions.md for the voxel-centre rule).
         detector: the ``Detector`` (pixels, spacing, sdd, principal point).
-        method: ``"siddon"`` (exact) or ``"trilinear"``.
+        method: ``"siddon"`` (exact) or ``"trilinear"``; ``"trilinear_texture"``: trilinear by the GPU's
+            texture filter (approximate; see ``warp_drr.project``).
         samples_per_voxel: trilinear sampling density along each ray (samples per voxel of index-space path),
             finite, in ``(0, 1024]``.
         check: validate each call's poses (finite, proper rigid) — one host synchronisation per call on CUDA.
@@ -71,10 +72,8 @@ class DRR(nn.Module):
         super().__init__()
         if not isinstance(detector, Detector):
             raise TypeError(f"detector must be a warp_drr.Detector, got {type(detector).__name__}")
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.detector = detector
-        self.method = method
+        self.method = check_method(method)
         self.samples_per_voxel = _checks.check_samples_per_voxel(samples_per_voxel)
         self.check = check
         affine = _checks.check_affine(affine)

@@ -8,8 +8,18 @@ from . import _checks
 from ._autograd import ProjectFunction, RayPlan
 
 METHODS = ("siddon", "trilinear")
+#: Approximate methods, not exact to rounding: ``"trilinear_texture"`` is trilinear's march with each sample
+#: interpolated by the GPU's texture hardware (its weights quantized to 1/256; docs/warp_drr.md, "Volume reads").
+APPROXIMATE_METHODS = ("trilinear_texture",)
 
-__all__ = ["project", "METHODS"]
+__all__ = ["project", "METHODS", "APPROXIMATE_METHODS", "check_method"]
+
+
+def check_method(method) -> str:
+    """``method`` if it is one of ``METHODS`` or ``APPROXIMATE_METHODS``; else a ValueError naming them."""
+    if method not in METHODS + APPROXIMATE_METHODS:
+        raise ValueError(f"method must be one of {METHODS + APPROXIMATE_METHODS}, got {method!r}")
+    return method
 
 
 def _broadcast_plan(points: torch.Tensor, shape: torch.Size) -> tuple[torch.Tensor, int, int]:
@@ -109,7 +119,9 @@ def project(
         affine: ``(4, 4)`` voxel -> world matrix (mm); any invertible affine. Not differentiated.
         sources, targets: ``(..., 3)`` world points (mm), float32 or float64, broadcast against each other.
         method: ``"siddon"`` (exact for the piecewise-constant voxel volume) or ``"trilinear"`` (midpoint rule
-            over the trilinearly interpolated volume, on each ray's own in-volume range).
+            over the trilinearly interpolated volume, on each ray's own in-volume range); or
+            ``"trilinear_texture"``: trilinear's samples interpolated by the texture hardware (approximate,
+            faster; float32/float16 volumes, no volume gradient; see docs/warp_drr.md, "Volume reads").
         samples_per_voxel: trilinear only: samples per voxel length of index-space path, finite, in
             ``(0, 1024]``.
         check: validate values too (NaN/Inf in any input, singular affine). The volume's values are scanned once
@@ -128,8 +140,7 @@ def project(
 
     Volumes are limited to fewer than 2³¹ voxels and storage elements (32-bit offsets in the kernels).
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    check_method(method)
     samples_per_voxel = _checks.check_samples_per_voxel(samples_per_voxel)
     volume = _checks.check_volume(volume)
     _checks.check_sample_count(samples_per_voxel, tuple(volume.shape))

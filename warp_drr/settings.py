@@ -25,6 +25,7 @@ __all__ = ["Settings", "current", "override"]
 
 POSE_BACKWARDS = ("auto", "traverse")
 RAY_ORDERS = ("cpu", "always", "never")
+VOLUME_READS = ("auto", "texture", "array")
 MAX_CUDA_BLOCK_DIM = 1024  # threads per block on every CUDA GPU
 
 
@@ -46,6 +47,13 @@ class Settings:
         jacobian_max_bytes: ``"auto"`` stores the Jacobian only while it takes at most this many bytes.
         order_rays: ``project()`` sorts its rays by where they pass through the volume (cache reuse) on
             ``"cpu"`` only, ``"always"`` or ``"never"``; launches of under 2048 rays are never sorted.
+        volume_reads: where kernels read the volume from. ``"auto"`` (today the same as ``"array"``: texel
+            reads were slower on the GPU measured) and ``"array"``: the tensor itself. ``"texture"``: a copy
+            of the volume in a 3D texture (``wp.Texture3D``: made at the first render of a volume tensor, held
+            while the tensor lives, one more copy of its bytes on the device) when the volume's gradient is
+            not wanted and its dtype is float32 or float16 (else the tensor); on the CPU Warp samples it in
+            software (slow, for tests). Texels are read exactly (nearest filtering): images and gradients are
+            the same on every path (docs/warp_drr.md, "Volume reads").
         quiet_warp: keep Warp's informational lines for the renderer's own initialisation and module loads out
             of the output (Warp's log level is raised only around them; a level the caller chose is kept).
             ``False``: Warp's lines for the renderer's kernels too.
@@ -57,6 +65,7 @@ class Settings:
     pose_backward: str = "auto"
     jacobian_max_bytes: int = 2 << 30
     order_rays: str = "cpu"
+    volume_reads: str = "auto"
     quiet_warp: bool = True
 
     def __post_init__(self):
@@ -72,6 +81,7 @@ class Settings:
                 raise ValueError(f"warp_drr.settings: {name} must be >= 0, got {getattr(self, name)}")
         _check_choice("pose_backward", self.pose_backward, POSE_BACKWARDS)
         _check_choice("order_rays", self.order_rays, RAY_ORDERS)
+        _check_choice("volume_reads", self.volume_reads, VOLUME_READS)
 
     def replace(self, **knobs) -> Settings:
         """A copy with ``knobs`` changed; an unknown knob is a ``TypeError`` naming it and the known ones."""

@@ -52,12 +52,12 @@ from .segments import make_segment_funcs
 from .structs import make_camera, make_segments, make_volume
 
 
-def make_kernels(traversals, scalar, storage) -> dict:
-    """Every kernel of one method (its ``traversals``) for compute dtype ``scalar`` and volume dtype
-    ``storage``, by name: the project, render and labelled-render families, sharing one set of segment
-    functions, structs and geometry."""
+def make_kernels(traversals, scalar, storage, layout="array") -> dict:
+    """Every kernel of one method (its ``traversals``) for compute dtype ``scalar``, volume dtype ``storage`` and
+    volume ``layout`` (structs.make_volume), by name: the project, render and labelled-render families, sharing
+    one set of segment functions, structs and geometry."""
     geo = make_geometry(scalar)
-    Volume = make_volume(scalar, storage)
+    Volume = make_volume(scalar, storage, layout)
     Camera = make_camera(scalar)
     Segments = make_segments(scalar)
     seg = make_segment_funcs(traversals, geo, Volume, scalar)

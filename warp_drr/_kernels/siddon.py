@@ -22,20 +22,22 @@ import typing
 import warp as wp
 
 from .geometry import make_geometry
-from .structs import make_volume
+from .structs import make_volume, make_voxel_reader
 
 
-def make_siddon(scalar, storage):
+def make_siddon(scalar, storage, layout="array"):
     """Siddon traversals ``(value, with_grads, labelled_value, labelled_grads)`` for compute dtype ``scalar`` and
     volume storage ``storage``.
 
     All have the signature shared by every method (see rays.py):
     ``(volume, s, d, samples_per_voxel, vol_grad, vol_weight, want_vol, chan_of, chan_w, base, stride)
     -> (S, dS/ds, dS/dt)``, ``volume`` a structs.Volume; ``samples_per_voxel`` is unused here, and the last four
-    only by the labelled variants.
+    only by the labelled variants. ``layout``: how voxels are read (structs.make_volume); Siddon reads exact
+    voxel values under every layout.
     """
     geo = make_geometry(scalar)
-    Volume = make_volume(scalar, storage)
+    Volume = make_volume(scalar, storage, layout)
+    voxel = make_voxel_reader(scalar, storage, layout)["voxel"]
     vec3 = geo["vec3"]
     tiny = geo["tiny"]
     clip_to_box = geo["clip_to_box"]
@@ -77,11 +79,11 @@ def make_siddon(scalar, storage):
             Labelled: ``chan_of[i, j, k]`` is voxel (i, j, k)'s channel (-1: none); ``chan_w[base + c * stride]`` is
             channel c's output (forward: vol_weight * segment * V is added) or upstream gradient (backward).
 
-            ``volume.data`` is the volume's storage as a flat array read at ``i*strides[0] + j*strides[1] +
-            k*strides[2]``; the loop keeps that offset up to date instead of recomputing it, and keeps each axis in
-            its own scalars (dynamically indexed local vectors would live in slow local memory on CUDA).
+            Voxels are read with ``voxel`` (structs.make_voxel_reader); for the array layout at the storage
+            offset ``i*strides[0] + j*strides[1] + k*strides[2]``, which the loop keeps up to date instead of
+            recomputing it (a texture reads by index and ignores it). Each axis lives in its own scalars
+            (dynamically indexed local vectors would live in slow local memory on CUDA).
             """
-            vol = volume.data
             shape = volume.shape
             strides = volume.strides
             size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
@@ -123,7 +125,7 @@ def make_siddon(scalar, storage):
             off_y = step_dir[1] * strides[1]
             off_z = step_dir[2] * strides[2]
 
-            value = scalar(vol[offset])
+            value = voxel(volume, offset, ix, iy, iz)
             chan = int(-1)
             wc = scalar(1.0)
             if wp.static(labelled):
@@ -202,7 +204,7 @@ def make_siddon(scalar, storage):
                 chan_after = int(-1)
                 wc_after = scalar(1.0)
                 if inside:
-                    after = scalar(vol[offset])
+                    after = voxel(volume, offset, ix, iy, iz)
                     if wp.static(labelled):
                         chan_after = chan_of[ix, iy, iz]
                         if wp.static(with_grads):

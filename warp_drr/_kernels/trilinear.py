@@ -24,14 +24,22 @@ import typing
 import warp as wp
 
 from .geometry import make_geometry
-from .structs import make_volume
+from .structs import make_volume, make_voxel_reader
 
 
-def make_trilinear(scalar, storage):
+def make_trilinear(scalar, storage, layout="array"):
     """Trilinear marches ``(value, with_grads, labelled_value, labelled_grads)`` with the traversal signature
-    shared by every method (rays.py)."""
+    shared by every method (rays.py). ``layout`` (structs.make_volume): ``"array"`` and ``"texture"`` read the
+    eight corners of each sample and interpolate in code (exact); ``"texture_linear"`` takes each sample's value
+    from the texture's hardware filter (one fetch; its interpolation weights are quantized to 1/256, so values
+    differ from the exact interpolant by up to ~1/512 of the local voxel contrast) and, where gradients are
+    wanted, the gradient of the exact interpolant from the corners. Labelled marches are always exact."""
     geo = make_geometry(scalar)
-    Volume = make_volume(scalar, storage)
+    Volume = make_volume(scalar, storage, layout)
+    reader = make_voxel_reader(scalar, storage, layout)
+    voxel = reader["voxel"]
+    sample = reader["sample"]
+    hardware = layout == "texture_linear"
     vec3 = geo["vec3"]
     clip_to_box = geo["clip_to_box"]
     plane_param_grads = geo["plane_param_grads"]
@@ -86,7 +94,6 @@ def make_trilinear(scalar, storage):
 
             Labelled (see siddon.py for ``chan_of``, ``chan_w``): forward adds vol_weight * h * w_corner * V_corner
             to each corner's channel; backward reads g_chan * V at the corners."""
-            vol = volume.data
             shape = volume.shape
             strides = volume.strides
             size = vec3(scalar(shape[0]), scalar(shape[1]), scalar(shape[2]))
@@ -111,6 +118,9 @@ def make_trilinear(scalar, storage):
                 u = (scalar(m) + half) * inv_count
                 a = a_s + (scalar(m) + half) * h
                 c = c0 + scalar(m) * dc
+                if wp.static(hardware and not labelled and not with_grads):
+                    total += sample(volume, c)  # one filtered fetch: no corners, no weights
+                    continue
                 i0, i1, fx, sx = cell(c[0], shape[0])
                 j0, j1, fy, sy = cell(c[1], shape[1])
                 k0, k1, fz, sz = cell(c[2], shape[2])
@@ -118,14 +128,14 @@ def make_trilinear(scalar, storage):
                 ox = (i1 - i0) * strides[0]
                 oy = (j1 - j0) * strides[1]
                 oz = (k1 - k0) * strides[2]
-                v000 = scalar(vol[base])
-                v100 = scalar(vol[base + ox])
-                v010 = scalar(vol[base + oy])
-                v110 = scalar(vol[base + ox + oy])
-                v001 = scalar(vol[base + oz])
-                v101 = scalar(vol[base + ox + oz])
-                v011 = scalar(vol[base + oy + oz])
-                v111 = scalar(vol[base + ox + oy + oz])
+                v000 = voxel(volume, base, i0, j0, k0)
+                v100 = voxel(volume, base + ox, i1, j0, k0)
+                v010 = voxel(volume, base + oy, i0, j1, k0)
+                v110 = voxel(volume, base + ox + oy, i1, j1, k0)
+                v001 = voxel(volume, base + oz, i0, j0, k1)
+                v101 = voxel(volume, base + ox + oz, i1, j0, k1)
+                v011 = voxel(volume, base + oy + oz, i0, j1, k1)
+                v111 = voxel(volume, base + ox + oy + oz, i1, j1, k1)
                 one = scalar(1.0)
                 if wp.static(labelled and with_grads):
                     w000 = corner(chan_of, chan_w, chan_base, stride, i0, j0, k0)
@@ -164,7 +174,10 @@ def make_trilinear(scalar, storage):
                 v11 = v011 + fx * (v111 - v011)
                 v0 = v00 + fy * (v10 - v00)
                 v1 = v01 + fy * (v11 - v01)
-                total += v0 + fz * (v1 - v0)
+                if wp.static(hardware and not labelled):
+                    total += sample(volume, c)  # the value the forward gives; the gradient below is exact
+                else:
+                    total += v0 + fz * (v1 - v0)
                 if wp.static(with_grads):
                     dfx = (one - fy) * (one - fz) * (v100 - v000) + fy * (one - fz) * (v110 - v010)
                     dfx += (one - fy) * fz * (v101 - v001) + fy * fz * (v111 - v011)
