@@ -36,7 +36,8 @@ class Settings:
     Attributes:
         adaptive_lanes: map a launch's consecutive threads (lanes) along the image axis best aligned with the
             volume's fastest memory axis; ``False``: always along image rows.
-        cuda_block_dim: threads per CUDA block, 1 .. 1024 (CPU launches ignore it).
+        cuda_block_dim: threads per CUDA block, 1 .. 1024 (CPU launches ignore it); 128 measured faster than 256
+            for batches of 8 on an H200 (Siddon 256² B8 forward + pose backward 2.58 ms against 3.00).
         cuda_pixel_tile: pixels per side of a CUDA thread block's tile: ``0`` maps threads to image rows,
             ``8`` or ``16`` (any ``> 0``) to square tiles of pixels (images padded to whole tiles). CPU
             launches use rows.
@@ -60,7 +61,7 @@ class Settings:
     """
 
     adaptive_lanes: bool = True
-    cuda_block_dim: int = 256
+    cuda_block_dim: int = 128
     cuda_pixel_tile: int = 0
     pose_backward: str = "auto"
     jacobian_max_bytes: int = 2 << 30

@@ -15,7 +15,7 @@ def test_defaults_are_the_documented_ones():
     s = warp_drr.settings.current()
     assert s == Settings()
     assert (s.pose_backward, s.jacobian_max_bytes) == ("auto", 2 << 30)
-    assert (s.cuda_pixel_tile, s.cuda_block_dim) == (0, 256)
+    assert (s.cuda_pixel_tile, s.cuda_block_dim) == (0, 128)
     assert (s.adaptive_lanes, s.order_rays, s.quiet_warp) == (True, "cpu", True)
 
 

@@ -149,15 +149,17 @@ def make_siddon(scalar, storage, layout="array"):
 
             a = a_enter
             max_steps = shape[0] + shape[1] + shape[2] + 3
+            step_x, step_y, step_z = step_dir[0], step_dir[1], step_dir[2]
             for _step in range(max_steps):
-                axis = int(0)
-                a_next = nxa
-                if nya < a_next:
-                    axis = 1
-                    a_next = nya
-                if nza < a_next:
-                    axis = 2
-                    a_next = nza
+                # The next crossing: x unless y is strictly nearer, z if strictly nearer than both. Chosen and
+                # applied with selects, not branches: the lanes of a warp cross different axes at different
+                # steps, and a three-way branch would run each lane's step up to three times over.
+                is_y = nya < nxa
+                a_next = wp.where(is_y, nya, nxa)
+                is_z = nza < a_next
+                a_next = wp.where(is_z, nza, a_next)
+                is_y = is_y and not is_z
+                is_x = not (is_y or is_z)
                 if a_next >= a_exit:
                     # Last segment ends at the exit boundary: last voxel before, outside (0) after.
                     seg = a_exit - a
@@ -184,22 +186,15 @@ def make_siddon(scalar, storage, layout="array"):
                             wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg * wc)
                         else:
                             wp.atomic_add(vol_grad, ix, iy, iz, vol_weight * seg)
-                inside = bool(True)
-                if axis == 0:
-                    ix += step_dir[0]
-                    offset += off_x
-                    nxa += dxa
-                    inside = ix >= 0 and ix < shape[0]
-                elif axis == 1:
-                    iy += step_dir[1]
-                    offset += off_y
-                    nya += dya
-                    inside = iy >= 0 and iy < shape[1]
-                else:
-                    iz += step_dir[2]
-                    offset += off_z
-                    nza += dza
-                    inside = iz >= 0 and iz < shape[2]
+                zero = scalar(0.0)
+                ix += wp.where(is_x, step_x, 0)
+                iy += wp.where(is_y, step_y, 0)
+                iz += wp.where(is_z, step_z, 0)
+                offset += wp.where(is_x, off_x, wp.where(is_y, off_y, off_z))
+                nxa += wp.where(is_x, dxa, zero)  # + 0 leaves the other axes' crossings bit for bit
+                nya += wp.where(is_y, dya, zero)
+                nza += wp.where(is_z, dza, zero)
+                inside = ix >= 0 and ix < shape[0] and iy >= 0 and iy < shape[1] and iz >= 0 and iz < shape[2]
                 after = scalar(0.0)
                 chan_after = int(-1)
                 wc_after = scalar(1.0)
@@ -212,15 +207,14 @@ def make_siddon(scalar, storage, layout="array"):
                             after = after * wc_after
                 if wp.static(with_grads):
                     jump = value - after
-                    if axis == 0:
-                        cx_s += jump * (a_next - scalar(1.0))
-                        cx_t -= jump * a_next
-                    elif axis == 1:
-                        cy_s += jump * (a_next - scalar(1.0))
-                        cy_t -= jump * a_next
-                    else:
-                        cz_s += jump * (a_next - scalar(1.0))
-                        cz_t -= jump * a_next
+                    j_s = jump * (a_next - scalar(1.0))
+                    j_t = jump * a_next
+                    cx_s += wp.where(is_x, j_s, zero)
+                    cx_t -= wp.where(is_x, j_t, zero)
+                    cy_s += wp.where(is_y, j_s, zero)
+                    cy_t -= wp.where(is_y, j_t, zero)
+                    cz_s += wp.where(is_z, j_s, zero)
+                    cz_t -= wp.where(is_z, j_t, zero)
                 if not inside:
                     # Left through a face a rounding error away from a_exit: that crossing was the exit.
                     break
