@@ -339,6 +339,8 @@ def test_astra_on_the_gpu_matches_warp_drr_and_the_transcription():
     """On a GPU with astra-toolbox: the real FP3D_CUDA (GPULink, cone_vec, as the benchmark's adapter calls it)
     against the numpy transcription above and warp_drr's trilinear, in mm."""
     astra = pytest.importorskip("astra")
+    import astra.experimental  # noqa: F401 - a submodule `import astra` leaves out
+
     if not astra.use_cuda():
         pytest.skip("astra is installed without CUDA")
     affine = AFFINES["oblique"]
