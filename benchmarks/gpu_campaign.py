@@ -10,23 +10,61 @@ Steps, in this order (``--only`` / ``--skip`` pick them):
   drr_speed       ``benchmarks/drr_speed.py`` in chunks, the targeted rows first: Siddon and trilinear, 128² to
                   1536², batches 1, 8, 32, forward and forward + backward, float32 and float16 storage, DiffDRR
                   0.6.1 beside where it imports and fits (out of memory is recorded as OOM)
-  train_speed     ``benchmarks/train_speed.py`` at 256², 8 pairs per step, cross-view and single-view
+  train_speed     ``benchmarks/train_speed.py`` at 256², 8 samples per step, the cross-view model, the ablation
+                  and DiffPose's recipe, on the phantom and, with ``--volume``, on that CT too (``--ct``)
   register_speed  ``benchmarks/register_speed.py``: 500 iterations of a 2-view pair at 256²
   train_eval      with what is left: ``python -m mvreg.train --preset gpu --time-budget S`` cross-view and
                   single-view, then ``python -m mvreg.evaluate`` of both on simulated pairs (Tables I and II)
 
+Two more steps run only when ``--only`` names them, one model per command, for windows too short for the
+paper's comparison in one go (its Tables I and II: the cross-view model and the ablation at 400,000 DRRs each,
+DiffPose's recipe at its 800,000):
+
+  train_model     ``--model cross|single|diffpose``: ``python -m mvreg.train --preset gpu`` of that one model at
+                  its full DRR budget, on ``--volume`` / ``--landmarks`` (else the phantom), inside the budget
+                  (``--time-budget``); it resumes from ``--work``'s checkpoint when one is there, so a window
+                  that ends mid-run continues in the next command with the same ``--work``. It leaves in DIR
+                  its ``model.pt`` split into parts of at most 15 MiB and a manifest (the parts' names, sizes
+                  and sha256, and the whole file's), written part by part atomically, the manifest last
+  evaluate_models ``--parts DIR [DIR ...]`` (train_model's output folders; else the models trained in
+                  ``--work``): joins each checkpoint into ``--work``, checks every sha256 (a missing or corrupt
+                  part is an error naming it), then ``python -m mvreg.evaluate`` of the models found, on the
+                  GPU or on the CPU (``--device cpu --work-size N``: the fine registration at N²), its tables in
+                  DIR (``tables.md``, and ``summary.md``)
+
+    python benchmarks/gpu_campaign.py --only train_model --model cross --volume cxr.nii.gz \
+        --landmarks benchmarks/data/diffdrr_chest_landmarks.csv --out runs/camp_cross --budget-s 570
+    python benchmarks/gpu_campaign.py --only evaluate_models --parts runs/camp_cross runs/camp_single \
+        runs/camp_diffpose --volume cxr.nii.gz --landmarks benchmarks/data/diffdrr_chest_landmarks.csv \
+        --device cpu --work-size 128 --pairs 10 --out runs/camp_eval --budget-s 36000
+
+A training DRR is one target image (one view), as ``mvreg.train`` counts views per step: the ``gpu`` preset's
+step renders 8 pairs = 16 of them for the cross-view model and the ablation (25,000 steps = 400,000 DRRs) and 8
+single views for DiffPose's recipe (100,000 steps = 800,000 DRRs); the loss renders more (the predicted poses,
+and for the cross-view model the cross-view ones: 48, 32 and 16 renders per step). At a training rate of R
+views/s a model needs ``budget / R`` seconds of training (400,000 / R for cross and single, 800,000 / R for
+diffpose) plus its set-up, validations and checkpoints; ``train_model.json`` states its plan and, where
+``train_speed`` measured the model on the same CT in this ``--work``, that estimate.
+
 Every step runs its commands as child processes (a crash or an out-of-memory in one cannot take the others down)
 under a deadline carved from ``--budget-s``: each step has a share of the budget, a step that finishes early
-passes its time on, and ``train_eval`` takes the rest. When a step ends, ``DIR/<step>.json`` is written
+passes its time on, and the last step takes the rest. When a step ends, ``DIR/<step>.json`` is written
 atomically and its section is appended to ``DIR/summary.md``; ``DIR/campaign.json`` (the plan, the steps done,
 the targets met or not) is rewritten after every step. So a run cut off at any moment leaves everything it
-finished. DIR stays small (at most 7 files, each holding the tail of its commands' output); checkpoints, logs
-and raw benchmark JSON stay in ``--work``.
+finished; a SIGTERM to the campaign is passed on to the running command (``mvreg.train`` checkpoints on it).
+
+DIR's budget: a GPU machine may return at most 8 files from a command's output folder, each at most 16 MiB and 64
+MiB together, so DIR stays within that: the default steps write at most 7 small files (each holding the tail of
+its commands' output); train_model writes ``campaign.json``, ``summary.md``, ``train_model.json``, the manifest
+and the parts (a 45 MB ``model.pt``: 3 parts; 7 files); evaluate_models writes 4. A step that would pass the
+budget fails before writing, and ``campaign.json`` records the check. Checkpoints, logs and raw benchmark JSON
+stay in ``--work``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -47,10 +85,28 @@ if str(ROOT) not in sys.path:  # a fresh clone runs without `pip install -e .`
 from mvreg.files.atomic import write_json_atomic, write_text_atomic  # noqa: E402  (the project's atomic writers)
 
 SCHEMA = "gpu_campaign/1"
-STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")
+STEPS = ("cuda_tests", "drr_speed", "train_speed", "register_speed", "train_eval")  # the default run
+EXTRA_STEPS = ("train_model", "evaluate_models")  # one model per command: only when --only names them
+ALL_STEPS = STEPS + EXTRA_STEPS
 # Shares of the budget among the steps run (renormalised when some are left out); a step that ends early hands
 # its remainder to the next one, and the last step takes whatever is left.
-SHARES = {"cuda_tests": 0.2, "drr_speed": 0.32, "train_speed": 0.09, "register_speed": 0.07, "train_eval": 0.32}
+SHARES = {"cuda_tests": 0.2, "drr_speed": 0.32, "train_speed": 0.09, "register_speed": 0.07, "train_eval": 0.32,
+          "train_model": 1.0, "evaluate_models": 1.0}
+
+# What a GPU machine's output folder may return per command: files, bytes per file, bytes together.
+OUT_MAX_FILES = 8
+OUT_MAX_FILE_BYTES = 16 << 20
+OUT_MAX_TOTAL_BYTES = 64 << 20
+PART_BYTES = 15 << 20  # a checkpoint part, under the per-file limit
+PARTS_SCHEMA = "checkpoint_parts/1"
+
+# The paper's comparison: each model, its mvreg.train flags and its training budget in DRRs (target images).
+MODELS = {
+    "cross": {"flags": [], "drrs": 400_000, "label": "cross-view (the paper's method)"},
+    "single": {"flags": ["--single-view", "ablation"], "drrs": 400_000, "label": "ablation (cross-view term off)"},
+    "diffpose": {"flags": ["--single-view", "diffpose"], "drrs": 800_000, "label": "DiffPose's recipe"},
+}
+REHEARSAL_DRR_DIVISOR = 10_000  # a rehearsal trains each model on its budget / this (40 and 80 DRRs)
 TAIL_CHARS = 4000  # output kept per command in DIR (the full log stays in --work)
 KILL_GRACE_S = 10.0  # after SIGTERM, before SIGKILL (mvreg.train checkpoints on SIGTERM)
 
@@ -69,6 +125,7 @@ class Command:
     argv: list[str]
     cap_s: float | None = None
     env: dict[str, str] = field(default_factory=dict)
+    pid_file: Path | None = None  # where the child's pid is kept while it runs (a later command checks it)
 
 
 def _env(extra: dict[str, str]) -> dict[str, str]:
@@ -109,12 +166,20 @@ def run_command(cmd: Command, deadline: float, log_dir: Path) -> dict:
         proc = subprocess.Popen(
             cmd.argv, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=_env(cmd.env), start_new_session=True
         )
+        if cmd.pid_file is not None:
+            write_text_atomic(cmd.pid_file, f"{proc.pid}\n")
         timed_out = False
         try:
             proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             timed_out = True
             _stop(proc)
+        except BaseException:  # the campaign itself is stopped (SIGTERM, Ctrl-C): stop the child first
+            _stop(proc)
+            raise
+        finally:
+            if cmd.pid_file is not None and proc.poll() is not None:
+                cmd.pid_file.unlink(missing_ok=True)
     wall = time.monotonic() - t0
     status = "timeout" if timed_out else ("ok" if proc.returncode == 0 else "failed")
     print(f"[campaign]     -> {status} (rc {proc.returncode}, {wall:.1f} s)", flush=True)
@@ -153,6 +218,157 @@ def _load_json(path: Path):
 
 
 # ----------------------------------------------------------------------------------------------------------
+# a checkpoint in parts: split (atomic, manifest last), join (every sha256 checked), the output folder's budget
+# ----------------------------------------------------------------------------------------------------------
+
+
+class PartsError(RuntimeError):
+    """A checkpoint's parts cannot be joined: a part missing, truncated or corrupt, or a bad manifest."""
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def part_names(stem: str, count: int) -> list[str]:
+    """``cross_model.pt.part1of3``, ...: letters, digits, '.' and '_' only."""
+    return [f"{stem}.part{i + 1}of{count}" for i in range(count)]
+
+
+def manifest_name(stem: str) -> str:
+    return f"{stem}.manifest.json"
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    """``data`` to a temporary name beside ``path``, flushed to disk, then renamed: a part appears whole or not
+    at all."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def split_file(src: Path, dest: Path, stem: str, part_bytes: int = PART_BYTES, extra: dict | None = None) -> dict:
+    """Split ``src`` into ``dest/<stem>.partKofN`` (each at most ``part_bytes``) and write
+    ``dest/<stem>.manifest.json`` (the parts' names, sizes and sha256, the whole file's size and sha256, and
+    ``extra``). An earlier manifest of ``stem`` goes first and its parts next, every part is written atomically and
+    the manifest last: a manifest never describes a set that is not complete on disk. Returns the manifest."""
+    src, dest = Path(src), Path(dest)
+    if part_bytes < 1:
+        raise ValueError(f"part_bytes must be positive, got {part_bytes}")
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / manifest_name(stem)).unlink(missing_ok=True)
+    for old in dest.glob(f"{stem}.part*of*"):
+        old.unlink()
+    size = src.stat().st_size
+    count = max(1, -(-size // part_bytes))
+    whole, parts = hashlib.sha256(), []
+    with open(src, "rb") as f:
+        for name in part_names(stem, count):
+            data = f.read(part_bytes)
+            whole.update(data)
+            _write_bytes_atomic(dest / name, data)
+            parts.append({"name": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()})
+    if sum(p["bytes"] for p in parts) != size:
+        raise PartsError(f"{src} changed while it was split ({size} bytes at the start)")
+    manifest = {"schema": PARTS_SCHEMA, "file": src.name, "bytes": size, "sha256": whole.hexdigest(),
+                "part_bytes": part_bytes, "parts": parts, **(extra or {})}
+    write_json_atomic(dest / manifest_name(stem), manifest)
+    return manifest
+
+
+def read_manifest(path: Path) -> dict:
+    """A parts manifest, its fields checked (a clear error otherwise)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise PartsError(f"manifest not found: {path}") from None
+    except (OSError, ValueError) as exc:
+        raise PartsError(f"{path}: not a readable parts manifest ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("schema") != PARTS_SCHEMA or not isinstance(doc.get("parts"), list) \
+            or not doc["parts"] or not all(isinstance(p, dict) and {"name", "bytes", "sha256"} <= set(p)
+                                           for p in doc["parts"]) or "sha256" not in doc or "bytes" not in doc:
+        raise PartsError(f"{path}: not a {PARTS_SCHEMA} manifest (parts with name, bytes, sha256; the whole "
+                         "file's bytes and sha256)")
+    for part in doc["parts"]:
+        if Path(part["name"]).name != part["name"]:
+            raise PartsError(f"{path}: part name {part['name']!r} is not a plain file name")
+    return doc
+
+
+def join_parts(manifest_path: Path, dest: Path) -> dict:
+    """Join the parts a manifest lists (in its folder) into ``dest``, atomically, after checking every part's
+    size and sha256 and then the whole file's. Raises :class:`PartsError` naming the first part missing,
+    truncated or corrupt (``dest`` is then left as it was). Returns the manifest."""
+    manifest_path, dest = Path(manifest_path), Path(dest)
+    doc = read_manifest(manifest_path)
+    folder = manifest_path.parent
+    names = [p["name"] for p in doc["parts"]]
+    missing = [n for n in names if not (folder / n).is_file()]
+    if missing:
+        raise PartsError(f"part {missing[0]} is missing from {folder}" + (
+            f" (and {len(missing) - 1} more: {', '.join(missing[1:])})" if len(missing) > 1 else "")
+            + f"; {manifest_path.name} lists {len(names)} parts: {', '.join(names)}")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    whole = hashlib.sha256()
+    try:
+        with open(tmp, "wb") as out:
+            for part in doc["parts"]:
+                data = (folder / part["name"]).read_bytes()
+                if len(data) != part["bytes"]:
+                    raise PartsError(f"part {part['name']} in {folder} has {len(data)} bytes, the manifest says "
+                                     f"{part['bytes']} (truncated or corrupt)")
+                got = hashlib.sha256(data).hexdigest()
+                if got != part["sha256"]:
+                    raise PartsError(f"part {part['name']} in {folder} is corrupt: sha256 {got[:16]}..., the "
+                                     f"manifest says {part['sha256'][:16]}...")
+                whole.update(data)
+                out.write(data)
+            out.flush()
+            os.fsync(out.fileno())
+        size = tmp.stat().st_size
+        if size != doc["bytes"] or whole.hexdigest() != doc["sha256"]:
+            raise PartsError(f"the joined {doc.get('file')} ({size} bytes, sha256 {whole.hexdigest()[:16]}...) is "
+                             f"not the file the manifest describes ({doc['bytes']} bytes, {doc['sha256'][:16]}...)")
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return doc
+
+
+def out_budget(folder: Path, planned: dict[str, int] | None = None) -> dict:
+    """Whether ``folder`` (with the files ``planned``: name -> bytes, to be written or replaced) stays within what
+    a GPU machine returns from a command's output folder: :data:`OUT_MAX_FILES` files, each at most
+    :data:`OUT_MAX_FILE_BYTES`, :data:`OUT_MAX_TOTAL_BYTES` together. Every file below ``folder`` counts."""
+    folder = Path(folder)
+    files = {p.relative_to(folder).as_posix(): p.stat().st_size for p in folder.rglob("*") if p.is_file()} \
+        if folder.is_dir() else {}
+    files.update(planned or {})
+    total = sum(files.values())
+    problems = []
+    if len(files) > OUT_MAX_FILES:
+        problems.append(f"{len(files)} files, more than {OUT_MAX_FILES}: {', '.join(sorted(files))}")
+    for name, size in sorted(files.items()):
+        if size > OUT_MAX_FILE_BYTES:
+            problems.append(f"{name} has {size / 2**20:.1f} MiB, more than {OUT_MAX_FILE_BYTES >> 20} MiB")
+    if total > OUT_MAX_TOTAL_BYTES:
+        problems.append(f"{total / 2**20:.1f} MiB together, more than {OUT_MAX_TOTAL_BYTES >> 20} MiB")
+    return {"files": len(files), "bytes": total, "ok": not problems, "problems": problems,
+            "limits": {"files": OUT_MAX_FILES, "file_bytes": OUT_MAX_FILE_BYTES, "total_bytes": OUT_MAX_TOTAL_BYTES}}
+
+
+# ----------------------------------------------------------------------------------------------------------
 # the steps: each builds its commands, then reads what they wrote
 # ----------------------------------------------------------------------------------------------------------
 
@@ -171,6 +387,10 @@ class Context:
     train_rate: float | None = None  # optimisation steps/s of a cross-view run, when not measured by train_speed
     landmarks: str | None = None  # its landmarks file
     results: dict = field(default_factory=dict)  # step name -> its record (later steps read earlier ones)
+    out: Path | None = None  # the result folder (train_model writes its parts there)
+    model: str | None = None  # train_model's model: cross, single or diffpose
+    parts: list = field(default_factory=list)  # evaluate_models: train_model's output folders
+    work_size: int | None = None  # evaluate_models: mvreg.evaluate --work-size
 
     def bench(self, script: str, *args: str) -> list[str]:
         return [self.python, str(HERE / script), *args]
@@ -317,22 +537,29 @@ def step_drr_speed(ctx: Context, deadline: float) -> dict:
 
 
 def step_train_speed(ctx: Context, deadline: float) -> dict:
+    """train_speed.py on the phantom (the targets' rows) and, with ``--volume``, the same rows on that CT."""
     size = "32" if ctx.rehearsal else "256"
     extra = ["--volume-size", "32", "--steps", "2", "--warmup", "1"] if ctx.rehearsal else []
     batch = "2" if ctx.rehearsal else "8"
     # eager (today's loop) beside the CUDA graph, with bf16 autocast and channels-last where they may win
     variants = "eager" if ctx.device == "cpu" else (
         "eager,graph,graph+bf16" if ctx.quick else "eager,graph,graph+bf16,graph+cl,graph+bf16+cl")
-    out = ctx.work / "train_speed.json"
-    out.unlink(missing_ok=True)
-    argv = ctx.bench("train_speed.py", "--device", ctx.device, "--sizes", size, "--batch-size", batch,
-                     "--views", "2", "--single-view", "--variants", variants, *extra, "--json", str(out))
-    cmds = [run_command(Command("train_speed", argv), deadline, ctx.work)]
-    records = []
-    rec = _load_json(out)
-    if rec is not None:
-        records.append({"variant": "train_speed", "rows": rec.get("rows"), "table": rec.get("table"),
-                        "gpu": rec.get("gpu")})
+    runs = [("train_speed", [])]
+    if ctx.volume:
+        runs.append(("train_speed_ct", ["--ct", ctx.volume] + (["--landmarks", ctx.landmarks] if ctx.landmarks
+                                                                else [])))
+    cmds, records = [], []
+    for label, volume in runs:
+        out = ctx.work / f"{label}.json"
+        out.unlink(missing_ok=True)
+        argv = ctx.bench("train_speed.py", "--device", ctx.device, "--sizes", size, "--batch-size", batch,
+                         "--views", "2", "--single-view", "--diffpose", "--variants", variants, *extra, *volume,
+                         "--json", str(out))
+        cmds.append(run_command(Command(label, argv), deadline, ctx.work))
+        rec = _load_json(out)
+        if rec is not None:
+            records.append({"variant": label, "ct": ctx.volume if volume else None, "rows": rec.get("rows"),
+                            "table": rec.get("table"), "gpu": rec.get("gpu")})
     return {"commands": cmds, "records": records}
 
 
@@ -354,16 +581,43 @@ def step_register_speed(ctx: Context, deadline: float) -> dict:
     return {"commands": cmds, "rows": rec.get("rows"), "table": rec.get("table")}
 
 
+def _speed_records(ctx: Context) -> list[dict]:
+    """train_speed's records of this campaign, else of an earlier call with the same ``--work``: the ones on
+    ``ctx.volume`` where it has any, else the phantom's."""
+    records = ctx.results.get("train_speed", {}).get("records")
+    if records is None:  # measured by an earlier campaign call with the same --work
+        records = []
+        for label in ("train_speed", "train_speed_ct"):
+            rec = _load_json(ctx.work / f"{label}.json")
+            if rec:
+                records.append(dict(rec, variant=label, ct=(rec.get("config") or {}).get("ct")))
+    on_ct = [r for r in records if ctx.volume and r.get("ct") and Path(r["ct"]).name == Path(ctx.volume).name]
+    return on_ct or [r for r in records if not r.get("ct")]
+
+
+def measured_rate(ctx: Context, model: str, size: int) -> dict | None:
+    """The fastest row of ``model`` at ``size``² that trains as mvreg.train does by default (float32, no
+    channels-last: eager, or the CUDA graph where it captured), from :func:`_speed_records`; or None."""
+    best = None
+    for rec in _speed_records(ctx):
+        for row in rec.get("rows") or []:
+            if (row.get("model") or ("single" if row.get("loss") == "single-view" else "cross")) != model:
+                continue
+            if row.get("image_size") != size or row.get("amp") or row.get("channels_last"):
+                continue
+            if row.get("views_per_s") and (best is None or row["views_per_s"] > best["views_per_s"]):
+                best = {"views_per_s": row["views_per_s"], "variant": row.get("variant"), "ran": row.get("ran"),
+                        "volume": (row.get("volume") or {}).get("source"), "record": rec.get("variant")}
+    return best
+
+
 def _train_plan(ctx: Context, seconds: float) -> tuple[int, int]:
     """(steps, warm-up steps) that fit ``seconds`` of training at the rate train_speed measured (a paper-scale
     run is 25,000 steps = 400,000 DRRs; a shorter window trains a complete, shorter cosine schedule)."""
     if ctx.rehearsal:
         return 12, 2
     rate = None  # optimisation steps per second, from the cross-view row at 256²
-    records = ctx.results.get("train_speed", {}).get("records")
-    if records is None:  # measured by an earlier campaign call with the same --work
-        records = [dict(r, variant="train_speed") for r in [_load_json(ctx.work / "train_speed.json")] if r]
-    for rec in records or []:
+    for rec in _speed_records(ctx):
         for row in rec.get("rows") or []:
             # the runs below train as mvreg.train does by default: float32, the CUDA graph where it captured
             if row.get("loss") != "cross-view" or row.get("amp") or row.get("channels_last"):
@@ -429,12 +683,287 @@ def step_train_eval(ctx: Context, deadline: float) -> dict:
             "planned_steps": steps, "train_budget_s": round(train_s), "runs": runs, "evaluation": evaluation}
 
 
+# ----------------------------------------------------------------------------------------------------------
+# one model per command: train_model, then evaluate_models from the parts brought back
+# ----------------------------------------------------------------------------------------------------------
+
+# A rehearsal's training: tiny DRRs of a tiny phantom (or of --volume), a few validation samples.
+REHEARSAL_TRAIN = ["--preset", "cpu", "--image-size", "32", "--batch-size", "2", "--val-samples", "4",
+                   "--steps-per-epoch", "6", "--log-every", "3", "--ckpt-every", "5",
+                   "--set", "data.phantom_shape=32,32,32", "--set", "optim.warmup_steps=2"]
+CPU_WORK_SIZE = 128  # evaluate_models on the CPU: the fine registration's working size unless --work-size says
+
+
+def train_model_argv(ctx: Context, model: str) -> list[str]:
+    """``mvreg.train``'s options for ``model``, all but ``--out``, ``--steps``, ``--resume`` and
+    ``--time-budget``: the ``gpu`` preset (a rehearsal: tiny sizes), the model's recipe, the device, the CT."""
+    if model not in MODELS:
+        raise ValueError(f"--model must be one of {', '.join(MODELS)}, got {model!r}")
+    argv = list(REHEARSAL_TRAIN) if ctx.rehearsal else ["--preset", "gpu"]
+    argv += MODELS[model]["flags"] + ["--device", ctx.device]
+    if ctx.volume:
+        argv += ["--volume", ctx.volume] + (["--landmarks", ctx.landmarks] if ctx.landmarks else [])
+    return argv
+
+
+def model_plan(ctx: Context, model: str) -> dict:
+    """What training ``model`` at its full budget means: the config ``mvreg.train`` resolves from
+    :func:`train_model_argv`, its DRRs (training views) per step = batch size x views per sample, as mvreg.train
+    counts them, and the steps = the model's DRR budget / that (a rehearsal: the budget / 10,000)."""
+    from mvreg.train.cli import build_parser, config_from_args
+
+    argv = train_model_argv(ctx, model)
+    cfg = config_from_args(build_parser().parse_args(argv))
+    drrs_per_step = cfg.train.batch_size * cfg.sampling.views
+    renders = drrs_per_step * (2 if cfg.loss.single_view else 1 + cfg.sampling.views)
+    budget = MODELS[model]["drrs"] // (REHEARSAL_DRR_DIVISOR if ctx.rehearsal else 1)
+    return {"model": model, "label": MODELS[model]["label"], "drr_budget": budget,
+            "drrs_per_step": drrs_per_step, "renders_per_step": renders, "steps": -(-budget // drrs_per_step),
+            "preset_steps": cfg.train.steps, "image_size": cfg.detector.size,
+            "batch_size": cfg.train.batch_size, "views": cfg.sampling.views, "steps_per_epoch":
+            cfg.train.steps_per_epoch, "val_samples": cfg.train.val_samples, "argv": argv}
+
+
+def training_seconds(plan: dict, views_per_s: float) -> float:
+    """Seconds of training (set-up, validations and checkpoints not counted) for the plan's DRR budget."""
+    return plan["drr_budget"] / views_per_s
+
+
+def _trainer_alive(pid_file: Path) -> int | None:
+    """The pid in ``pid_file`` if it is a live ``mvreg.train`` started by an earlier campaign command."""
+    try:
+        pid = int(pid_file.read_text().strip())
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except (OSError, ValueError):
+        return None
+    return pid if "mvreg.train" in cmdline and str(pid_file.parent) in cmdline else None
+
+
+def stop_stale_trainer(run_dir: Path, wait_s: float = 60.0) -> dict | None:
+    """An earlier command's trainer still running in ``run_dir`` (its campaign was killed outright): SIGTERM to
+    its process group (mvreg.train checkpoints on it), wait for it, so two trainers never share one folder."""
+    pid_file = run_dir / "trainer.pid"
+    pid = _trainer_alive(pid_file)
+    if pid is None:
+        pid_file.unlink(missing_ok=True)
+        return None
+    print(f"[campaign]   an earlier trainer (pid {pid}) still runs in {run_dir}: SIGTERM, then resume", flush=True)
+    try:
+        os.killpg(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pass
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < wait_s and _trainer_alive(pid_file) is not None:
+        time.sleep(0.5)
+    alive = _trainer_alive(pid_file) is not None
+    if alive:
+        try:
+            os.killpg(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    pid_file.unlink(missing_ok=True)
+    return {"pid": pid, "stopped_after_s": round(time.monotonic() - t0, 1), "killed": alive}
+
+
+def _finished(summary: dict | None, steps: int) -> bool:
+    return bool(summary) and summary.get("stopped_by") == "steps" and summary.get("step") == steps \
+        and summary.get("total_steps") == steps
+
+
+def _ct_record(volume: str | None, landmarks: str | None) -> dict | None:
+    if not volume:
+        return None
+    from mvreg.files.datafiles import fingerprint
+
+    return {"name": Path(volume).name, "path": str(volume), "fingerprint": fingerprint(volume),
+            "landmarks": None if not landmarks else Path(landmarks).name}
+
+
+def step_train_model(ctx: Context, deadline: float) -> dict:
+    """Train ``ctx.model`` at its full DRR budget (resuming from ``--work``), then split its ``model.pt`` into
+    DIR with a manifest."""
+    model = ctx.model
+    if model not in MODELS:
+        raise ValueError(f"train_model needs --model, one of {', '.join(MODELS)}")
+    plan = model_plan(ctx, model)
+    rate = measured_rate(ctx, model, plan["image_size"])
+    if rate:
+        plan["measured"] = rate
+        plan["training_s_at_measured_rate"] = round(training_seconds(plan, rate["views_per_s"]), 1)
+    print(f"[campaign]   {model}: {plan['steps']:,} steps x {plan['drrs_per_step']} DRRs = {plan['drr_budget']:,} "
+          f"DRRs ({plan['renders_per_step']} renders per step)" + (
+              f"; at the measured {rate['views_per_s']:.0f} views/s: {plan['training_s_at_measured_rate']:.0f} s of "
+              "training" if rate else ""), flush=True)
+    run_dir = ctx.work / f"model_{model}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rec: dict = {"model": model, "plan": plan, "run_dir": str(run_dir), "ct": ctx.volume or "built-in phantom",
+                 "landmarks": ctx.landmarks, "commands": []}
+    stale = stop_stale_trainer(run_dir)
+    if stale:
+        rec["stale_trainer"] = stale
+    summary = _load_json(run_dir / "summary.json")
+    rec["already_trained"] = _finished(summary, plan["steps"]) and (run_dir / "model.pt").is_file()
+    if not rec["already_trained"]:
+        argv = [ctx.python, "-m", "mvreg.train", *plan["argv"], "--out", str(run_dir), "--steps", str(plan["steps"])]
+        if (run_dir / "last.pt").is_file():
+            argv.append("--resume")
+            rec["resumed_from_step"] = (summary or {}).get("step")
+        # leave the export and a SIGTERM's grace inside the deadline; mvreg.train stops itself inside its budget
+        margin = 15.0 if ctx.rehearsal else 30.0
+        budget = deadline - time.monotonic() - margin
+        argv += ["--time-budget", f"{max(budget, 1.0):.0f}"]
+        cmd = Command(f"train_{model}", argv, pid_file=run_dir / "trainer.pid")
+        if budget < 1.0:
+            rec["commands"].append({"label": cmd.label, "argv": argv, "status": "not run",
+                                    "reason": "no time left in the budget", "rc": None, "wall_s": 0.0})
+        else:
+            rec["commands"].append(run_command(cmd, deadline - margin / 2, ctx.work))
+        summary = _load_json(run_dir / "summary.json")
+    if summary:
+        rec["run"] = {k: summary.get(k) for k in ("step", "total_steps", "stopped_by", "time_budget_s", "elapsed_s",
+                                                  "views_per_s", "step_mode", "val")}
+    rec["complete"] = _finished(summary, plan["steps"])
+    ckpt = run_dir / "model.pt"
+    if not ckpt.is_file():
+        rec["status"] = "failed"
+        rec["next"] = ("no model.pt yet: run the same command again with the same --work" +
+                       (" (it resumes from last.pt)" if (run_dir / "last.pt").is_file() else ""))
+        return rec
+    stem = f"{model}_model.pt"
+    (ctx.out / manifest_name(stem)).unlink(missing_ok=True)
+    for old in ctx.out.glob(f"{stem}.part*of*"):
+        old.unlink()
+    count = max(1, -(-ckpt.stat().st_size // PART_BYTES))
+    planned = {n: PART_BYTES for n in part_names(stem, count)}
+    planned.update({manifest_name(stem): 8 << 10, "train_model.json": 256 << 10})
+    rec["out_budget"] = out_budget(ctx.out, planned)
+    if not rec["out_budget"]["ok"]:
+        raise RuntimeError(f"{ctx.out} would pass the output budget ({'; '.join(rec['out_budget']['problems'])}): "
+                           f"give train_model an empty --out; the checkpoint stays in {run_dir}")
+    run = rec.get("run") or {}
+    extra = {"model": model, "label": MODELS[model]["label"], "step": run.get("step"),
+             "total_steps": run.get("total_steps"), "complete": rec["complete"], "stopped_by": run.get("stopped_by"),
+             "views_per_s": run.get("views_per_s"), "val": run.get("val"),
+             "plan": {k: plan[k] for k in ("drr_budget", "drrs_per_step", "steps", "image_size")},
+             "ct": _ct_record(ctx.volume, ctx.landmarks), "device": ctx.device, "rehearsal": ctx.rehearsal,
+             "commit": _git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    manifest = split_file(ckpt, ctx.out, stem, extra=extra)
+    rec["parts"] = {"manifest": manifest_name(stem), "bytes": manifest["bytes"], "sha256": manifest["sha256"],
+                    "parts": [(p["name"], p["bytes"]) for p in manifest["parts"]]}
+    rec["status"] = "ok" if rec["complete"] else "partial"
+    if not rec["complete"]:
+        rec["next"] = (f"step {run.get('step')} of {plan['steps']}: run the same command again with the same --work "
+                       "to continue (it resumes from last.pt); the parts hold the model as it stands")
+    return rec
+
+
+def collect_models(ctx: Context) -> dict:
+    """The checkpoints evaluate_models evaluates, model -> record: joined from ``ctx.parts`` (every part's and
+    the whole file's sha256 checked), else the ones train_model left in ``--work``."""
+    found: dict = {}
+    if ctx.parts:
+        for folder in map(Path, ctx.parts):
+            if not folder.is_dir():
+                raise PartsError(f"--parts {folder}: not a folder")
+            manifests = sorted(folder.glob("*.manifest.json"))
+            if not manifests:
+                raise PartsError(f"--parts {folder}: no *.manifest.json (train_model writes one beside its parts)")
+            for m in manifests:
+                doc = read_manifest(m)
+                model = doc.get("model")
+                if model not in MODELS:
+                    raise PartsError(f"{m}: model {model!r} is none of {', '.join(MODELS)}")
+                if model in found:
+                    raise PartsError(f"two checkpoints of {model}: {found[model]['from']} and {m}")
+                dest = ctx.work / "joined" / model / "model.pt"
+                join_parts(m, dest)
+                print(f"[campaign]   {model}: joined {len(doc['parts'])} part(s) of {m.parent} into {dest} "
+                      "(sha256 checked)", flush=True)
+                found[model] = {"checkpoint": str(dest), "from": str(m), **{k: doc.get(k) for k in (
+                    "step", "total_steps", "complete", "stopped_by", "views_per_s", "ct", "commit", "device",
+                    "rehearsal")}}
+    else:
+        for model in MODELS:
+            ckpt = ctx.work / f"model_{model}" / "model.pt"
+            if ckpt.is_file():
+                summary = _load_json(ckpt.parent / "summary.json") or {}
+                found[model] = {"checkpoint": str(ckpt), "from": str(ckpt.parent), "ct": _ct_record(
+                    ctx.volume, None), **{k: summary.get(k) for k in ("step", "total_steps", "stopped_by",
+                                                                       "views_per_s")}}
+                found[model]["complete"] = summary.get("stopped_by") == "steps" and \
+                    summary.get("step") == summary.get("total_steps")
+        if not found:
+            raise PartsError(f"no checkpoints: pass --parts DIR ... (train_model's output folders), or train in "
+                             f"this --work ({ctx.work}) with --only train_model --model ...")
+    cts = {(m.get("ct") or {}).get("fingerprint") for m in found.values()}
+    if len(cts) > 1:
+        raise PartsError("the models were trained on different CTs: " + ", ".join(
+            f"{k}: {(m.get('ct') or {}).get('name') or 'the phantom'}" for k, m in found.items()))
+    ct = next(iter(found.values())).get("ct")
+    if ct and not ctx.volume and not Path(ct["path"]).is_file():
+        raise PartsError(f"the models were trained on {ct['name']} ({ct['path']}, not here): pass --volume PATH "
+                         + ("and --landmarks PATH " if ct.get("landmarks") else "") + "of that CT")
+    return found
+
+
+def step_evaluate_models(ctx: Context, deadline: float) -> dict:
+    """Join the checkpoints (:func:`collect_models`), run ``mvreg.evaluate`` of them, write its tables to DIR."""
+    found = collect_models(ctx)
+    notes = []
+    for model, m in found.items():
+        ct = m.get("ct")
+        if ct and ctx.volume and Path(ctx.volume).is_file():
+            from mvreg.files.datafiles import fingerprint
+
+            if fingerprint(ctx.volume) != ct["fingerprint"]:
+                notes.append(f"{model}: --volume {ctx.volume} is not byte for byte the file it was trained on "
+                             f"({ct['name']}); mvreg.evaluate checks its shape and affine")
+        if not m.get("complete"):
+            notes.append(f"{model}: trained {m.get('step')} of {m.get('total_steps')} steps ({m.get('stopped_by')})")
+    work_size = ctx.work_size
+    if work_size is None and ctx.device == "cpu" and not ctx.rehearsal:
+        work_size = CPU_WORK_SIZE
+    out = ctx.work / "eval_models"
+    (out / "results.json").unlink(missing_ok=True)
+    argv = [ctx.python, "-m", "mvreg.evaluate", "--device", ctx.device, "--out", str(out),
+            "--pairs", str(2 if ctx.rehearsal else ctx.pairs)]
+    for model in MODELS:
+        if model in found:
+            argv += [f"--{model}", found[model]["checkpoint"]]
+    if ctx.volume:
+        argv += ["--volume", ctx.volume] + (["--landmarks", ctx.landmarks] if ctx.landmarks else [])
+    if work_size:
+        argv += ["--work-size", str(work_size)]
+    if ctx.rehearsal:
+        argv += ["--iterations", "5"]
+    rec = {"models": found, "notes": notes, "work_size": work_size, "device": ctx.device,
+           "ct": ctx.volume or (next(iter(found.values())).get("ct") or {}).get("name") or "built-in phantom",
+           "landmarks": ctx.landmarks,
+           "runs": {k: {"step": m.get("step"), "total_steps": m.get("total_steps"), "stopped_by": m.get("stopped_by"),
+                        "complete": m.get("complete")} for k, m in found.items()}}
+    rec["commands"] = [run_command(Command("evaluate_models", argv), deadline, ctx.work)]
+    doc = _load_json(out / "results.json")
+    rec["evaluation"] = None
+    if doc is not None:
+        rec["evaluation"] = {k: doc.get(k) for k in ("command", "wall_s", "machine", "pairs", "work_size",
+                                                     "register_preset", "summary", "tables_markdown")}
+        rec["out_budget"] = out_budget(ctx.out, {"tables.md": 64 << 10, "evaluate_models.json": 1 << 20})
+        if rec["out_budget"]["ok"]:
+            header = (f"<!-- {doc.get('command')} | {(doc.get('machine') or {}).get('device_name')} | "
+                      f"work size {work_size or 'the images'} -->\n\n")
+            write_text_atomic(ctx.out / "tables.md", header + "".join(f"- note: {n}\n" for n in notes)
+                              + ("\n" if notes else "") + (doc.get("tables_markdown") or ""))
+    return rec
+
+
 STEP_FUNCS = {
     "cuda_tests": step_cuda_tests,
     "drr_speed": step_drr_speed,
     "train_speed": step_train_speed,
     "register_speed": step_register_speed,
     "train_eval": step_train_eval,
+    "train_model": step_train_model,
+    "evaluate_models": step_evaluate_models,
 }
 
 
@@ -459,10 +988,11 @@ def _target(name: str, value, threshold: str, met: bool | None, note: str = "") 
             "verdict": "not measured" if met is None else ("met" if met else "NOT met"), "note": note}
 
 
-def targets(results: dict, rehearsal: bool = False) -> list[dict]:
+def targets(results: dict, rehearsal: bool = False, registration_only: bool = False) -> list[dict]:
     """The issue's targets with their measured values: met, NOT met, or not measured (never guessed). In a
-    rehearsal the sizes are not the targets' sizes: values are shown, verdicts are not given."""
-    out = _targets(results)
+    rehearsal the sizes are not the targets' sizes: values are shown, verdicts are not given.
+    ``registration_only``: the registration targets alone (a command of train_model / evaluate_models)."""
+    out = _registration_targets(results.get("evaluate_models") or {}) if registration_only else _targets(results)
     if rehearsal:
         for t in out:
             t["verdict"], t["note"] = "not measured", "rehearsal (tiny sizes)"
@@ -538,18 +1068,23 @@ def _renderer_targets(comps: list[dict]) -> list[dict]:
 
 def _targets(results: dict) -> list[dict]:
     out = _renderer_targets(_comparisons(results))
-    rows = [r for rec in results.get("train_speed", {}).get("records", []) or [] for r in rec.get("rows") or []]
-    cross = [r for r in rows if r.get("loss") == "cross-view" and r.get("image_size") == 256]
-    best = max(cross, key=lambda r: r.get("views_per_s") or 0, default=None)
-    v = best.get("views_per_s") if best else None
-    out.append(_target("training views/s at 256² (renders included), best step variant",
-                       None if v is None else round(v), ">= 1500", None if v is None else v >= 1500))
-    if best:
-        out[-1]["note"] = (f"{best.get('variant')} (ran {best.get('ran')}"
-                           + (f"; fallback: {best['fallback']}" if best.get("fallback") else "") + ")")
-    p = best.get("paper_schedule_s") if best else None
-    out.append(_target("the paper's 400,000 DRRs", None if p is None else f"{p / 60:.1f} min", "<= 5 min",
-                       None if p is None else p <= 300))
+    records = results.get("train_speed", {}).get("records", []) or []
+    # the phantom's rows (every record without a CT) give the targets; a CT's rows follow, named by the CT
+    groups = [([rec for rec in records if not rec.get("ct")], "")]
+    groups += [([rec], f" [{Path(rec['ct']).name}]") for rec in records if rec.get("ct")]
+    for group, suffix in groups:
+        rows = [r for rec in group for r in rec.get("rows") or []]
+        cross = [r for r in rows if r.get("loss") == "cross-view" and r.get("image_size") == 256]
+        best = max(cross, key=lambda r: r.get("views_per_s") or 0, default=None)
+        v = best.get("views_per_s") if best else None
+        out.append(_target(f"training views/s at 256² (renders included), best step variant{suffix}",
+                           None if v is None else round(v), ">= 1500", None if v is None else v >= 1500))
+        if best:
+            out[-1]["note"] = (f"{best.get('variant')} (ran {best.get('ran')}"
+                               + (f"; fallback: {best['fallback']}" if best.get("fallback") else "") + ")")
+        p = best.get("paper_schedule_s") if best else None
+        out.append(_target(f"the paper's 400,000 DRRs, cross-view model{suffix}",
+                           None if p is None else f"{p / 60:.1f} min", "<= 5 min", None if p is None else p <= 300))
     for row in results.get("register_speed", {}).get("rows") or []:
         if row.get("iterations") != 500 or row.get("image_size") != 256 or row.get("views") != 2:
             continue  # another configuration (a rehearsal): not the target's
@@ -572,7 +1107,8 @@ def _targets(results: dict) -> list[dict]:
         out.append(_target(f"32 pairs in one batch, 500 iterations each, 256² ({row.get('similarity')}, "
                            f"{row.get('engine')})", None if v is None else f"{v:.3g} pairs/s", ">= 4 pairs/s",
                            None if v is None else v >= 4))
-    out += _registration_targets(results.get("train_eval", {}))
+    # one model per command (evaluate_models) where it ran, else the time-shared train_eval
+    out += _registration_targets(results.get("evaluate_models") or results.get("train_eval", {}))
     return out
 
 
@@ -616,10 +1152,15 @@ def _registration_targets(te: dict) -> list[dict]:
             t["target"] += f" [{Path(ct).name}]"
     runs = (te or {}).get("runs") or {}
     for name, r in runs.items():
-        if r.get("stopped_by") == "time_budget" or (r.get("step") or 0) < 25_000:
+        full = PAPER_STEPS.get(name, 25_000)
+        if r.get("stopped_by") == "time_budget" or (r.get("step") or 0) < full:
             out[-1]["note"] = (out[-1]["note"] + "; " if out[-1]["note"] else "") + (
-                f"{name}: {r.get('step')} of the paper's 25,000 steps ({r.get('stopped_by')})")
+                f"{name}: {r.get('step')} of its {full:,} steps at the paper's scale ({r.get('stopped_by')})")
     return out
+
+
+#: Each model's steps at the paper's scale (gpu preset: 8 samples a step): its DRR budget / its DRRs per step.
+PAPER_STEPS = {"cross": 25_000, "single": 25_000, "diffpose": 100_000}
 
 
 def _r(x, digits=3):
@@ -677,6 +1218,43 @@ def section(name: str, rec: dict) -> str:
         ev = rec.get("evaluation") or {}
         if ev.get("tables_markdown"):
             parts.append(f"\n`{ev.get('command')}`\n\n" + ev["tables_markdown"])
+    elif name == "train_model":
+        plan, run = rec.get("plan") or {}, rec.get("run") or {}
+        parts.append(f"\n{plan.get('label')} on {rec.get('ct')}: {plan.get('steps', 0):,} steps x "
+                     f"{plan.get('drrs_per_step')} DRRs = {plan.get('drr_budget', 0):,} DRRs "
+                     f"({plan.get('renders_per_step')} renders per step)")
+        if plan.get("measured"):
+            parts.append(f"\nmeasured {plan['measured']['views_per_s']:.0f} views/s ({plan['measured']['variant']}, "
+                         f"train_speed): {plan['training_s_at_measured_rate']:.0f} s of training for the budget")
+        if rec.get("already_trained"):
+            parts.append("\nalready trained in --work: exported again")
+        elif rec.get("resumed_from_step") is not None:
+            parts.append(f"\nresumed from step {rec['resumed_from_step']}")
+        val = run.get("val") or {}
+        if run:
+            parts.append(f"\n- step {run.get('step')}/{run.get('total_steps')} ({run.get('stopped_by')}), "
+                         f"{(run.get('views_per_s') or 0):.0f} views/s, held-out mTRE {_r(val.get('mtre_mm'), 2)} mm "
+                         f"(median {_r(val.get('mtre_median_mm'), 2)})")
+        if rec.get("parts"):
+            pr = rec["parts"]
+            parts.append(f"\n- {pr['manifest']}: {pr['bytes'] / 2**20:.1f} MiB in {len(pr['parts'])} part(s), "
+                         f"sha256 {pr['sha256'][:16]}...: " + ", ".join(n for n, _ in pr["parts"]))
+        if rec.get("next"):
+            parts.append(f"\n- next: {rec['next']}")
+    elif name == "evaluate_models":
+        parts.append(f"\nCT: {rec.get('ct')}" + (f" · landmarks {rec['landmarks']}" if rec.get("landmarks") else "")
+                     + f" · device {rec.get('device')} · fine-registration working size "
+                     f"{rec.get('work_size') or 'the images'}")
+        for model, m in (rec.get("models") or {}).items():
+            parts.append(f"\n- {model}: step {m.get('step')}/{m.get('total_steps')} ({m.get('stopped_by')}), from "
+                         f"{m.get('from')}")
+        for n in rec.get("notes") or []:
+            parts.append(f"\n- note: {n}")
+        ev = rec.get("evaluation") or {}
+        if ev.get("tables_markdown"):
+            parts.append(f"\n`{ev.get('command')}`\n\n" + ev["tables_markdown"])
+    if rec.get("error"):
+        parts.append(f"\nerror: {rec['error']}")
     return "\n".join(parts) + "\n"
 
 
@@ -694,16 +1272,16 @@ def targets_md(rows: list[dict]) -> str:
 
 def _csv(s: str) -> list[str]:
     names = [x.strip() for x in s.split(",") if x.strip()]
-    bad = [n for n in names if n not in STEPS]
+    bad = [n for n in names if n not in ALL_STEPS]
     if bad:
-        raise argparse.ArgumentTypeError(f"unknown step(s) {bad}; the steps are {list(STEPS)}")
+        raise argparse.ArgumentTypeError(f"unknown step(s) {bad}; the steps are {list(ALL_STEPS)}")
     return names
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="Steps: " + ", ".join(STEPS))
+                                epilog="Steps: " + ", ".join(STEPS) + "; with --only: " + ", ".join(EXTRA_STEPS))
     p.add_argument("--out", required=True, help="result folder: summary.md, campaign.json, <step>.json")
     p.add_argument("--work", default=None, help="logs, raw JSON and checkpoints (default: runs/campaign_work)")
     p.add_argument("--budget-s", type=float, default=540.0, help="wall-clock seconds for the whole campaign")
@@ -734,6 +1312,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the commit measured, recorded where the checkout has no git metadata (a copied tree)")
     p.add_argument("--rehearsal", action="store_true",
                    help="tiny sizes everywhere (for a CPU rehearsal of the whole campaign in a minute or two)")
+    p.add_argument("--model", default=None, choices=tuple(MODELS),
+                   help="train_model: the one model this command trains at its full budget: cross (400,000 DRRs), "
+                   "single (the ablation, 400,000) or diffpose (DiffPose's recipe, 800,000)")
+    p.add_argument("--parts", nargs="+", default=[], metavar="DIR",
+                   help="evaluate_models: train_model's output folders (a manifest and its parts each); default: "
+                   "the models train_model trained in --work")
+    p.add_argument("--work-size", type=int, default=None, metavar="N",
+                   help="evaluate_models: mvreg.evaluate --work-size, the fine registration's working size "
+                   f"(default: the images' size on the GPU, {CPU_WORK_SIZE} on the CPU)")
     return p
 
 
@@ -747,11 +1334,20 @@ def main(argv=None) -> int:
     work = Path(args.work) if args.work else ROOT / "runs" / "campaign_work"
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    steps = [s for s in STEPS if s in (args.only or STEPS) and s not in args.skip]
+    steps = [s for s in ALL_STEPS if s in (args.only or STEPS) and s not in args.skip]
     ctx = Context(device=args.device, rehearsal=args.rehearsal, work=work, python=sys.executable, pairs=args.pairs,
                   tests=[t.strip() for t in args.tests.split(",") if t.strip()],
                   chunks=[c.strip() for c in args.chunks.split(",") if c.strip()], quick=args.quick,
-                  volume=args.volume, landmarks=args.landmarks, train_rate=args.train_rate)
+                  volume=args.volume, landmarks=args.landmarks, train_rate=args.train_rate, out=out,
+                  model=args.model, parts=list(args.parts), work_size=args.work_size)
+    if "train_model" in steps and args.model is None:
+        raise SystemExit("train_model needs --model cross|single|diffpose (one model per command)")
+    if args.model is not None and "train_model" not in steps:
+        raise SystemExit("--model is train_model's: add --only train_model")
+    if args.parts and "evaluate_models" not in steps:
+        raise SystemExit("--parts is evaluate_models': add --only evaluate_models")
+    if args.work_size is not None and args.work_size < 8:
+        raise SystemExit("--work-size must be at least 8 pixels")
     if args.train_rate is not None and not (math.isfinite(args.train_rate) and args.train_rate > 0):
         raise SystemExit("--train-rate must be a positive number of steps per second")
     if args.landmarks and not args.volume:
@@ -759,6 +1355,9 @@ def main(argv=None) -> int:
     for path in (args.volume, args.landmarks):
         if path and not Path(path).is_file():
             raise SystemExit(f"not found: {path}")
+    # the commands run in the repository's root: paths as given from anywhere else would not be found there
+    ctx.volume = str(Path(args.volume).resolve()) if args.volume else None
+    ctx.landmarks = str(Path(args.landmarks).resolve()) if args.landmarks else None
     campaign = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "command": "python benchmarks/gpu_campaign.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 "budget_s": args.budget_s, "device": args.device, "commit": args.commit or _git_commit(), "rehearsal": args.rehearsal, "steps": steps,
@@ -796,10 +1395,14 @@ def main(argv=None) -> int:
             if name == "cuda_tests" and campaign["commit"]:
                 rec["environment"]["commit"] = rec["environment"].get("commit") or campaign["commit"]
             statuses = {c["status"] for c in rec.get("commands", [])}
-            rec["status"] = "ok" if statuses <= {"ok"} and statuses else (
-                "not run" if statuses <= {"not run"} else "partial")
+            if "status" not in rec:  # a step may judge itself (train_model: a model short of its budget is partial)
+                rec["status"] = "ok" if statuses <= {"ok"} and statuses else (
+                    "not run" if statuses <= {"not run"} else "partial")
+            elif rec["status"] == "ok" and not statuses <= {"ok"}:
+                rec["status"] = "partial"
         except Exception as exc:  # a bug in one step's bookkeeping must not lose the others
             rec = {"status": "error", "error": f"{type(exc).__name__}: {exc}", "commands": []}
+            print(f"[campaign] step {name}: error: {rec['error']}", file=sys.stderr, flush=True)
         rec["step"] = name
         rec["wall_s"] = time.monotonic() - t_step
         carry = max(0.0, allot - rec["wall_s"])
@@ -807,15 +1410,27 @@ def main(argv=None) -> int:
         write_json_atomic(out / f"{name}.json", rec)
         append_atomic(summary, section(name, rec))
         campaign["done"][name] = {"status": rec["status"], "wall_s": round(rec["wall_s"], 1)}
-        campaign["targets"] = targets(ctx.results, rehearsal=args.rehearsal)
+        campaign["targets"] = targets(ctx.results, rehearsal=args.rehearsal,
+                                      registration_only=set(steps) <= set(EXTRA_STEPS))
         write_json_atomic(out / "campaign.json", campaign)
     append_atomic(summary, targets_md(campaign["targets"]))
     campaign["wall_s"] = time.monotonic() - t0
+    # what a GPU machine brings back of DIR: this file itself counted, at its size once rewritten
+    campaign["out_budget"] = out_budget(out, {"campaign.json": len(json.dumps(campaign, indent=2)) + 4096})
     write_json_atomic(out / "campaign.json", campaign)
     print(targets_md(campaign["targets"]))
+    if not campaign["out_budget"]["ok"]:
+        print(f"[campaign] warning: {out} passes the output budget: {'; '.join(campaign['out_budget']['problems'])}",
+              file=sys.stderr, flush=True)
     print(f"[campaign] done in {campaign['wall_s']:.0f} s; results in {out}", flush=True)
-    return 0 if all(d["status"] == "ok" for d in campaign["done"].values()) else 1
+    ok = all(d["status"] == "ok" for d in campaign["done"].values()) and campaign["out_budget"]["ok"]
+    return 0 if ok else 1
+
+
+def _terminate(signum, frame):  # a SIGTERM ends the campaign as Ctrl-C does: the running command is stopped first
+    raise SystemExit(128 + signum)
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _terminate)
     sys.exit(main())
