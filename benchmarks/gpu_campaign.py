@@ -765,6 +765,16 @@ def stop_stale_trainer(run_dir: Path, wait_s: float = 60.0) -> dict | None:
     return {"pid": pid, "stopped_after_s": round(time.monotonic() - t0, 1), "killed": alive}
 
 
+def _checkpoint_step(path: Path) -> int | None:
+    """The step a ``last.pt`` holds (None where it cannot be read)."""
+    try:
+        from mvreg.files.checkpoints import load_training_state
+
+        return int(load_training_state(path)["step"])
+    except Exception:  # a damaged checkpoint: mvreg.train --resume says what is wrong with it
+        return None
+
+
 def _finished(summary: dict | None, steps: int) -> bool:
     return bool(summary) and summary.get("stopped_by") == "steps" and summary.get("step") == steps \
         and summary.get("total_steps") == steps
@@ -807,7 +817,8 @@ def step_train_model(ctx: Context, deadline: float) -> dict:
         argv = [ctx.python, "-m", "mvreg.train", *plan["argv"], "--out", str(run_dir), "--steps", str(plan["steps"])]
         if (run_dir / "last.pt").is_file():
             argv.append("--resume")
-            rec["resumed_from_step"] = (summary or {}).get("step")
+            rec["resumed"] = True
+            rec["resumed_from_step"] = _checkpoint_step(run_dir / "last.pt")
         # leave the export and a SIGTERM's grace inside the deadline; mvreg.train stops itself inside its budget
         margin = 15.0 if ctx.rehearsal else 30.0
         budget = deadline - time.monotonic() - margin
@@ -1228,8 +1239,8 @@ def section(name: str, rec: dict) -> str:
                          f"train_speed): {plan['training_s_at_measured_rate']:.0f} s of training for the budget")
         if rec.get("already_trained"):
             parts.append("\nalready trained in --work: exported again")
-        elif rec.get("resumed_from_step") is not None:
-            parts.append(f"\nresumed from step {rec['resumed_from_step']}")
+        elif rec.get("resumed"):
+            parts.append(f"\nresumed from {rec.get('run_dir')}/last.pt (step {rec.get('resumed_from_step')})")
         val = run.get("val") or {}
         if run:
             parts.append(f"\n- step {run.get('step')}/{run.get('total_steps')} ({run.get('stopped_by')}), "

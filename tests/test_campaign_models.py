@@ -246,7 +246,7 @@ def test_rehearsal_train_model_resumes_exports_and_evaluate_models_joins(campaig
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     rec = json.loads((out / "train_model.json").read_text())
-    assert rec["status"] == "ok" and rec["resumed_from_step"] == 4 and rec["complete"]
+    assert rec["status"] == "ok" and rec["resumed"] and rec["resumed_from_step"] == 4 and rec["complete"]
     assert "--resume" in rec["commands"][0]["argv"]
     assert rec["run"]["step"] == rec["run"]["total_steps"] == 10
     files = sorted(p.name for p in out.iterdir())
@@ -284,3 +284,32 @@ def test_rehearsal_train_model_resumes_exports_and_evaluate_models_joins(campaig
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1 and "cross_model.pt.part2of3" in proc.stderr and "corrupt" in proc.stderr
     assert json.loads((tmp_path / "e2" / "evaluate_models.json").read_text())["status"] == "error"
+
+
+def test_a_stopped_campaign_stops_its_running_command_first(campaign, tmp_path):
+    import signal
+    import time
+
+    cmd = campaign.Command("sleeper", [sys.executable, "-c", "import time; time.sleep(60)"], pid_file=tmp_path / "pid")
+
+    def stop(*_):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, stop)
+    signal.alarm(2)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            campaign.run_command(cmd, time.monotonic() + 60, tmp_path)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    assert time.monotonic() - t0 < 20
+    assert not (tmp_path / "pid").exists()  # removed once the child had exited
+
+
+def test_a_pid_file_of_another_process_is_no_stale_trainer(campaign, tmp_path):
+    import os
+
+    (tmp_path / "trainer.pid").write_text(f"{os.getpid()}\n")  # this test process: not an mvreg.train of the folder
+    assert campaign.stop_stale_trainer(tmp_path) is None and not (tmp_path / "trainer.pid").exists()
