@@ -489,3 +489,20 @@ def test_temporal_pairs_tiny_cpu_run_compares_variants_on_the_same_pairs(tmp_pat
     assert {v["variant"] for v in views} == {"default", "loose"} and len(views) == 8  # 2 views x 2 stages x 2
     assert all(v["verification_score"] is not None for v in views if v["stage"] == "fine")
     assert "verification threshold" in (out / "summary.md").read_text()
+
+
+def test_volume_reads_tiny_cpu_run_compares_texture_with_array(tmp_path):
+    """The texture rows render the array rows' images (exact texels), trilinear_texture within rounding on the CPU
+    (Warp's software filter), and the JSON holds every row."""
+    volume_reads = _load("volume_reads")
+    out = tmp_path / "vr.json"
+    volume_reads.main(["--device", "cpu", "--volume-shape", "16,16,12", "--volume-spacing", "8,8,10", "--sizes",
+                       "12", "--batches", "2", "--dtypes", "float32", "--repeats", "1", "--warmup", "1",
+                       "--json", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    kinds = {(r["method"], r["reads"]) for r in rows}
+    assert kinds == {("siddon", "array"), ("siddon", "texture"), ("trilinear", "array"), ("trilinear", "texture"),
+                     ("trilinear_texture", "texture")}
+    assert all("error" not in r and r["forward_ms"] > 0 and r["forward_backward_ms"] > 0 for r in rows)
+    diffs = {r["method"]: r["max_rel_diff_vs_array"] for r in rows if r["reads"] == "texture"}
+    assert diffs["siddon"] == 0.0 and diffs["trilinear"] == 0.0 and diffs["trilinear_texture"] < 1e-5
