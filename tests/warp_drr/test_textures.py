@@ -139,6 +139,23 @@ def test_trilinear_texture_matches_trilinear_on_the_cpu_and_refuses_what_it_cann
         warp_drr.project(vol, affine, s, t, method="texture")
 
 
+def test_trilinear_texture_labelled_renders_are_exact_trilinears():
+    vol, affine, _, _ = _scene()
+    labels = (torch.arange(vol.numel()).reshape(SHAPE) % 2).to(torch.int32)
+    det = warp_drr.Detector(height=8, width=8, sdd=300.0, row_spacing=3.0, col_spacing=3.0)
+    centre = affine[:3, :3] @ (torch.tensor(SHAPE, dtype=torch.float64) - 1) / 2 + affine[:3, 3]
+    T = torch.eye(4, dtype=torch.float32)[None]
+    T[0, :3, 3] = (centre - torch.tensor([0.0, 0.0, 150.0], dtype=torch.float64)).float()
+    images = {}
+    for method in ("trilinear", "trilinear_texture"):
+        with launches_seen(layouts=True) as seen:
+            images[method] = warp_drr.DRR(vol, affine, det, method=method, labels=labels)(T)
+        images[method + "/layouts"] = {layout for _, layout in seen}
+    assert images["trilinear_texture/layouts"] == {"texture_linear"}
+    assert float(images["trilinear"].amax()) > 0
+    _assert_rel(images["trilinear_texture"], images["trilinear"], 1e-6)
+
+
 def test_volume_reads_knob_is_validated():
     with pytest.raises(ValueError, match="volume_reads"):
         with settings.override(volume_reads="textures"):
@@ -201,3 +218,25 @@ def test_cuda_graph_capture_reads_the_texture_made_before_it():
     with settings.override(volume_reads="array"):
         _assert_rel(captured, drr(T), 1e-6)
     _assert_rel(eager, captured, 1e-6)
+
+
+@pytest.mark.cuda
+def test_cuda_graph_capture_without_a_texture_reads_the_array():
+    """No texture can be made inside a capture (it allocates and copies): the capture reads the array instead."""
+    vol, affine, _, _ = _scene(seed=11)
+    vol = vol.cuda()
+    det = warp_drr.Detector(height=16, width=16, sdd=300.0, row_spacing=3.0, col_spacing=3.0)
+    drr = warp_drr.DRR(vol, affine, det, check=False)
+    centre = affine[:3, :3] @ (torch.tensor(SHAPE, dtype=torch.float64) - 1) / 2 + affine[:3, 3]
+    T = torch.eye(4, dtype=torch.float32, device="cuda")[None]
+    T[:, :3, 3] = (centre - torch.tensor([0.0, 0.0, 150.0], dtype=torch.float64)).float().cuda()
+    with settings.override(volume_reads="array"):
+        expected = drr(T)  # compiles the kernels outside the capture; makes no texture
+    with settings.override(volume_reads="texture"):
+        graph = torch.cuda.CUDAGraph()
+        with launches_seen(layouts=True) as seen, torch.cuda.graph(graph):
+            captured = drr(T)
+    assert {layout for _, layout in seen} == {"array"}
+    graph.replay()
+    torch.cuda.synchronize()
+    _assert_rel(captured, expected, 1e-6)
