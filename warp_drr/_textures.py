@@ -1,5 +1,5 @@
 """Volumes as Warp 3D textures (``wp.Texture3D``): which layout a launch reads its volume from, and the textures,
-made once per volume tensor and kept exactly as long as that tensor lives.
+made once per volume tensor and kept while that tensor lives.
 
 Why: a CUDA texture stores the volume in a CUDA array, whose block-linear layout keeps 3D neighbours close in
 memory, so rays crossing the volume in any direction stay in the texture cache (a linear array is cache-friendly
@@ -10,7 +10,8 @@ read of a tensor, and it holds values, not gradients, so a launch that wants the
 
 A texture is looked up by the tensor object (not by its address: memory a freed tensor left is soon reused by
 another) and its content version: an in-place edit (``volume.mul_(2)``) makes the next read build a new texture.
-It is dropped when the tensor is garbage-collected. Inside a CUDA graph capture no texture can be made (it
+It is dropped when the tensor is garbage-collected (the last launch that read it may hold it until that kernel
+launches again). Inside a CUDA graph capture no texture can be made (it
 allocates and copies), so a capture reads textures made before it, or else the array.
 """
 
@@ -38,7 +39,7 @@ def choose_layout(tuning: Settings, volume: torch.Tensor, want_vol: bool, *, lin
     """The layout a launch reads ``volume`` from (structs.LAYOUTS), under ``tuning.volume_reads``.
 
     ``"auto"`` and ``"array"``: the array (measured on an H200, texel reads made every Siddon and exact
-    trilinear render of a batch slower, by 5-45 %: docs/warp_drr.md, "Volume reads"); ``"texture"``: a texture
+    trilinear forward of a batch of 8 slower, by 4-49 %: docs/warp_drr.md, "Volume reads"); ``"texture"``: a texture
     wherever one can hold the volume (also on the CPU, where Warp samples it in software: slow, for tests).
     ``linear``: the method wants the hardware filter (``trilinear_texture``), which only a texture has: it
     raises when none can be had.
