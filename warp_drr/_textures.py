@@ -44,15 +44,15 @@ def choose_layout(tuning: Settings, volume: torch.Tensor, want_vol: bool, *, lin
     ``linear``: the method wants the hardware filter (``trilinear_texture``), which only a texture has: it
     raises when none can be had.
     """
+    if not linear and tuning.volume_reads != "texture":
+        return "array"  # the default: decided before any check, every render passes here
     reason = _texture_blocker(volume, want_vol)
     if linear:  # the method asks for the texture's filter, whatever volume_reads says
         if reason is not None:
             raise ValueError(f"method 'trilinear_texture' reads the volume through a texture, but {reason}; "
                              "use method 'trilinear' (exact)")
         return "texture_linear"
-    if reason is not None or tuning.volume_reads != "texture":
-        return "array"
-    return "texture"
+    return "array" if reason is not None else "texture"
 
 
 def _texture_blocker(volume: torch.Tensor, want_vol: bool) -> str | None:
