@@ -31,8 +31,8 @@ def make_trilinear(scalar, storage, layout="array"):
     """Trilinear marches ``(value, with_grads, labelled_value, labelled_grads)`` with the traversal signature
     shared by every method (rays.py). ``layout`` (structs.make_volume): ``"array"`` and ``"texture"`` read the
     eight corners of each sample and interpolate in code (exact); ``"texture_linear"`` takes each sample's value
-    from the texture's hardware filter (one fetch; its interpolation weights are quantized to 1/256, so values
-    differ from the exact interpolant by up to ~1/512 of the local voxel contrast) and, where gradients are
+    from the texture's hardware filter (one fetch; CUDA stores its interpolation weights with 8 fractional bits,
+    so values differ from the exact interpolant by a fraction of the local voxel contrast) and, where gradients are
     wanted, the gradient of the exact interpolant from the corners. Labelled marches are always exact."""
     geo = make_geometry(scalar)
     Volume = make_volume(scalar, storage, layout)
