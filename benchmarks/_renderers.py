@@ -464,6 +464,18 @@ def _rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-30))
 
 
+def _orientations(b: torch.Tensor) -> dict:
+    """``b`` (..., H, W) as it is and mirrored or transposed: a peer's image matching one of the others better
+    names the convention the adapters got wrong."""
+    return {
+        "none": b,
+        "cols reversed": b.flip(-1),
+        "rows reversed": b.flip(-2),
+        "both reversed": b.flip(-1, -2),
+        "transposed": b.transpose(-1, -2),
+    }
+
+
 def sanity_check(wl: Workload, args, device, methods) -> list[dict]:
     size = args.sanity_size or min(min(args.sizes), 256)
     spacing = args.fov / size
@@ -488,14 +500,7 @@ def sanity_check(wl: Workload, args, device, methods) -> list[dict]:
             res.update(status="error", message=f"{type(exc).__name__}: {exc}"[:500])
             results.append(res)
             continue
-        flips = {
-            "none": b,
-            "cols reversed": b.flip(-1),
-            "rows reversed": b.flip(-2),
-            "both reversed": b.flip(-1, -2),
-            "transposed": b.transpose(-1, -2),
-        }
-        diffs = {k: _rel_l2(a, v) for k, v in flips.items()}
+        diffs = {k: _rel_l2(a, v) for k, v in _orientations(b).items()}
         best = min(diffs, key=diffs.get)
         res.update(
             status="ok",
@@ -567,14 +572,7 @@ def astra_sanity_check(wl: Workload, args, device) -> dict:
             raise
         res.update(status="error", message=f"{type(exc).__name__}: {exc}"[:500])
         return res
-    flips = {
-        "none": b,
-        "cols reversed": b.flip(-1),
-        "rows reversed": b.flip(-2),
-        "both reversed": b.flip(-1, -2),
-        "transposed": b.transpose(-1, -2),
-    }
-    corrs = {k: image_agreement(a, v)["correlation"] for k, v in flips.items()}
+    corrs = {k: image_agreement(a, v)["correlation"] for k, v in _orientations(b).items()}
     agree = image_agreement(a, b)
     res.update(
         status="ok",

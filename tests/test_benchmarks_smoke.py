@@ -1,6 +1,5 @@
 """Smoke test of benchmarks/drr_speed.py: a tiny CPU run writes the JSON rows the docs are built from."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -9,15 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"_bench_{name}", ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+from tests._benchmarks import ROOT
+from tests._benchmarks import load_benchmark as _load
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 into parts with a manifest, the join that checks every part, the output-folder budget, and a CPU rehearsal of
 train_model + evaluate_models."""
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -10,15 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"_bench_{name}", ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+from tests._benchmarks import ROOT
+from tests._benchmarks import load_benchmark as _load
 
 
 @pytest.fixture(scope="module")

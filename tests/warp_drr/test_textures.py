@@ -27,6 +27,14 @@ def _scene(dtype=torch.float32, storage=torch.float32, count=400, seed=3):
     return vol, affine, s, t
 
 
+def _poses_facing_the_volume(affine, batch=1, dtype=torch.float32, device="cpu"):
+    """``(batch, 4, 4)`` poses with the source 150 mm before the volume centre, looking along +z."""
+    centre = affine[:3, :3] @ (torch.tensor(SHAPE, dtype=torch.float64) - 1) / 2 + affine[:3, 3]
+    T = torch.eye(4, dtype=torch.float64).repeat(batch, 1, 1)
+    T[:, :3, 3] = centre - torch.tensor([0.0, 0.0, 150.0], dtype=torch.float64)
+    return T.to(device=device, dtype=dtype)
+
+
 def _project_with_grads(vol, affine, s, t, method, reads, **knobs):
     """(values, d/ds, d/dt of sum(values²), the layouts the kernels read) under ``volume_reads=reads``."""
     ss, tt = s.clone().requires_grad_(), t.clone().requires_grad_()
@@ -143,9 +151,7 @@ def test_trilinear_texture_labelled_renders_are_exact_trilinears():
     vol, affine, _, _ = _scene()
     labels = (torch.arange(vol.numel()).reshape(SHAPE) % 2).to(torch.int32)
     det = warp_drr.Detector(height=8, width=8, sdd=300.0, row_spacing=3.0, col_spacing=3.0)
-    centre = affine[:3, :3] @ (torch.tensor(SHAPE, dtype=torch.float64) - 1) / 2 + affine[:3, 3]
-    T = torch.eye(4, dtype=torch.float32)[None]
-    T[0, :3, 3] = (centre - torch.tensor([0.0, 0.0, 150.0], dtype=torch.float64)).float()
+    T = _poses_facing_the_volume(affine)
     images = {}
     for method in ("trilinear", "trilinear_texture"):
         with launches_seen(layouts=True) as seen:
@@ -200,9 +206,7 @@ def test_cuda_graph_capture_reads_the_texture_made_before_it():
     vol = vol.cuda()
     det = warp_drr.Detector(height=16, width=16, sdd=300.0, row_spacing=3.0, col_spacing=3.0)
     drr = warp_drr.DRR(vol, affine, det, check=False)
-    centre = affine[:3, :3] @ (torch.tensor(SHAPE, dtype=torch.float64) - 1) / 2 + affine[:3, 3]
-    T = torch.eye(4, dtype=torch.float32, device="cuda")[None].repeat(2, 1, 1)
-    T[:, :3, 3] = (centre - torch.tensor([0.0, 0.0, 150.0], dtype=torch.float64)).float().cuda()
+    T = _poses_facing_the_volume(affine, batch=2, device="cuda")
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
     with settings.override(volume_reads="texture"):
@@ -227,9 +231,7 @@ def test_cuda_graph_capture_without_a_texture_reads_the_array():
     vol = vol.cuda()
     det = warp_drr.Detector(height=16, width=16, sdd=300.0, row_spacing=3.0, col_spacing=3.0)
     drr = warp_drr.DRR(vol, affine, det, check=False)
-    centre = affine[:3, :3] @ (torch.tensor(SHAPE, dtype=torch.float64) - 1) / 2 + affine[:3, 3]
-    T = torch.eye(4, dtype=torch.float32, device="cuda")[None]
-    T[:, :3, 3] = (centre - torch.tensor([0.0, 0.0, 150.0], dtype=torch.float64)).float().cuda()
+    T = _poses_facing_the_volume(affine, device="cuda")
     with settings.override(volume_reads="array"):
         expected = drr(T)  # compiles the kernels outside the capture; makes no texture
     with settings.override(volume_reads="texture"):
