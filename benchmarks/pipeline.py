@@ -260,6 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--out", str(out / "evaluate"), "--progress", "off", *extra,
     ]  # fmt: skip
     ev_args = E.build_parser().parse_args(ev_argv)
+    ev_args.argv = ev_argv  # recorded as the evaluation's command
     try:
         doc = E.run(ev_args)
     except (FileNotFoundError, ValueError, ImportError) as exc:  # bad input (a refused checkpoint): one line

@@ -45,6 +45,7 @@ import _record as run_record
 from pipeline import distribution, status_counts
 
 from mvreg.files.atomic import write_json_atomic, write_text_atomic
+from mvreg.metrics import IN_FIELD_COVERAGE
 
 SCHEMA = "temporal_pairs/1"
 _VERIFY = ["--set", "checks.verify_below=0.9", "--set", "checks.max_move_mm=0"]
@@ -60,7 +61,7 @@ VARIANTS: dict[str, list[str]] = {
     "robust": ["--preset", "robust"],
 }
 DEFAULT_VARIANTS = "default,paper,global,global+verify,temporal"
-THRESHOLDS = (0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.96)
+THRESHOLDS = (0.6, 0.65, 0.7, 0.75, 0.8, 0.82, 0.85, 0.88, 0.9, 0.92, 0.94, 0.96)
 PHYSICS = ("sim_intensity", "sim_bone", "photons", "blur", "gamma", "contrast", "collimation", "drr_intensity", "bone_multiplier")
 
 
@@ -158,11 +159,21 @@ def threshold_sweep(fine: list[dict], thresholds=THRESHOLDS) -> list[dict]:
     return rows
 
 
+def in_field(r: dict) -> bool:
+    """Whether a view shows the patient on at least :data:`~mvreg.metrics.IN_FIELD_COVERAGE` of the detector at
+    its true pose (records without the measure count as in the field)."""
+    return r.get("body_coverage", 1.0) >= IN_FIELD_COVERAGE
+
+
 def variant_row(name: str, options: list[str], records: list[dict], wall_s: float) -> dict:
-    """One variant's row from ``mvreg.evaluate``'s per-view records."""
+    """One variant's row from ``mvreg.evaluate``'s per-view records: every view, then the views in the field
+    (:func:`in_field`) apart, and how many of the others the status flagged."""
     coarse = [r for r in records if r["stage"] == "coarse" and r["counted"]]
     fine = [r for r in records if r["stage"] == "fine" and r["counted"]]
     told = status_counts(fine)  # views over 10 mm reported ok, views under 1 mm flagged
+    inside = [r for r in fine if in_field(r)]
+    outside = [r for r in fine if not in_field(r)]
+    told_in = status_counts(inside) if inside else {"over_10mm_ok": 0, "under_1mm_flagged": 0}
     return {
         "variant": name,
         "options": options,
@@ -176,6 +187,15 @@ def variant_row(name: str, options: list[str], records: list[dict], wall_s: floa
         "wall_per_pair_s": fine[0]["wall_per_pair_s"] if fine else None,
         "command_wall_s": wall_s,
         "sweep": threshold_sweep(fine),
+        "in_field": {
+            "views": len(inside),
+            "fine": distribution([r["mtre_3d_mm"] for r in inside]),
+            "flagged": sum(r["status"] != "ok" for r in inside),
+            "over_10mm_ok": told_in["over_10mm_ok"],
+            "under_1mm_flagged": told_in["under_1mm_flagged"],
+            "sweep": threshold_sweep(inside),
+        },
+        "out_of_field": {"views": len(outside), "flagged": sum(r["status"] != "ok" for r in outside)},
     }
 
 
@@ -194,6 +214,19 @@ def format_tables(rows: list[dict], skipped: list[dict]) -> str:
     ]  # fmt: skip
     body += [[s["variant"], "-", "-", "-", "-", "-", "-", "-", "-", "-", "-", s["status"]] for s in skipped]
     text = run_record.format_table(headers, body)
+    if rows and any("in_field" in r for r in rows):
+        heads = ["variant", "views in the field", "fine median", "< 1 mm", "> 10 mm", "> 10 mm ok", "< 1 mm flagged",
+                 "out of the field", "of them flagged"]  # fmt: skip
+        part = []
+        for r in rows:
+            f, o = r["in_field"], r["out_of_field"]
+            part.append([r["variant"], str(f["views"]), _f(f["fine"]["median"]),
+                         "-" if not f["views"] else f"{f['fine']['under_1mm_pct']:.0f} %",
+                         "-" if not f["views"] else f"{f['fine']['over_10mm_pct']:.0f} %",
+                         str(f["over_10mm_ok"]), str(f["under_1mm_flagged"]), str(o["views"]), str(o["flagged"])])  # fmt: skip
+        text += (f"\n\nviews in the field (the body on >= {IN_FIELD_COVERAGE:g} of the detector at the true pose) "
+                 "and the others\n")
+        text += run_record.format_table(heads, part)
     if rows:
         heads = ["verification threshold"] + [r["variant"] for r in rows]
         sweep = [
@@ -208,7 +241,8 @@ def format_tables(rows: list[dict], skipped: list[dict]) -> str:
 
 
 def _views(name: str, records: list[dict]) -> list[dict]:
-    keep = ("pair", "view", "stage", "mtre_3d_mm", "status", "reason", "similarity", "verification_score")
+    keep = ("pair", "view", "stage", "mtre_3d_mm", "status", "reason", "similarity", "verification_score",
+            "body_coverage")
     return [{"variant": name, **{k: r.get(k) for k in keep}} for r in records if r["counted"]]
 
 

@@ -192,3 +192,42 @@ def pose_errors(T: torch.Tensor, T_hat: torch.Tensor, points: torch.Tensor, dete
         "rot_deg": rotation_error_deg(T, T_hat),
         "trans_mm": translation_error_mm(T, T_hat),
     }
+
+
+#: A view whose true pose shows the body on less than this share of the detector is "out of the field":
+#: evaluations report it apart (on the chest CT's temporal pairs of docs/results.md such views showed noise or a
+#: sliver of the body's edge; 0.1 is the share below which no view there was registered).
+IN_FIELD_COVERAGE = 0.1
+
+#: The body: voxels above this HU (air is −1000, lung about −850 to −500 only in part, soft tissue about 0).
+BODY_HU = -500.0
+
+
+def body_coverage(
+    hu: torch.Tensor, affine: torch.Tensor, detector, T: torch.Tensor, *, size: int = 64, min_mm: float = 10.0
+) -> torch.Tensor:
+    """The share of the detector on which the patient shows: pixels whose ray crosses at least ``min_mm`` of
+    body (voxels above :data:`BODY_HU`), at pose ``T``.
+
+    A view whose true pose shows the body on a small share of the detector (the CT at its edge, or out of the
+    field) cannot be registered from its image, whatever the method: evaluations report such views apart.
+
+    Args:
+        hu: ``(X, Y, Z)`` the CT (HU). affine: ``(4, 4)`` voxel → world (mm). detector: a ``warp_drr.Detector``.
+        T: ``(..., 4, 4)`` ``T_world_from_cam`` (mm). size: the pixels per side it is measured at (the
+            detector resized, same field). min_mm: path length through the body (mm) for a pixel to count.
+
+    Returns:
+        ``(...)`` float64 shares in [0, 1].
+    """
+    import warp_drr
+
+    from .preprocess import resize_detector
+
+    body = (hu > BODY_HU).float()
+    det = resize_detector(detector, size, size)
+    drr = warp_drr.DRR(body, affine.to(body.device), det, check=False)
+    flat = T.reshape(-1, 4, 4)
+    with torch.no_grad():
+        length = torch.cat([drr(flat[s : s + 64].to(body.device).float()) for s in range(0, flat.shape[0], 64)])
+    return (length[:, 0] >= min_mm).double().mean((-1, -2)).cpu().reshape(T.shape[:-2])

@@ -392,6 +392,15 @@ def test_pipeline_tiny_cpu_run_trains_predicts_refines_and_reports(tmp_path):
     views = json.loads((out / "evaluate" / "results.json").read_text())["views"]
     fine = sorted(v["mtre_3d_mm"] for v in views if v["stage"] == "fine")
     assert data["rows"][1]["median"] == pytest.approx(sum(fine) / 2)
+    assert all(0 <= v["body_coverage"] <= 1 for v in views)
+    # the same final poses scored again by each verification measure: the recorded one reproduces the run's
+    scores = _load("verification_scores").main(["--results", str(out / "evaluate" / "results.json"),
+                                                "--measures", "mncc,mncc_fg,gc", "--sizes", "0,16"])  # fmt: skip
+    assert scores["recorded_measure"] == "mncc" and scores["recorded_measure_max_diff"] < 1e-5
+    assert set(scores["separation"]) == {"mncc", "mncc_fg", "gc", "mncc@16", "mncc_fg@16", "gc@16"}
+    sep = scores["separation"]["mncc"]["all views"]
+    assert sep["under_1mm"] + sep["over_10mm"] <= 2 and len(sep["sweep"]) == len(_load("verification_scores").THRESHOLDS)
+    assert len(scores["views"]) == 2 and (out / "evaluate" / "verification_scores.json").is_file()
 
 
 def test_pipeline_distribution_statistics():

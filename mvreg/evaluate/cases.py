@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from ..files.checkpoints import load_regressor
+from ..metrics import body_coverage
 from ..register import (
     REGISTER_PRESETS,
     PoseModel,
@@ -40,6 +41,18 @@ def perturb_poses(T: torch.Tensor, center, rot_deg: float, trans_mm: float, gene
     noise = torch.randn(flat.shape[0], 6, generator=generator, dtype=torch.float64) * std
     pm = PoseModel.independent(flat[None], center)
     return pm.poses(noise[None])[0].reshape(T.shape)
+
+
+def registration_defaults(args) -> None:
+    """Fill the registration options left unset (in place) from the X-rays: on simulated X-rays the DRRs know
+    the simulation's physics (μ from HU, its bone contrast) and only the degradations differ; on real X-rays
+    DiffPose's density at 2.5; the border the simulated shutters may cover."""
+    if args.intensity is None:
+        args.intensity = "diffdrr" if args.deepfluoro else args.sim_intensity
+    if args.bone_multiplier is None:
+        args.bone_multiplier = 2.5 if args.deepfluoro else args.sim_bone
+    if args.border is None:  # simulated shutters cover at most --collimation of each side
+        args.border = 0.0 if (args.deepfluoro or args.clean) else float(args.collimation or 0.0)
 
 
 def method_register_config(method: str, reg_cfg: RegisterConfig) -> RegisterConfig:
@@ -153,6 +166,9 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
     records = []
     P = case.T_true.shape[0]
     pts = case.scene.points.cpu()
+    # how much of each X-ray shows the patient at its true pose: a view mostly outside the field cannot be
+    # registered from its image, and the tables report such views apart (tables.IN_FIELD)
+    coverage = body_coverage(case.scene.hu, case.scene.affine, case.detector, case.T_true.to(case.scene.hu.device))
     for name, ckpt in case.methods.items():
         gen = torch.Generator().manual_seed(args.seed + 7)
         eps_hat = None
@@ -196,6 +212,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                     "view": i,
                     "image": case.names[p][i],
                     "counted": bool(case.counted[p, i]),
+                    "body_coverage": float(coverage[p, i]),
                 }
                 records.append(
                     {

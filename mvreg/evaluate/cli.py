@@ -7,6 +7,7 @@ import argparse
 import inspect
 import os
 import platform
+import shlex
 import sys
 import time
 from dataclasses import asdict
@@ -39,6 +40,7 @@ from .cases import (
     Case,
     evaluate_case,
     method_register_config,
+    registration_defaults,
 )
 from .deepfluoro import deepfluoro_pairs
 from .tables import METRICS, aggregate, markdown_tables
@@ -381,14 +383,7 @@ def run(args) -> dict[str, Any]:
     if args.pairs < 1 or args.batch_pairs < 1:
         raise ValueError("--pairs and --batch-pairs must be >= 1")
     device = _device(args.device)
-    # The DRRs of fine registration: on simulated X-rays the renderer knows the simulation's physics (μ from
-    # HU, its bone contrast) and only the degradations differ; on real X-rays DiffPose's density at 2.5.
-    if args.intensity is None:
-        args.intensity = "diffdrr" if args.deepfluoro else args.sim_intensity
-    if args.bone_multiplier is None:
-        args.bone_multiplier = 2.5 if args.deepfluoro else args.sim_bone
-    if args.border is None:  # simulated shutters cover at most --collimation of each side
-        args.border = 0.0 if (args.deepfluoro or args.clean) else float(args.collimation or 0.0)
+    registration_defaults(args)
     if check_register_options(args).hypotheses == "cross" and args.init_noise is not None:
         raise ValueError(
             "--hypotheses cross chooses among a regressor's estimates; --init-noise starts have none"
@@ -421,7 +416,8 @@ def run(args) -> dict[str, Any]:
     doc = {
         "format": RESULTS_FORMAT,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "command": "python -m mvreg.evaluate " + " ".join(sys.argv[1:]),
+        # the arguments it ran with: a caller in the same process (benchmarks/pipeline.py) passes its own
+        "command": "python -m mvreg.evaluate " + shlex.join(getattr(args, "argv", None) or sys.argv[1:]),
         "wall_s": time.perf_counter() - t0,
         "machine": _machine(device),
         "cts": {c.label: c.scene.source for c in cases},

@@ -82,8 +82,10 @@ class Similarity:
 
     Attributes:
         measure: ``"ncc"`` (global NCC, the paper's), ``"mncc"`` (DiffPose's multiscale NCC: global and the
-            mean NCC of every ``patch_size²`` window, weighted ``1 − patch_weight`` and ``patch_weight``) or
-            ``"gc"`` (gradient correlation: the mean of the NCCs of the two Sobel derivatives).
+            mean NCC of every ``patch_size²`` window, weighted ``1 − patch_weight`` and ``patch_weight``),
+            ``"mncc_fg"`` (``"mncc"`` whose window term counts only the windows where the DRR has contrast: for
+            the verification, :class:`Checks`) or ``"gc"`` (gradient correlation: the mean of the NCCs of the
+            two Sobel derivatives).
         patch_size, patch_weight: the patch term of ``"mncc"`` (px at the image size; it scales with a level).
         border: the outer fraction of each image side that the similarity ignores (e.g. where collimator
             shutters may lie; DiffPose crops 50 of 1536 px, 3.3 %); 0 counts every pixel.
@@ -102,7 +104,7 @@ class Similarity:
     fit_bone_range: tuple[float, float] = (0.25, 4.0)
 
     def __post_init__(self):
-        _choice("similarity", self.measure, ("ncc", "mncc", "gc"))
+        _choice("similarity", self.measure, ("ncc", "mncc", "mncc_fg", "gc"))
         _check(self.patch_size >= 2, f"patch_size must be >= 2, got {self.patch_size}")
         _check(0 <= self.patch_weight <= 1, f"patch_weight must be in [0, 1], got {self.patch_weight}")
         _check(0 <= self.border < 0.5, f"border must be a fraction in [0, 0.5), got {self.border}")
@@ -232,32 +234,43 @@ class LocalConfig:
 
 @dataclass(frozen=True)
 class Grid:
-    """A translation grid scored before a global search's rounds: ``points`` (odd, ≥ 3) per translation
-    component, ``points³`` candidates around the start ``spacing_mm`` apart (no rotation), scored at the image
-    size / ``scale``; the rounds search around its ``keep`` best local maxima, each refined, and the
-    full-resolution similarity chooses, not the grid's coarse score."""
+    """A grid scored before a global search's rounds: ``points`` (odd, ≥ 3) per component, ``points³``
+    candidates around the start, scored at the image size / ``scale``; the rounds search around its ``keep``
+    best local maxima, each refined, and the full-resolution similarity chooses, not the grid's coarse score.
+
+    ``axes``: ``"translation"`` — the three translation components ``spacing_mm`` apart (no rotation), for a
+    start whose translation is far off; ``"rotation"`` — the three rotation components (about the CT centre, in
+    the camera's axes) ``spacing_deg`` apart (no translation), for a start whose rotation is far off: rotating
+    about the CT centre keeps the centre's projection in place, so the image stays roughly aligned while the
+    grid turns the view."""
 
     points: int = 11
     spacing_mm: float = 50.0
     scale: int = 4
     keep: int = 1
+    axes: str = "translation"
+    spacing_deg: float = 8.0
 
     def __post_init__(self):
         v = self.points
         _check(isinstance(v, int) and v >= 3 and v % 2 == 1,
-               f"a translation grid needs an odd number >= 3 of points per axis (the start at the centre), "
+               f"a grid needs an odd number >= 3 of points per axis (the start at the centre), "
                f"got {v!r}")  # fmt: skip
+        _choice("the grid's axes", self.axes, ("translation", "rotation"))
         _check(isinstance(self.spacing_mm, (int, float)) and math.isfinite(self.spacing_mm) and self.spacing_mm > 0,
                f"the grid's spacing_mm must be a positive spacing in mm, got {self.spacing_mm}")  # fmt: skip
+        _check(self.axes != "rotation" or (isinstance(self.spacing_deg, (int, float))
+               and math.isfinite(self.spacing_deg) and 0 < self.spacing_deg * (self.points - 1) / 2 <= 90),
+               f"the grid's spacing_deg must be a positive spacing in degrees whose half-width (points - 1) / 2 "
+               f"x spacing_deg is at most 90, got {self.spacing_deg} with {self.points} points")  # fmt: skip
         _positive_int("the grid's scale", self.scale)
         _positive_int("the grid's keep", self.keep)
         _check(self.keep <= self.points**3,
-               f"the grid's keep ({self.keep}) exceeds the translation grid's {self.points ** 3} points")
+               f"the grid's keep ({self.keep}) exceeds the grid's {self.points ** 3} points")
 
     def describe(self) -> str:
-        return (
-            f"a translation grid of {self.points}³ ({self.spacing_mm:g} mm, 1/{self.scale}, {self.keep} maxima)"
-        )
+        step = f"{self.spacing_deg:g}°" if self.axes == "rotation" else f"{self.spacing_mm:g} mm"
+        return f"a {self.axes} grid of {self.points}³ ({step}, 1/{self.scale}, {self.keep} maxima)"
 
 
 @dataclass(frozen=True)
@@ -385,6 +398,26 @@ class Partner:
 
 
 @dataclass(frozen=True)
+class Recapture:
+    """Views whose verification score (:class:`Checks`) is left below ``below`` searched again, each on its own: from the view's own start, a
+    global search around it after ``grid`` (by default a 7³ grid of rotations 8° apart, ±24°, its 4 best maxima),
+    each maximum refined by the local stage; the view keeps the new pose only where its verification score is
+    higher — never a pose the verification likes less, and its partner view is left as it is. A regressor's
+    estimate of a temporal view can be 10-25° off in rotation (docs/results.md), outside the global search's
+    spread and the translation grid's reach."""
+
+    below: float = 0.82
+    grid: Grid = field(default_factory=lambda: Grid(axes="rotation", points=7, spacing_deg=8.0, keep=4))
+
+    def __post_init__(self):
+        _check(isinstance(self.below, (int, float)) and math.isfinite(self.below) and -1 <= self.below <= 1,
+               f"recapture.below must be a verification score in [-1, 1], got {self.below}")  # fmt: skip
+
+    def describe(self) -> str:
+        return f"views verified below {self.below:g} searched again after {self.grid.describe()}"
+
+
+@dataclass(frozen=True)
 class Checks:
     """What flags a registered view.
 
@@ -401,6 +434,9 @@ class Checks:
             contrast, with this measure) — a verdict independent of what the optimisation ascended; a view
             scoring below ``verify_below`` is a ``"warning"`` ("not verified"), never ``"ok"`` (-1: no check;
             the score is recorded either way). The partner stage (:class:`Partner`) starts such views again.
+        verify_size: the image size (pixels per side) the verification scores at: the working size divided by
+            the nearest whole factor (0: the working size itself). The score's level depends on the pixel size
+            (noise averages out in larger pixels), so a threshold holds across working sizes only at one size.
     """
 
     fail_drop: float = 0.0
@@ -408,10 +444,13 @@ class Checks:
     min_field_fraction: float = 0.5
     verify_measure: str = "mncc"
     verify_below: float = -1.0
+    verify_size: int = 0
 
     def __post_init__(self):
         _finite("max_move_mm", self.max_move_mm, 0, " (0: no check)")
-        _choice("verify_measure", self.verify_measure, ("ncc", "mncc", "gc"))
+        _choice("verify_measure", self.verify_measure, ("ncc", "mncc", "mncc_fg", "gc"))
+        _check(isinstance(self.verify_size, int) and self.verify_size >= 0,
+               f"verify_size must be a size in pixels (0: the working size), got {self.verify_size!r}")
         _check(isinstance(self.verify_below, (int, float)) and -1 <= self.verify_below <= 1,
                f"verify_below must be a similarity in [-1, 1] (-1: no check), got {self.verify_below}")  # fmt: skip
         _check(0 <= self.min_field_fraction <= 1,
@@ -451,6 +490,8 @@ class RegisterConfig:
             search.
         partner: :class:`Partner`, temporal views below the verification threshold restarted from their
             partner's pose, or ``None``; needs ``checks.verify_below`` and independent views.
+        recapture: :class:`Recapture`, views with a low verification score searched again from their own
+            start after a grid, or ``None``; needs a global search and independent views.
         checks: :class:`Checks`, what flags a view.
         drr: :class:`DRRModel`, what the DRRs integrate.
         mode: ``"independent"`` (one pose per view, the paper's) or ``"joint"`` (one pose per group, tied
@@ -467,6 +508,7 @@ class RegisterConfig:
     restarts: Restarts | None = None
     retries: Retries | None = None
     partner: Partner | None = None
+    recapture: Recapture | None = None
     checks: Checks = field(default_factory=Checks)
     drr: DRRModel = field(default_factory=DRRModel)
     mode: str = "independent"
@@ -481,6 +523,10 @@ class RegisterConfig:
         _check(self.partner is None or (self.checks.verify_below > -1 and self.mode == "independent"),
                "the partner stage restarts views below checks.verify_below from their partner's pose: it needs "
                "a verification threshold (--set checks.verify_below=S) and independent views")  # fmt: skip
+        _check(self.recapture is None or (self.mode == "independent" and self.global_search is not None),
+               "the recapture stage searches views with a low verification score again through the global stage: "
+               "it needs a global search (--set global_search.candidates=64, or --preset global) and independent "
+               "views")  # fmt: skip
 
     @property
     def score_scale(self) -> int:
@@ -494,7 +540,7 @@ class RegisterConfig:
         if mode == "joint":
             mode = "joint through the fixed rig" if fixed else "joint, oracle twists"
         parts = [mode, self.local.describe()]
-        parts += [stage.describe() for stage in (self.restarts, self.global_search, self.retries, self.partner)
+        parts += [stage.describe() for stage in (self.restarts, self.global_search, self.retries, self.partner, self.recapture)
                   if stage]  # fmt: skip
         if self.drr.pyramid:
             parts.append("coarse renders from the shrunk volume (pyramid)")

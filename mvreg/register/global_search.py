@@ -68,17 +68,32 @@ class GlobalSearchResult:
     time_s: float
 
 
-def translation_grid(points: int, spacing_mm: float) -> torch.Tensor:
-    """The translation grid's offsets: ``(points³, 6)`` float64, no rotation, the translation components on a
-    centred cubic grid of ``points`` per axis (odd, so that the start itself is row ``points³ // 2``) at
-    ``spacing_mm`` (mm)."""
+def offset_grid(points: int, spacing: float, axes: str = "translation") -> torch.Tensor:
+    """A grid's offsets: ``(points³, 6)`` float64, the three ``axes`` components (``"translation"``, mm, or
+    ``"rotation"``, rad) on a centred cubic grid of ``points`` per axis (odd, so that the start itself is row
+    ``points³ // 2``) ``spacing`` apart, the other three zero."""
     if points < 3 or points % 2 == 0:
-        raise ValueError(f"the translation grid needs an odd number >= 3 of points per axis, got {points}")
-    axis = (torch.arange(points, dtype=torch.float64) - (points - 1) / 2) * float(spacing_mm)
-    tx, ty, tz = torch.meshgrid(axis, axis, axis, indexing="ij")
+        raise ValueError(f"a grid needs an odd number >= 3 of points per axis, got {points}")
+    if axes not in ("translation", "rotation"):
+        raise ValueError(f"a grid's axes are 'translation' or 'rotation', got {axes!r}")
+    axis = (torch.arange(points, dtype=torch.float64) - (points - 1) / 2) * float(spacing)
+    a, b, c = torch.meshgrid(axis, axis, axis, indexing="ij")
     out = torch.zeros(points**3, 6, dtype=torch.float64)
-    out[:, 3:] = torch.stack([tx.flatten(), ty.flatten(), tz.flatten()], dim=1)
+    cols = slice(3, 6) if axes == "translation" else slice(0, 3)
+    out[:, cols] = torch.stack([a.flatten(), b.flatten(), c.flatten()], dim=1)
     return out
+
+
+def grid_offsets(grid) -> torch.Tensor:
+    """A :class:`~.config.Grid`'s ``(points³, 6)`` offsets (:func:`offset_grid`; its ``spacing_deg`` in rad)."""
+    if grid.axes == "rotation":
+        return offset_grid(grid.points, math.radians(grid.spacing_deg), "rotation")
+    return offset_grid(grid.points, grid.spacing_mm, "translation")
+
+
+def translation_grid(points: int, spacing_mm: float) -> torch.Tensor:
+    """The translation grid's offsets (:func:`offset_grid` over the translations, ``spacing_mm`` apart)."""
+    return offset_grid(points, spacing_mm, "translation")
 
 
 def candidate_offsets(k: int, rot_deg: float, trans_mm: float, seed: int, rounds: int = 1) -> list[torch.Tensor]:
@@ -221,14 +236,14 @@ def global_search(problem, model: PoseModel, search: GlobalSearch, similarity: S
     best_score = score_initial = None
     grid = search.grid
     if grid is not None:
-        # A dense translation grid first, at a coarser render: a start whose translation is far outside the
-        # random rounds' spread (a regressor's estimate can be 100-300 mm off while its rotation is close) is
-        # moved next to the right one; the rounds below then search around the grid's best maxima.
+        # A dense grid first, at a coarser render: a start whose translation (or rotation) is far outside the
+        # random rounds' spread (a regressor's estimate can be 100-300 mm off while its rotation is close, or
+        # 10-25° off in rotation) is moved next to the right one; the rounds below search around its maxima.
         score_initial = score_of(poses_of(centre))[0].clone()
         grid_fn = score_fn
         if grid.scale != search.scale:
             grid_fn = CandidateScorer(problem, flat, similarity, grid.scale, labels)
-        cand = candidates(centre, translation_grid(grid.points, grid.spacing_mm))[0]  # (k, G, ·, ·)
+        cand = candidates(centre, grid_offsets(grid))[0]  # (k, G, ·, ·)
         h, w = grid_fn.targets.shape[-2:]
         chunk = max(1, GRID_PIXELS_PER_RENDER // (G * N * h * w))
         s = torch.cat([score_of(poses_of(c), grid_fn) for c in cand.split(chunk)])  # (k, G, N)

@@ -10,14 +10,14 @@ from .config import Checks, RegisterConfig, Similarity
 from .poses import PoseModel
 from .problem import RegistrationProblem
 from .result import RegistrationResult
-from .stages import GlobalStage, LocalStage, PartnerStage, RestartStage, RetryStage, Stage
+from .stages import GlobalStage, LocalStage, PartnerStage, RecaptureStage, RestartStage, RetryStage, Stage
 from .verify import Verifier, flag_unverified
 
 
 def stages_of(cfg: RegisterConfig) -> list[Stage]:
     """The stages ``cfg`` asks for, in the order they run: the global stage (``cfg.global_search``) or the
-    local stage alone, then the restarts (``cfg.restarts``), the retries (``cfg.retries``) and the partner
-    stage (``cfg.partner``)."""
+    local stage alone, then the restarts (``cfg.restarts``), the retries (``cfg.retries``), the partner
+    stage (``cfg.partner``) and the recapture stage (``cfg.recapture``)."""
     local, checks = cfg.local, cfg.checks
     search = None if cfg.global_search is None else GlobalStage(cfg.global_search, local, checks)
     stages: list[Stage] = [search or LocalStage(local, checks)]
@@ -27,6 +27,8 @@ def stages_of(cfg: RegisterConfig) -> list[Stage]:
         stages.append(RetryStage(cfg.retries, search))
     if cfg.partner is not None:
         stages.append(PartnerStage(cfg.partner, stages[0], local.similarity, checks))
+    if cfg.recapture is not None:
+        stages.append(RecaptureStage(cfg.recapture, search, local.similarity, checks))
     return stages
 
 

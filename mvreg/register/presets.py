@@ -7,7 +7,8 @@ import dataclasses
 from typing import Any, Mapping
 
 from .config import (
-    Checks, GlobalSearch, Grid, LocalConfig, Optimizer, RegisterConfig, Restarts, Retries, Similarity, levels,
+    Checks, DRRModel, GlobalSearch, Grid, LocalConfig, Optimizer, Recapture, RegisterConfig, Restarts, Retries, Similarity,
+    levels,
 )
 
 #: Named fine-registration recipes (:func:`register_preset`); every part not named is the paper's default.
@@ -28,9 +29,11 @@ from .config import (
 #: views: 0.21 mm, 70 %, 30 % without, 0.10 mm, 95 %, 5 % with them); the retries starting with an 11³
 #: translation grid (``retries.grid``, its 4 best maxima refined): on the chest CT 0.10 mm, 100 % under 1 mm,
 #: 0 % over 10 mm. The default for such views. ``temporal``: ``global``'s stages with up to two retries of the
-#: pairs that end below a verification threshold, and the views still below it flagged: on 100 views of the chest
-#: CT's temporal pairs (H100, 256²) ``global``'s stages put 85 % under 1 mm against the paper's 0 %, and every
-#: view they left over 10 mm scored below the threshold (docs/results.md). The default for temporal views.
+#: pairs that end below a verification threshold, then each view still below it searched again on its own after a
+#: rotation grid (the recapture stage), the views still below it flagged, the coarse renders from the shrunk
+#: volume: on 100 views of the chest CT's temporal pairs (H200, 256²) 98 % of the 92 views that show the patient
+#: under 1 mm and none over 10 mm, against the paper's 2 % and 3 %; every view over 10 mm flagged (docs/results.md).
+#: The default for temporal views.
 _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` share
     levels=levels(4, 2, 1),
     optimizer=Optimizer(lr_rot=1.75e-3, lr_trans=1.75, schedule="step"),
@@ -38,9 +41,13 @@ _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` s
     return_best=True,
 )
 _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)
-#: ``temporal``'s verification threshold (mncc at the final pose): on the chest CT's temporal pairs the views
-#: left over 10 mm scored at most 0.765 (256², 12 views) and 0.817 (128², 5 views), the views under 1 mm at
-#: least 0.676 and 0.842 (docs/results.md).
+#: ``temporal``'s verification threshold (mncc at the final pose, the bone contrast fitted): a view verified below
+#: it is searched again (the retries, the recapture stage; kept only where its score rises) and, if still below,
+#: a warning. On 100 views of the chest CT's temporal pairs (H200, 256², seed 2026) after the recapture stage the
+#: views left over 10 mm (all 8 out of the field) scored at most 0.571, the captured ones from 0.658: at 0.82 none
+#: of the former passes and 12 of 90 captured views are flagged; 0.7 would flag 3 (docs/results.md). The default
+#: stays at 0.82: a far-off view reported ok is the worse error, and lower thresholds were measured on these
+#: views only (on the 32² phantom a view 65 mm off scored 0.73).
 TEMPORAL_VERIFY_BELOW = 0.82
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
     "paper": RegisterConfig(),
@@ -65,15 +72,19 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
     ),
     "temporal": RegisterConfig(
         # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
-        # the paper's 0 %. A pair with a view below the verification threshold runs again, its global search
-        # widened (this local stage's final similarity is the verification score: mncc at full resolution, the
-        # bone contrast fitted), and a view still below it is a warning: every view left over 10 mm there scored
-        # below mncc 0.82 (global's at 256², temporal's at 128²). max_move is off: an estimate far off must move far to be corrected, and the
-        # check flagged nearly every such view (docs/results.md).
+        # the paper's 0 %. A pair with a view verified below 0.82 runs again, its global search widened (this
+        # local stage's final similarity is the verification score: mncc at full resolution, the bone contrast
+        # fitted); then each view still below 0.82 is searched again on its own after a rotation grid (±24°, 8°
+        # apart), kept only where its score rises: the views left over 10 mm inside the field had started 10-25°
+        # off in rotation. A view still below 0.82 is a warning. The coarse renders read the shrunk volume (the
+        # pyramid): the same views captured, 1.75 against 2.37 s per pair (H200). max_move is off: an estimate
+        # far off must move far to be corrected, and the check flagged nearly every such view (docs/results.md).
         local=_ROBUST_LOCAL,
         global_search=_GLOBAL,
         retries=Retries(count=2, below=TEMPORAL_VERIFY_BELOW),
+        recapture=Recapture(below=TEMPORAL_VERIFY_BELOW),
         checks=Checks(verify_below=TEMPORAL_VERIFY_BELOW, max_move_mm=0.0),
+        drr=DRRModel(pyramid=True),
     ),
 }
 

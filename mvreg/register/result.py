@@ -45,6 +45,9 @@ class RegistrationResult:
         partner: ``None`` without the partner stage; else ``{"restarted": (R, G, N) bool, "score": (R + 1, G,
             N), "chosen": (G, N)}``: the views each round restarted from their partner's pose, every run's
             verification score (NaN where a view was not restarted) and the run each view kept.
+        recapture: ``None`` without the recapture stage; else ``{"searched": (G, N) bool, "score": (2, G, N),
+            "won": (G, N) bool}``: the views searched again, their verification score before and after (NaN
+            where not searched) and whether the new pose was kept.
         bone_factor: ``None`` without ``fit_bone``; else ``(G, N)`` the bone factor fitted at the returned poses
             (relative to the config's ``bone_multiplier``).
         verification: ``(G, N)`` float64 each view's verification score at the returned pose
@@ -73,6 +76,7 @@ class RegistrationResult:
     global_search: dict[str, Any] | None = field(default=None, repr=False)
     retries: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     partner: dict[str, torch.Tensor] | None = field(default=None, repr=False)
+    recapture: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     bone_factor: torch.Tensor | None = None
     verification: torch.Tensor | None = None
     engine: str = "loop"
@@ -106,6 +110,15 @@ class RegistrationResult:
                 view["partner"] = {
                     "chosen_run": int(self.partner["chosen"][g, i]),
                     "score_per_run": [None if math.isnan(x) else x for x in sc],
+                }
+        if self.recapture is not None:
+            for i, view in enumerate(views):
+                before, after = self.recapture["score"][:, g, i].tolist()
+                view["recapture"] = {
+                    "searched": bool(self.recapture["searched"][g, i]),
+                    "score_before": None if math.isnan(before) else before,
+                    "score_after": None if math.isnan(after) else after,
+                    "kept": bool(self.recapture["won"][g, i]),
                 }
         if self.verification is not None:
             for i, view in enumerate(views):

@@ -155,6 +155,32 @@ def merge_runs(res: RegistrationResult, again: RegistrationResult, idx: torch.Te
     return merged, won
 
 
+def merge_views(res: RegistrationResult, again: RegistrationResult, views: torch.Tensor, won: torch.Tensor):
+    """``res`` with single views replaced by ``again``'s where ``won``: ``views`` ``(k, 2)`` the ``(group,
+    view)`` of each of ``again``'s ``k`` one-view groups, ``won`` ``(k,)`` bool."""
+    T = res.T_world_from_cam.clone()
+    sim, last = res.similarity.clone(), res.similarity_last.clone()
+    bone = None if res.bone_factor is None or again.bone_factor is None else res.bone_factor.clone()
+    status = [list(r) for r in res.status]
+    reasons = [list(r) for r in res.reasons]
+    iterations = list(res.iterations)
+    for k, (g, i) in enumerate(views.tolist()):
+        iterations[g] += again.iterations[k]
+        if not won[k]:
+            continue
+        T[g, i] = again.T_world_from_cam[k, 0].to(T)
+        sim[g, i] = again.similarity[k, 0].to(sim)
+        last[g, i] = again.similarity_last[k, 0].to(last)
+        if bone is not None:
+            bone[g, i] = again.bone_factor[k, 0].to(bone)
+        status[g][i], reasons[g][i] = again.status[k][0], again.reasons[k][0]
+    return dataclasses.replace(
+        res, T_world_from_cam=T, similarity=sim, similarity_last=last, status=status, reasons=reasons,
+        iterations=iterations, time_s=res.time_s + again.time_s, setup_s=res.setup_s + again.setup_s,
+        bone_factor=bone, engine_timing=add_timing(res.engine_timing, again.engine_timing),
+    )  # fmt: skip
+
+
 def add_timing(a, b):
     """The sum of two runs' ``engine_timing`` (``None`` stays ``None``)."""
     if a is None or b is None:

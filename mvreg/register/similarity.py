@@ -33,6 +33,11 @@ def _zscore(x: torch.Tensor, eps: float = 1e-8, mask: torch.Tensor | None = None
     return ((flat - mu) * w / torch.sqrt(var + eps)).view_as(x)
 
 
+#: ``"mncc_fg"``'s foreground: windows whose DRR variance exceeds this share of the DRR's global variance (the
+#: images are z-scored, so a share; air windows of a DRR have none).
+FOREGROUND_VARIANCE = 1e-3
+
+
 def similarity_target(
     target: torch.Tensor,
     kind: str = "ncc",
@@ -74,8 +79,8 @@ def similarity_target(
         return sim
     if kind == "gc":
         return _gradient_correlation(target.to(_F64), m)
-    if kind != "mncc":
-        raise ValueError(f"similarity must be 'ncc', 'mncc' or 'gc', got {kind!r}")
+    if kind not in ("mncc", "mncc_fg"):
+        raise ValueError(f"similarity must be 'ncc', 'mncc', 'mncc_fg' or 'gc', got {kind!r}")
     p = int(patch_size)
     if p > min(target.shape[-2:]):
         raise ValueError(
@@ -104,7 +109,12 @@ def similarity_target(
         local = cov / torch.sqrt((vm + eps) * (vt + eps))
         if inside is not None:
             local = local * inside
-        return ((1 - w) * glob + w * local.flatten(1).sum(1) / n_windows).to(moving.dtype)
+        if kind == "mncc_fg":  # the windows where the DRR shows something: air windows say nothing either way
+            fg = (vm > FOREGROUND_VARIANCE).to(_F64) * (1.0 if inside is None else inside)
+            patch = (local * fg).flatten(1).sum(1) / fg.flatten(1).sum(1).clamp_min(1.0)
+        else:
+            patch = local.flatten(1).sum(1) / n_windows
+        return ((1 - w) * glob + w * patch).to(moving.dtype)
 
     return sim
 

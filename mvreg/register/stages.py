@@ -1,23 +1,25 @@
 """The stages of a registration, as objects that :mod:`.pipeline` runs in order: the first stage registers from
 the pose model's starts — :class:`LocalStage` (the paper's local optimisation alone) or :class:`GlobalStage`
-(a global search, then the local stage from each of its tracks) — and each later one, :class:`RestartStage`
-and :class:`RetryStage`, runs more and keeps, per view, the better result (:mod:`.selection`).
+(a global search, then the local stage from each of its tracks) — and each later one, :class:`RestartStage`,
+:class:`RetryStage`, :class:`PartnerStage` and :class:`RecaptureStage`, runs more and keeps, per view, the better
+result (:mod:`.selection`).
 
 Every stage reads the part of the :class:`RegisterConfig` that is its own; a stage absent from a registration
 is simply not in its list."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
 
-from .config import Checks, GlobalSearch, Grid, LocalConfig, Partner, Restarts, Retries, Similarity
+from .config import Checks, GlobalSearch, Grid, LocalConfig, Partner, Recapture, Restarts, Retries, Similarity
 from .global_search import CandidateScorer, global_search
 from .local import run_local
 from .poses import PoseModel
 from .result import RegistrationResult
-from .selection import best_of, group_score, is_below, merge_runs, retry_groups
+from .selection import best_of, group_score, is_below, merge_runs, merge_views, retry_groups
 
 
 class Stage:
@@ -179,6 +181,48 @@ class PartnerStage(Stage):
             scores[k, idx] = torch.where(need[idx], new, torch.full_like(new, math.nan))
             chosen[idx] = torch.where(won, k, chosen[idx])
         res.partner = {"restarted": restarted, "score": scores, "chosen": chosen}
+        return res
+
+
+class RecaptureStage(Stage):
+    """Each view whose verification score is left below ``recapture.below`` searched again on its own
+    (:class:`~.config.Recapture`):
+    ``search`` (the :class:`GlobalStage`) from the view's own start after ``recapture.grid``, then the local
+    stage from each of its maxima; the view keeps the new pose only where its verification score rises (its
+    partner view, verified or not, is left as it is: each searched view is a one-view group of its own, so a
+view recaptured in a batch ends as it does alone).
+    ``result.recapture`` lists ``{"searched": (G, N) bool, "score": (2, G, N) before / after (NaN where not
+    searched), "won": (G, N) bool}``."""
+
+    def __init__(self, recapture: Recapture, search: GlobalStage, similarity: Similarity, checks: Checks):
+        self.recapture, self.similarity, self.checks = recapture, similarity, checks
+        self.search = GlobalStage(
+            dataclasses.replace(search.search, grid=recapture.grid), search.local, search.checks
+        )
+
+    def run(self, problem, model: PoseModel, res: RegistrationResult, progress=None) -> RegistrationResult:
+        from .verify import Verifier
+
+        G, N = model.shape
+        score = Verifier(problem, self.similarity, self.checks)(res.T_world_from_cam)
+        low = is_below(score, self.recapture.below)
+        scores = torch.full((2, G, N), math.nan, dtype=torch.float64)
+        scores[0] = score
+        won_all = torch.zeros(G, N, dtype=torch.bool)
+        if low.any():
+            views = low.nonzero()  # (k, 2): each view searched on its own, as a one-view group
+            g, i = views[:, 0], views[:, 1]
+            sub = dataclasses.replace(problem, targets=problem.targets[g.to(problem.targets.device),
+                                                                       i.to(problem.targets.device)][:, None])  # fmt: skip
+            starts = PoseModel.independent(model.initial_poses().double().cpu()[g, i][:, None], model.center.cpu())
+            again = self.search.run(sub, starts, progress)
+            new = Verifier(sub, self.similarity, self.checks)(again.T_world_from_cam)[:, 0]
+            old = score[g, i]
+            won = torch.isfinite(new) & (~torch.isfinite(old) | (new > old))
+            res = merge_views(res, again, views, won)
+            scores[1, g, i] = new
+            won_all[g, i] = won
+        res.recapture = {"searched": low, "score": scores, "won": won_all}
         return res
 
 

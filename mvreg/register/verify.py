@@ -25,11 +25,20 @@ class Verifier:
         sim = dataclasses.replace(similarity, measure=checks.verify_measure)
         labels = problem.bone_labels() if sim.fit_bone else None
         self.shape = problem.shape
-        self.scorer = CandidateScorer(problem, problem.checked_targets(), sim, 1, labels)
+        self.scorer = CandidateScorer(problem, problem.checked_targets(), sim, verify_factor(problem, checks), labels)
 
     def __call__(self, T: torch.Tensor) -> torch.Tensor:
         G, N = self.shape
         return self.scorer(T.reshape(1, G * N, 4, 4)).view(G, N)
+
+
+def verify_factor(problem, checks: Checks) -> int:
+    """The downsampling factor of the verification's render: the whole factor nearest the working size /
+    ``checks.verify_size`` (1 without one, or where the working size is already smaller)."""
+    if not checks.verify_size:
+        return 1
+    H, W = problem.targets.shape[-2:]
+    return max(1, round(min(H, W) / checks.verify_size))
 
 
 def unverified(score: torch.Tensor, checks: Checks) -> torch.Tensor:

@@ -31,7 +31,9 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_temporal_one_otherwise()
     assert (temporal.mode, temporal.global_search, temporal.local) == ("independent", rig.global_search,
                                                                       R.register_preset("global").local)
     assert temporal.retries == R.Retries(count=2, below=0.82) and temporal.partner is None
-    assert (temporal.checks.verify_below, temporal.checks.max_move_mm) == (0.82, 0.0)
+    assert temporal.recapture == R.Recapture(below=0.82)  # views below it searched again after a rotation grid
+    assert (temporal.checks.verify_below, temporal.checks.max_move_mm) == (0.82, 0.0)  # the status threshold
+    assert temporal.drr.pyramid and not rig.drr.pyramid  # temporal's coarse renders read the shrunk volume
     assert _cfg(["--preset", "paper"], fixed=True).mode == "independent"  # the reproducible setting
     # options still override single fields of the chosen preset, the mode among them
     over = _cfg(["--mode", "independent", "--iterations", "9"], fixed=True)
