@@ -435,8 +435,11 @@ class Checks:
             scoring below ``verify_below`` is a ``"warning"`` ("not verified"), never ``"ok"`` (-1: no check;
             the score is recorded either way). The partner stage (:class:`Partner`) starts such views again.
         verify_size: the image size (pixels per side) the verification scores at: the working size divided by
-            the nearest whole factor (0: the working size itself). The score's level depends on the pixel size
-            (noise averages out in larger pixels), so a threshold holds across working sizes only at one size.
+            the nearest whole factor (0: the working size itself), so that one threshold means one thing at
+            every working size (on the chest CT's temporal pairs the scores moved by under 0.02 between 256²,
+            128² and 64², docs/results.md).
+            With ``DRRModel.pyramid`` a verification at a smaller size renders the shrunk volume, as every render
+            at a downsampling factor does.
     """
 
     fail_drop: float = 0.0

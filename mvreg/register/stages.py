@@ -186,13 +186,12 @@ class PartnerStage(Stage):
 
 class RecaptureStage(Stage):
     """Each view whose verification score is left below ``recapture.below`` searched again on its own
-    (:class:`~.config.Recapture`):
-    ``search`` (the :class:`GlobalStage`) from the view's own start after ``recapture.grid``, then the local
-    stage from each of its maxima; the view keeps the new pose only where its verification score rises (its
-    partner view, verified or not, is left as it is: each searched view is a one-view group of its own, so a
-view recaptured in a batch ends as it does alone).
-    ``result.recapture`` lists ``{"searched": (G, N) bool, "score": (2, G, N) before / after (NaN where not
-    searched), "won": (G, N) bool}``."""
+    (:class:`~.config.Recapture`): ``search`` (the :class:`GlobalStage`) from the view's own start after
+    ``recapture.grid``, then the local stage from each of its maxima; the view keeps the new pose only where its
+    verification score rises (its partner view, verified or not, is left as it is: each searched view is a
+    one-view group of its own, so a view recaptured in a batch ends as it does alone). ``result.recapture``
+    lists ``{"searched": (G, N) bool, "score": (2, G, N) before / after (NaN where not searched), "won": (G, N)
+    bool}``; ``result.global_search`` still describes the first stage's search."""
 
     def __init__(self, recapture: Recapture, search: GlobalStage, similarity: Similarity, checks: Checks):
         self.recapture, self.similarity, self.checks = recapture, similarity, checks
