@@ -1,7 +1,7 @@
 """How well each verification measure tells captured views from failed ones, from an evaluation's final poses.
 
-``mvreg.evaluate`` records every view's final pose (``T_world_from_cam``) and its 3D mTRE. This re-creates the
-evaluation's X-rays (the same command, the same seed: simulated X-rays are a function of the seed) and scores
+``mvreg.evaluate`` records every view's final pose (``T_world_from_cam``) and its 3D mTRE. For the evaluation's
+first CT and method (simulated X-rays; DeepFluoro's real ones are not re-created), this re-creates its X-rays (the same command, the same seed: simulated X-rays are a function of the seed) and scores
 every view once more at its final pose by each measure of ``--measures`` — the verification of
 :mod:`mvreg.register.verify` (the registration's similarity settings, fitted bone contrast and working size,
 with that measure) — then reports, over all views and over the views in the field (the body on at least
@@ -104,6 +104,8 @@ def score_views(doc: dict, args: argparse.Namespace, measures: list[str], sizes:
     from mvreg.register.options import register_config_from_args
     from mvreg.register.verify import Verifier
 
+    if args.deepfluoro:
+        raise SystemExit("verification_scores: re-creates simulated X-rays only, not DeepFluoro's")
     registration_defaults(args)
     case = _cases(args, device)[0]
     cfg = register_config_from_args(args, fixed=case.fixed)

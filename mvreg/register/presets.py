@@ -68,6 +68,10 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         # s) and a short finest level (382 iterations, shares 166,166,50, rates 1,1,0.1: 104 s) met the CPU
         # wall but lost pairs the default recovers (two and one) (docs/results.md)
         retries=Retries(count=2, grid=Grid(points=11, keep=4)),
+        # the status: a pair still below retries.below after them is a warning (on the chest CT every pair left
+        # over 10 mm ended at or below 0.81); max_move is off: a regressor's estimate 100-200 mm off must move
+        # that far to be corrected, and the check flagged 4 of 12 captured views (docs/results.md)
+        checks=Checks(max_move_mm=0.0),
         mode="joint",
     ),
     "temporal": RegisterConfig(

@@ -34,6 +34,7 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_temporal_one_otherwise()
     assert temporal.recapture == R.Recapture(below=0.82)  # views below it searched again after a rotation grid
     assert (temporal.checks.verify_below, temporal.checks.max_move_mm) == (0.82, 0.0)  # the status threshold
     assert temporal.drr.pyramid and not rig.drr.pyramid  # temporal's coarse renders read the shrunk volume
+    assert rig.checks.max_move_mm == 0.0 and rig.checks.verify_below == -1  # its status: the retries' threshold
     assert _cfg(["--preset", "paper"], fixed=True).mode == "independent"  # the reproducible setting
     # options still override single fields of the chosen preset, the mode among them
     over = _cfg(["--mode", "independent", "--iterations", "9"], fixed=True)
