@@ -167,7 +167,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
     P = case.T_true.shape[0]
     pts = case.scene.points.cpu()
     # how much of each X-ray shows the patient at its true pose: a view mostly outside the field cannot be
-    # registered from its image, and the tables report such views apart (tables.IN_FIELD)
+    # registered from its image, and benchmarks report such views apart (metrics.IN_FIELD_COVERAGE)
     coverage = body_coverage(case.scene.hu, case.scene.affine, case.detector, case.T_true.to(case.scene.hu.device))
     for name, ckpt in case.methods.items():
         gen = torch.Generator().manual_seed(args.seed + 7)
