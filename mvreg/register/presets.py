@@ -32,7 +32,8 @@ from .config import (
 #: pairs that end below a verification threshold, then each view still below it searched again on its own after a
 #: rotation grid (the recapture stage), the views still below it flagged, the coarse renders from the shrunk
 #: volume: on 100 views of the chest CT's temporal pairs (H200, 256²) 98 % of the 92 views that show the patient
-#: under 1 mm and none over 10 mm, against the paper's 2 % and 3 %; every view over 10 mm flagged (docs/results.md).
+#: under 1 mm and none over 10 mm, against the paper's 2 % and 3 %; every view over 10 mm flagged there, though on
+#: 6 held-out pairs (CPU, 128²) a view 42 mm off verified at 0.909 was reported ok (docs/results.md).
 #: The default for temporal views.
 _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` share
     levels=levels(4, 2, 1),
