@@ -45,7 +45,7 @@ import _record as run_record
 from pipeline import distribution, status_counts
 
 from mvreg.files.atomic import write_json_atomic, write_text_atomic
-from mvreg.metrics import IN_FIELD_COVERAGE
+from mvreg.metrics import IN_FIELD_COVERAGE, in_field
 
 SCHEMA = "temporal_pairs/1"
 _VERIFY = ["--set", "checks.verify_below=0.9", "--set", "checks.max_move_mm=0"]
@@ -159,15 +159,9 @@ def threshold_sweep(fine: list[dict], thresholds=THRESHOLDS) -> list[dict]:
     return rows
 
 
-def in_field(r: dict) -> bool:
-    """Whether a view shows the patient on at least :data:`~mvreg.metrics.IN_FIELD_COVERAGE` of the detector at
-    its true pose (records without the measure count as in the field)."""
-    return r.get("body_coverage", 1.0) >= IN_FIELD_COVERAGE
-
-
 def variant_row(name: str, options: list[str], records: list[dict], wall_s: float) -> dict:
     """One variant's row from ``mvreg.evaluate``'s per-view records: every view, then the views in the field
-    (:func:`in_field`) apart, and how many of the others the status flagged."""
+    (:func:`mvreg.metrics.in_field`) apart, and how many of the others the status flagged."""
     coarse = [r for r in records if r["stage"] == "coarse" and r["counted"]]
     fine = [r for r in records if r["stage"] == "fine" and r["counted"]]
     told = status_counts(fine)  # views over 10 mm reported ok, views under 1 mm flagged

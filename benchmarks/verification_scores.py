@@ -40,7 +40,7 @@ import torch
 import _record as run_record
 
 from mvreg.files.atomic import write_json_atomic
-from mvreg.metrics import IN_FIELD_COVERAGE
+from mvreg.metrics import IN_FIELD_COVERAGE, in_field
 
 SCHEMA = "verification_scores/1"
 MEASURES = ("mncc", "mncc_fg", "gc", "ncc")
@@ -140,12 +140,6 @@ def score_views(doc: dict, args: argparse.Namespace, measures: list[str], sizes:
 def label(measure: str, size: int) -> str:
     """A score's name: the measure, and ``@size`` where it is not the working size's."""
     return measure if not size else f"{measure}@{size}"
-
-
-def in_field(r: dict) -> bool:
-    """A view in the field (a record without the measure counts as one)."""
-    c = r.get("body_coverage")
-    return (1.0 if c is None else c) >= IN_FIELD_COVERAGE
 
 
 def _f(x):

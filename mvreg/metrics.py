@@ -199,6 +199,13 @@ def pose_errors(T: torch.Tensor, T_hat: torch.Tensor, points: torch.Tensor, dete
 #: sliver of the body's edge; 0.1 is the share below which no view there was registered).
 IN_FIELD_COVERAGE = 0.1
 
+def in_field(record: dict) -> bool:
+    """Whether an evaluation record's view shows the patient on at least :data:`IN_FIELD_COVERAGE` of the
+    detector at its true pose (``record["body_coverage"]``; a record without the measure counts as in the field)."""
+    coverage = record.get("body_coverage")
+    return (1.0 if coverage is None else coverage) >= IN_FIELD_COVERAGE
+
+
 #: The body: voxels above this HU (air is −1000, lung about −850 to −500 only in part, soft tissue about 0).
 BODY_HU = -500.0
 

@@ -403,7 +403,7 @@ class Recapture:
     global search around it after ``grid`` (by default a 7³ grid of rotations 8° apart, ±24°, its 4 best maxima),
     each maximum refined by the local stage; the view keeps the new pose only where its verification score is
     higher — never a pose the verification likes less, and its partner view is left as it is. A regressor's
-    estimate of a temporal view can be 10-25° off in rotation (docs/results.md), outside the global search's
+    estimate of a temporal view can be 11-19° off in rotation (docs/results.md), outside the global search's
     spread and the translation grid's reach."""
 
     below: float = 0.82

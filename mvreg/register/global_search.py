@@ -238,7 +238,7 @@ def global_search(problem, model: PoseModel, search: GlobalSearch, similarity: S
     if grid is not None:
         # A dense grid first, at a coarser render: a start whose translation (or rotation) is far outside the
         # random rounds' spread (a regressor's estimate can be 100-300 mm off while its rotation is close, or
-        # 10-25° off in rotation) is moved next to the right one; the rounds below search around its maxima.
+        # 11-19° off in rotation) is moved next to the right one; the rounds below search around its maxima.
         score_initial = score_of(poses_of(centre))[0].clone()
         grid_fn = score_fn
         if grid.scale != search.scale:

@@ -80,7 +80,7 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         # the paper's 0 %. A pair with a view verified below 0.82 runs again, its global search widened (this
         # local stage's final similarity is the verification score: mncc at full resolution, the bone contrast
         # fitted); then each view still below 0.82 is searched again on its own after a rotation grid (±24°, 8°
-        # apart), kept only where its score rises: the views left over 10 mm inside the field had started 10-25°
+        # apart), kept only where its score rises: the views left over 10 mm inside the field had started 11-19°
         # off in rotation. A view still below 0.82 is a warning. The coarse renders read the shrunk volume (the
         # pyramid): the same views captured, 1.75 against 2.37 s per pair (H200). max_move is off: an estimate
         # far off must move far to be corrected, and the check flagged nearly every such view (docs/results.md).
