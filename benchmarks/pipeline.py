@@ -17,7 +17,8 @@ X-rays'). The run is ``python -m mvreg.evaluate`` on these settings; this script
 - the fine stage's failures and warnings (``mvreg.register``'s status);
 - wall time per pair: the regressor's (checkpoint load included) and the fine registration's.
 
-DiffDRR-rendered X-rays (another renderer) are listed as skipped when DiffDRR is not importable.
+``--sim-renderer diffdrr`` renders the X-rays with DiffDRR 0.6's own projector (diffdrr and torchio importable)
+instead of warp_drr's, so that the X-rays and the registration's DRRs come from different code.
 
     python benchmarks/pipeline.py --checkpoint runs/mvreg/model.pt --preset robust --pairs 10
     python benchmarks/pipeline.py --preset global --pairs 5 --device cpu     # trains a small regressor first
@@ -67,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
         "DRRs' bone-weighted density; with --drr-intensity mu the physics still differ)",
     )  # fmt: skip
     p.add_argument("--sim-bone", type=float, default=1.5, help="bone contrast of the X-rays")
+    p.add_argument(
+        "--sim-renderer", choices=("warp_drr", "diffdrr"), default="warp_drr",
+        help="the X-rays' projector: this project's, or DiffDRR 0.6's (diffdrr and torchio importable)",
+    )  # fmt: skip
     p.add_argument("--photons", type=float, default=2.0e4, help="photons per unattenuated pixel (0: no noise)")
     p.add_argument("--blur", type=float, default=0.7, help="detector blur sigma, px (0: none)")
     p.add_argument("--gamma", default="0.8,1.25", help="gamma range LOW,HIGH ('none')")
@@ -252,7 +257,8 @@ def main(argv: list[str] | None = None) -> dict:
         ckpt = Path(args.checkpoint)
     ev_argv = [
         "--cross", str(ckpt), "--pairs", str(args.pairs), "--seed", str(args.seed),
-        "--sim-intensity", args.sim_intensity, "--sim-bone", str(args.sim_bone), "--photons", str(args.photons),
+        "--sim-intensity", args.sim_intensity, "--sim-bone", str(args.sim_bone),
+        "--sim-renderer", args.sim_renderer, "--photons", str(args.photons),
         "--blur", str(args.blur), "--gamma", args.gamma, "--contrast", args.contrast,
         "--collimation", str(args.collimation), "--intensity", args.drr_intensity,
         "--bone-multiplier", str(args.bone_multiplier), "--preset", args.preset,
@@ -268,12 +274,6 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(2) from None
     args.preset = doc["register_preset"]  # auto resolved by the checkpoint's views
     rows = summarize(doc["views"])
-    try:
-        import diffdrr  # noqa: F401
-
-        diffdrr_note = "DiffDRR is importable, but its X-rays are not part of this benchmark yet"
-    except ImportError:
-        diffdrr_note = "DiffDRR X-rays skipped: diffdrr is not importable"
     headers = ["stage", "views", "median mm", "mean mm", "p90 mm", "< 1 mm", "> 10 mm", "SMRSR proj.",
                "failed", "warnings", "s / pair"]  # fmt: skip
     body = [
@@ -300,12 +300,12 @@ def main(argv: list[str] | None = None) -> dict:
         + f"\n{flag_line(fine)}"
         + f"\n{status_line(fine)}"
         + f"\nwall per pair, regressor + refinement: {_f(total, '.3g')} s ({doc['machine']['device_name']}, "
-        f"{doc['machine']['torch_threads']} torch threads)\n{diffdrr_note}"
+        f"{doc['machine']['torch_threads']} torch threads)\nX-rays rendered by {args.sim_renderer}"
         + (f"\nregressor: trained here ({trained['steps']} steps, {trained['wall_s']:.0f} s)" if trained else "")
     )
     print(table)
     path = Path(args.json) if args.json else out / "pipeline.json"
-    args.extra, args.trained, args.diffdrr = extra, trained, diffdrr_note
+    args.extra, args.trained = extra, trained
     if trained is None:  # a given checkpoint: the small training's options did not apply
         for name in ("train_steps", "train_size", "train_phantom", "train_batch"):
             setattr(args, name, None)
@@ -326,7 +326,7 @@ def main(argv: list[str] | None = None) -> dict:
         "wall_per_pair_s": total,
         "trained": trained,
         "registration": setting,
-        "diffdrr": diffdrr_note,
+        "sim_renderer": args.sim_renderer,
         "evaluation": str(out / "evaluate" / "results.json"),
     }
 

@@ -62,7 +62,7 @@ VARIANTS: dict[str, list[str]] = {
 }
 DEFAULT_VARIANTS = "default,paper,global,global+verify,temporal"
 THRESHOLDS = (0.6, 0.65, 0.7, 0.75, 0.8, 0.82, 0.85, 0.88, 0.9, 0.92, 0.94, 0.96)
-PHYSICS = ("sim_intensity", "sim_bone", "photons", "blur", "gamma", "contrast", "collimation", "drr_intensity", "bone_multiplier")
+PHYSICS = ("sim_intensity", "sim_renderer", "sim_bone", "photons", "blur", "gamma", "contrast", "collimation", "drr_intensity", "bone_multiplier")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("X-ray physics (benchmarks/pipeline.py's options; defaults: its own)")
     g.add_argument("--sim-intensity", choices=("mu", "diffdrr"), help="what the X-rays integrate")
     g.add_argument("--sim-bone", type=float, help="bone contrast of the X-rays")
+    g.add_argument("--sim-renderer", choices=("warp_drr", "diffdrr"), help="the X-rays' projector (DiffDRR's: diffdrr importable)")
     g.add_argument("--photons", type=float, help="photons per unattenuated pixel (0: no noise)")
     g.add_argument("--blur", type=float, help="detector blur sigma, px")
     g.add_argument("--gamma", help="gamma range LOW,HIGH ('none')")
@@ -159,9 +160,10 @@ def threshold_sweep(fine: list[dict], thresholds=THRESHOLDS) -> list[dict]:
     return rows
 
 
-def variant_row(name: str, options: list[str], records: list[dict], wall_s: float) -> dict:
+def variant_row(name: str, options: list[str], records: list[dict], wall_s: float, measure: str = "mncc") -> dict:
     """One variant's row from ``mvreg.evaluate``'s per-view records: every view, then the views in the field
-    (:func:`mvreg.metrics.in_field`) apart, and how many of the others the status flagged."""
+    (:func:`mvreg.metrics.in_field`) apart, and how many of the others the status flagged; ``measure``: the
+    verification's (``checks.verify_measure``), whose scores the threshold sweep reads."""
     coarse = [r for r in records if r["stage"] == "coarse" and r["counted"]]
     fine = [r for r in records if r["stage"] == "fine" and r["counted"]]
     told = status_counts(fine)  # views over 10 mm reported ok, views under 1 mm flagged
@@ -180,6 +182,7 @@ def variant_row(name: str, options: list[str], records: list[dict], wall_s: floa
         "under_1mm_flagged": told["under_1mm_flagged"],
         "wall_per_pair_s": fine[0]["wall_per_pair_s"] if fine else None,
         "command_wall_s": wall_s,
+        "verify_measure": measure,
         "sweep": threshold_sweep(fine),
         "in_field": {
             "views": len(inside),
@@ -222,14 +225,15 @@ def format_tables(rows: list[dict], skipped: list[dict]) -> str:
                  "and the others\n")
         text += run_record.format_table(heads, part)
     if rows:
-        heads = ["verification threshold"] + [r["variant"] for r in rows]
+        heads = ["verification threshold"] + [f"{r['variant']} ({r.get('verify_measure', 'mncc')})" for r in rows]
         sweep = [
             [f"{t:g}"] + [f"{r['sweep'][k]['over_10mm_passed']}/{r['sweep'][k]['over_10mm']} missed, "
                           f"{r['sweep'][k]['under_1mm_flagged']}/{r['sweep'][k]['under_1mm']} false"
                           for r in rows]
             for k, t in enumerate(THRESHOLDS)
         ]  # fmt: skip
-        text += "\n\nverification score (mncc at the final pose): views over 10 mm passed / views under 1 mm flagged\n"
+        text += ("\n\nverification score (each variant's measure at the final pose): views over 10 mm passed / "
+                 "views under 1 mm flagged\n")
         text += run_record.format_table(heads, sweep)
     return text
 
@@ -276,8 +280,9 @@ def main(argv: list[str] | None = None) -> dict:
         if status != "ok" or not result.is_file():
             skipped.append({"variant": name, "options": options, "status": status})
         else:
-            records = json.loads(result.read_text())["views"]
-            rows.append(variant_row(name, options, records, last_wall))
+            evaluated = json.loads(result.read_text())
+            records, measure = evaluated["views"], evaluated["register"]["checks"]["verify_measure"]
+            rows.append(variant_row(name, options, records, last_wall, measure))
             views += _views(name, records)
         table = format_tables(rows, skipped)
         doc = {"schema": SCHEMA, "command": command, "pairs": args.pairs, "seed": args.seed,

@@ -387,7 +387,7 @@ def test_pipeline_tiny_cpu_run_trains_predicts_refines_and_reports(tmp_path):
         assert 0 <= r["under_1mm_pct"] <= 100 and 0 <= r["over_10mm_pct"] <= 100
         assert r["wall_per_pair_s"] > 0
     assert got["wall_per_pair_s"] == pytest.approx(sum(r["wall_per_pair_s"] for r in data["rows"]))
-    assert "DiffDRR" in data["table"] and "trained here" in data["table"]
+    assert "X-rays rendered by warp_drr" in data["table"] and "trained here" in data["table"]
     # the per-view numbers come from mvreg.evaluate's results, whose fine rows carry the same distribution
     views = json.loads((out / "evaluate" / "results.json").read_text())["views"]
     fine = sorted(v["mtre_3d_mm"] for v in views if v["stage"] == "fine")

@@ -147,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="mu: physical attenuation and Beer-Lambert; diffdrr: the training density",
     )
     s.add_argument("--sim-bone", type=float, default=1.0, help="bone multiplier of the simulated X-rays")
+    s.add_argument("--sim-renderer", choices=("warp_drr", "diffdrr"), default="warp_drr",
+                   help="the X-rays' projector: this project's, or DiffDRR 0.6's own (diffdrr, torchio importable)")
     s.add_argument("--oversample", type=int, default=1, help="render at k x the resolution and average down")
     add_register_options(p, simulated=True)
     o = p.add_argument_group("output")
@@ -305,6 +307,7 @@ def _cases(args, device) -> list[Case]:
             intensity=args.sim_intensity,
             bone_multiplier=args.sim_bone,
             oversample=args.oversample,
+            renderer=args.sim_renderer,
         )
         names = [[f"{label}/pair{p:03d}/view{i}" for i in range(2)] for p in range(args.pairs)]
         counted = torch.ones(args.pairs, 2, dtype=torch.bool)
@@ -434,6 +437,7 @@ def run(args) -> dict[str, Any]:
             "intensity": args.sim_intensity,
             "bone_multiplier": args.sim_bone,
             "oversample": args.oversample,
+            "renderer": args.sim_renderer,
         },
         "init_noise": args.init_noise,
         "pairs": args.pairs,

@@ -37,6 +37,7 @@ def simulate_images(
     oversample: int = 1,
     chunk: int = 32,
     method: str = "siddon",
+    renderer: str = "warp_drr",
 ) -> torch.Tensor:
     """Simulated X-rays ``(P, N, 1, H, W)`` (line-integral domain, float32) at poses ``T (P, N, 4, 4)``.
 
@@ -44,7 +45,10 @@ def simulate_images(
     through Beer–Lambert and the degradations; ``"diffdrr"`` — the training density scaled to attenuation by
     :data:`DIFFDRR_MU_SCALE` (the renderer's own model: isolates the degradations from the model mismatch). ``oversample``: render at ``k×`` the
     detector resolution and average down (partial-pixel realism) before degrading. ``method``: the renderer's
-    (``"siddon"`` or ``"trilinear"``). The degradations draw their noise from ``generator``, chunk by chunk.
+    (``"siddon"`` or ``"trilinear"``). ``renderer``: ``"warp_drr"`` (this project's) or ``"diffdrr"`` — DiffDRR
+    0.6's own Siddon (or trilinear) projector in the same geometry (:func:`diffdrr_projector`), so that the X-rays
+    come from another implementation than the registration's DRRs. The degradations draw their noise from
+    ``generator``, chunk by chunk.
     """
     import warp_drr
 
@@ -60,7 +64,12 @@ def simulate_images(
         # a unitless density in [0, 1]: give it an attenuation scale (1 ↔ 0.05 mm⁻¹, dense bone) so that the
         # Beer–Lambert and photon-noise steps see realistic optical depths instead of underflowing
         vol = vol * DIFFDRR_MU_SCALE
-    drr = warp_drr.DRR(vol, scene.affine, det, method=method, check=False)
+    if renderer == "diffdrr":
+        drr = diffdrr_projector(vol, scene.affine, det, method)
+    elif renderer == "warp_drr":
+        drr = warp_drr.DRR(vol, scene.affine, det, method=method, check=False)
+    else:
+        raise ValueError(f"renderer must be 'warp_drr' or 'diffdrr', got {renderer!r}")
     flat = T.reshape(P * N, 4, 4).to(scene.device).float()
     out = []
     with torch.no_grad():
@@ -70,3 +79,42 @@ def simulate_images(
                 img = torch.nn.functional.avg_pool2d(img, oversample)
             out.append(degrade(img, degradation, generator=generator))
     return torch.cat(out).reshape(P, N, 1, scene.detector.height, scene.detector.width)
+
+
+def diffdrr_projector(volume: torch.Tensor, affine: torch.Tensor, detector, method: str = "siddon"):
+    """DiffDRR 0.6's renderer of ``volume`` ``(X, Y, Z)`` (voxel → world by ``affine`` ``(4, 4)``, mm) on
+    ``detector`` (a centred ``warp_drr.Detector``), as a callable ``render(T_world_from_cam (B, 4, 4)) → (B, 1, H,
+    W)`` float32 on the volume's device: the same line integrals as ``warp_drr.DRR`` in the same frames
+    (:mod:`warp_drr.interop`), from DiffDRR's own code.
+
+    The subject is built from torchio's public names as ``diffdrr.data.read`` builds it, with the volume as-is
+    (no HU transform, no re-centring) and the ``"AP"`` orientation, whose ``reorient`` the poses undo. One
+    difference is DiffDRR's own: its Siddon integrates the whole line through the volume, also beyond the detector
+    and behind the source, where warp_drr integrates from the source to the detector; the two agree wherever the
+    CT lies between them (tests/mvreg/test_evaluate.py). Raises
+    ``ImportError`` naming what to install when DiffDRR (or torchio) is not importable."""
+    from warp_drr.interop import REORIENT, diffdrr_detector_kwargs, diffdrr_from_warp_pose
+
+    try:
+        import torchio
+        from diffdrr.drr import DRR
+        from diffdrr.pose import RigidTransform
+    except ImportError as exc:
+        raise ImportError(
+            f"X-rays rendered by DiffDRR need diffdrr 0.6 and torchio (pip install diffdrr==0.6.1): {exc}"
+        ) from exc
+    if method not in ("siddon", "trilinear"):
+        raise ValueError(f"DiffDRR's renderer must be 'siddon' or 'trilinear', got {method!r}")
+    device = volume.device
+    A = torch.as_tensor(affine, dtype=torch.float64).cpu()
+    image = torchio.ScalarImage(tensor=volume.detach().float().cpu()[None], affine=A.numpy())
+    subject = torchio.Subject(volume=image, density=image, mask=None, orientation="AP",
+                              reorient=REORIENT["AP"].float(), fiducials=None)  # fmt: skip
+    drr = DRR(subject, **diffdrr_detector_kwargs(detector), renderer=method).to(device)
+
+    def render(T: torch.Tensor) -> torch.Tensor:
+        E = diffdrr_from_warp_pose(T.detach().double().cpu(), "AP").float().to(device)
+        with torch.no_grad():
+            return drr(RigidTransform(E)).float()
+
+    return render

@@ -221,3 +221,45 @@ def test_evaluate_registers_at_a_working_size(tmp_path, capsys):
     assert E.main([*argv, "--work-size", "4"]) == 2
     assert "--work-size must be at least 8" in capsys.readouterr().err
 
+
+
+def _small_scene():
+    from mvreg import training_config as C
+    from mvreg.scene import build_scene_from_config
+
+    cfg = C.preset("cpu")
+    cfg.data.phantom_shape, cfg.detector.size = (24, 24, 24), 24
+    scene = build_scene_from_config(cfg.validate(), torch.device("cpu"))
+    _, T = simulate_xrays.sample_pairs(scene, cfg.sampling, 2, torch.Generator().manual_seed(0))
+    return scene, T
+
+
+def test_diffdrr_rendered_xrays_need_diffdrr_and_say_so(monkeypatch):
+    from mvreg.degrade import Degradation
+
+    scene, T = _small_scene()
+    monkeypatch.setitem(__import__("sys").modules, "diffdrr", None)  # import diffdrr now raises ImportError
+    with pytest.raises(ImportError, match="diffdrr"):
+        simulate_xrays.simulate_images(scene, T, Degradation.none(), generator=torch.Generator(), renderer="diffdrr")
+    with pytest.raises(ValueError, match="renderer must be"):
+        simulate_xrays.simulate_images(scene, T, Degradation.none(), generator=torch.Generator(), renderer="astra")
+
+
+@pytest.mark.extras
+def test_diffdrr_rendered_xrays_match_warp_drrs():
+    """The same poses through DiffDRR's own Siddon: the same line integrals (float32 sums in another order) where
+    the volume lies between the source and the detector (beyond the detector DiffDRR integrates on, warp_drr
+    stops: the xrays module says so)."""
+    pytest.importorskip("diffdrr")
+    pytest.importorskip("torchio")
+    from mvreg.degrade import Degradation
+
+    scene, _ = _small_scene()
+    eps = torch.zeros(1, 2, 6, dtype=torch.float64)
+    eps[0, 1] = torch.tensor([0.1, -0.2, 0.15, 5.0, -8.0, 3.0])  # rad, mm
+    T = scene.poses(eps).cpu()
+    ours = simulate_xrays.simulate_images(scene, T, Degradation.none(), generator=torch.Generator())
+    theirs = simulate_xrays.simulate_images(scene, T, Degradation.none(), generator=torch.Generator(),
+                                            renderer="diffdrr")  # fmt: skip
+    assert float(ours.max()) > 1.0
+    torch.testing.assert_close(theirs, ours, atol=1e-4 * float(ours.max()), rtol=0)
