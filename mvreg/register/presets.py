@@ -32,8 +32,8 @@ from .config import (
 #: pairs that end below a verification threshold, then each view still below it searched again on its own after a
 #: rotation grid (the recapture stage), the views still below it flagged, the coarse renders from the shrunk
 #: volume: on 100 views of the chest CT's temporal pairs (H200, 256²) 98 % of the 92 views that show the patient
-#: under 1 mm and none over 10 mm, against the paper's 2 % and 3 %; every view over 10 mm flagged there, though on
-#: 6 held-out pairs (CPU, 128²) a view 42 mm off verified at 0.909 was reported ok (docs/results.md).
+#: under 1 mm and none over 10 mm, against the paper's 2 % and 3 %; the status by gradient correlation, which
+#: flags a far view that mncc verified (below; docs/results.md).
 #: The default for temporal views.
 _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` share
     levels=levels(4, 2, 1),
@@ -42,14 +42,20 @@ _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` s
     return_best=True,
 )
 _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)
-#: ``temporal``'s verification threshold (mncc at the final pose, the bone contrast fitted): a view verified below
-#: it is searched again (the retries, the recapture stage; kept only where its score rises) and, if still below,
-#: a warning. On 100 views of the chest CT's temporal pairs (H200, 256², seed 2026) after the recapture stage the
-#: views left over 10 mm (all 8 out of the field) scored at most 0.571, the captured ones from 0.658: at 0.82 none
-#: of the former passes and 12 of 90 captured views are flagged; 0.7 would flag 3 (docs/results.md). The default
-#: stays at 0.82: a far-off view reported ok is the worse error, and lower thresholds were measured on these
-#: views only (on the 32² phantom a view 65 mm off scored 0.73).
-TEMPORAL_VERIFY_BELOW = 0.82
+#: ``temporal``'s verification (the status, and which views the recapture stage searches again): gradient
+#: correlation at the final pose, at the working size. mncc, the similarity the local stage ascends, cannot tell a
+#: local optimum that matches the intensities from a capture: on 6 held-out pairs (CPU, 128², seed 2027) a view
+#: 42 mm off verified at mncc 0.909, above 5 of the 10 views under 3 mm; its gradient correlation was 0.54
+#: against 0.958-0.985 for theirs. On 100 views of the dev set (H200, 256², seed 2026) the captured views' gc is at least
+#: 0.927 but for one (0.755, the body on 21 % of the detector), the views left over 10 mm (all out of the field)
+#: at most 0.793, and before the recapture stage the one far view inside the field 0.508; at 0.9 no far view
+#: passes on either set and 1 of 94 captured views is flagged, where mncc at 0.82 flagged 12 of 90
+#: (docs/results.md).
+TEMPORAL_VERIFY_MEASURE = "gc"
+TEMPORAL_VERIFY_BELOW = 0.9
+#: ``temporal``'s retries: a pair whose local similarity (mncc, the bone contrast fitted) ends below it runs
+#: again, its global search widened; a view still below it is not flagged for that (the verification decides).
+TEMPORAL_RETRY_BELOW = 0.82
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
     "paper": RegisterConfig(),
     "diffpose": RegisterConfig(local=LocalConfig(
@@ -77,18 +83,21 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
     ),
     "temporal": RegisterConfig(
         # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
-        # the paper's 0 %. A pair with a view verified below 0.82 runs again, its global search widened (this
-        # local stage's final similarity is the verification score: mncc at full resolution, the bone contrast
-        # fitted); then each view still below 0.82 is searched again on its own after a rotation grid (±24°, 8°
-        # apart), kept only where its score rises: the views left over 10 mm inside the field had started 11-19°
-        # off in rotation. A view still below 0.82 is a warning. The coarse renders read the shrunk volume (the
+        # the paper's 0 %. A pair with a view whose final similarity (mncc at full resolution, the bone contrast
+        # fitted) is below 0.82 runs again, its global search widened; then each view whose gradient
+        # correlation is below 0.9 is searched again on its own after a rotation grid (±24°, 8° apart), kept
+        # only where its gc rises: the views left over 10 mm inside the field had started 11-19° off in
+        # rotation. A view still below 0.9 is a warning, whatever its mncc. The coarse renders read the shrunk volume (the
         # pyramid): the same views captured, 1.75 against 2.37 s per pair (H200). max_move is off: an estimate
-        # far off must move far to be corrected, and the check flagged nearly every such view (docs/results.md).
+        # far off must move far to be corrected, and the check flagged nearly every such view; so is the field
+        # check: a view recaptured from 42 mm to 0.5 mm (held-out pair, CPU) was flagged because less of the CT
+        # projects onto the detector at the truth (2 %) than at its start (6 %) (docs/results.md).
         local=_ROBUST_LOCAL,
         global_search=_GLOBAL,
-        retries=Retries(count=2, below=TEMPORAL_VERIFY_BELOW),
+        retries=Retries(count=2, below=TEMPORAL_RETRY_BELOW, flag=False),
         recapture=Recapture(below=TEMPORAL_VERIFY_BELOW),
-        checks=Checks(verify_below=TEMPORAL_VERIFY_BELOW, max_move_mm=0.0),
+        checks=Checks(verify_measure=TEMPORAL_VERIFY_MEASURE, verify_below=TEMPORAL_VERIFY_BELOW, max_move_mm=0.0,
+                      min_field_fraction=0.0),
         drr=DRRModel(pyramid=True),
     ),
 }

@@ -226,16 +226,18 @@ class RecaptureStage(Stage):
 
 
 def warn_low_similarity(res: RegistrationResult, tied: bool, retries: Retries) -> None:
-    """After the retries: the views still below ``retries.below`` that did not fail become ``"warning"``s
-    whose reason starts ``"low final similarity"`` (in place) — every view of a tied group below it (they
-    share one pose), else each view below it by its own similarity; ``res.retries["still_below"]`` the
-    ``(G, N)`` bool of those views. On the simulated X-rays of docs/results.md such pairs were mostly gross
-    failures, which nothing else flags: their similarity had risen from the start."""
+    """After the retries: ``res.retries["still_below"]``, the ``(G, N)`` bool of the views still below
+    ``retries.below`` — every view of a tied group below it (they share one pose), else each view below it by its
+    own similarity; with ``retries.flag`` those that did not fail become ``"warning"``s whose reason starts
+    ``"low final similarity"`` (in place). On the simulated X-rays of docs/results.md such pairs were mostly
+    gross failures, which nothing else flags: their similarity had risen from the start."""
     sim = res.similarity.cpu().double()
     G, N = sim.shape
     score = group_score(sim, tied)[:, None].expand(G, N) if tied else sim
     low = is_below(score, retries.below)
     res.retries["still_below"] = low
+    if not retries.flag:
+        return
     what = "the mean of its tied views" if tied else "this view"
     for g, i in low.nonzero().tolist():
         if res.status[g][i] != "failed":

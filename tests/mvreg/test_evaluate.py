@@ -126,7 +126,7 @@ def test_evaluate_coarse_then_fine_with_both_models(tmp_path, tiny_models):
     # DiffPose's baseline is refined with DiffPose's recipe, the others with the evaluation's (auto: temporal)
     by = doc["registration_by_method"]
     assert "mncc, schedule step" in by[E.DIFFPOSE_METHOD] and "lr 0.0075 / 7.5" in by[E.DIFFPOSE_METHOD]
-    assert "global stage" not in by[E.DIFFPOSE_METHOD] and "verified by mncc >= 0.82" in by[E.DIFFPOSE_METHOD]
+    assert "global stage" not in by[E.DIFFPOSE_METHOD] and "verified by gc >= 0.9" in by[E.DIFFPOSE_METHOD]
     assert "global stage 64 x 3 rounds" in by["cross-view"] and "up to 2 retries below" in by["cross-view"]
     md = (out / "tables.md").read_text()
     assert f"{E.ABLATION_METHOD}: 3D mTRE (mm)" in md and "cross-view: SMRSR" in md

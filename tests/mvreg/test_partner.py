@@ -77,7 +77,7 @@ def test_the_verification_check_and_its_options():
     cfg = R.register_config_from_args(p.parse_args(["--init-poses", "x.json", "--set", "checks.verify_below=0.6",
                                                     "--set", "partner.rounds=2"]))  # fmt: skip
     assert cfg.checks.verify_below == 0.6 and cfg.partner == R.Partner(rounds=2)
-    assert "restarted from their partner's pose" in cfg.describe(False) and "verified by mncc >= 0.6" in cfg.describe(False)
+    assert "restarted from their partner's pose" in cfg.describe(False) and "verified by gc >= 0.6" in cfg.describe(False)
     with pytest.raises(ValueError, match="needs a verification threshold"):
         R.register_preset("paper", {"partner.rounds": 1})
     with pytest.raises(ValueError, match="independent views"):
@@ -111,14 +111,16 @@ def test_the_command_line_exits_3_when_a_view_is_flagged(tmp_path):
 
 def test_the_default_on_temporal_views_flags_a_view_left_far_off_and_exits_non_zero(tmp_path):
     """The users' default for temporal views (``--preset auto`` = ``temporal``): a view whose start is far beyond
-    what its search reaches ends below the verification threshold, is retried, and is still flagged — never
-    ``ok`` — and the command's exit status says so; its partner, started near the truth, is ``ok``."""
+    what its search reaches is retried, ends below the verification threshold (gradient correlation) and is
+    flagged — never ``ok`` — and the command's exit status says so; its partner, started 9 mm off, is ``ok``.
+    Clean X-rays: on this smooth 32³ phantom noise, not edges, dominates the gradients of noisy ones (gc 0.25-0.45
+    even at the true pose, docs/registration.md)."""
     from mvreg.register.cli import main
 
     from .test_register import _simulate
 
-    sim = _simulate(tmp_path / "sim", 48, 32)
-    T = torch.tensor(json.loads((sim / "truth.json").read_text())["T_world_from_cam"], dtype=torch.float64)
+    sim = _simulate(tmp_path / "sim", 48, 32, clean=True)
+    T = torch.tensor(json.loads((sim / "init.json").read_text())["T_world_from_cam"], dtype=torch.float64)
     T0 = T.clone()
     T0[1, :3, 3] += torch.tensor([120.0, -90.0, 60.0], dtype=torch.float64)  # view 1: ~160 mm off
     (sim / "far.json").write_text(json.dumps({"T_world_from_cam": T0.tolist()}))
@@ -131,6 +133,6 @@ def test_the_default_on_temporal_views_flags_a_view_left_far_off_and_exits_non_z
     doc = json.loads(out.read_text())
     assert doc["preset"] == "temporal" and rc in (1, 3), (rc, doc["status"])
     near, far = doc["views"]
-    assert far["status"] != "ok" and far["verification_score"] < 0.82, far
-    assert near["status"] == "ok" and near["verification_score"] >= 0.82, near
+    assert far["status"] != "ok" and far["verification_score"] < 0.9 and "not verified: gc" in far["reason"], far
+    assert near["status"] == "ok" and near["verification_score"] >= 0.9, near
     assert far["retries"]["still_below_threshold"] is True and len(far["retries"]["similarity_per_run"]) == 3

@@ -125,11 +125,13 @@ def test_the_recapture_config_and_its_options():
     assert "views verified below 0.9 searched again after a rotation grid of 5³ (8°, 1/2, 2 maxima)" in cfg.describe(False)
     # the temporal preset's default: a 7³ rotation grid 8° apart, its 4 best maxima; recapture=none removes it
     temporal = R.register_preset("temporal")
-    assert temporal.recapture == R.Recapture(below=0.82) and temporal.checks.verify_below == 0.82
-    assert temporal.retries.below == 0.82 and temporal.drr.pyramid
+    assert temporal.recapture == R.Recapture(below=0.9) and temporal.checks.verify_below == 0.9
+    assert temporal.checks.verify_measure == "gc"  # the recapture stage's score is the verification's
+    assert temporal.retries.below == 0.82 and not temporal.retries.flag and temporal.drr.pyramid
     assert R.Recapture().grid == R.Grid(axes="rotation", points=7, spacing_deg=8.0, keep=4)
     said = temporal.describe(False)
-    assert "views verified below 0.82 searched again after a rotation grid" in said
+    assert "views verified below 0.9 searched again after a rotation grid" in said and "verified by gc >= 0.9" in said
+    assert "the views still below it not flagged" in said
     assert R.register_preset("temporal", {"recapture": "none"}).recapture is None
     p = R.build_parser()
     args = p.parse_args(["--init-poses", "x.json", "--preset", "temporal", "--set", "recapture=none"])

@@ -379,11 +379,13 @@ def test_bad_targets(problem):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _simulate(out, size, vox, seed=2):
-    """Two simulated views (mvreg.simulate) and an initial guess 2°-ish / 9 mm away from the truth."""
+def _simulate(out, size, vox, seed=2, clean=False):
+    """Two simulated views (mvreg.simulate; ``clean``: without noise, blur or shutters) and an initial guess
+    2°-ish / 9 mm away from the truth."""
     from mvreg import simulate
 
     argv = ["--out", str(out), "--size", str(size), "--phantom-shape", str(vox), "--seed", str(seed), "--png"]
+    argv += ["--clean"] if clean else []
     assert simulate.main(argv) == 0
     truth = json.loads((out / "truth.json").read_text())
     T = torch.tensor(truth["T_world_from_cam"], dtype=torch.float64)

@@ -94,6 +94,13 @@ def test_a_group_still_below_the_threshold_after_its_retries_is_a_warning_that_s
     assert [v["retries"]["still_below_threshold"] for v in res.group_json(1)["views"]] == [False, True]
     # without retries nothing is flagged for its similarity
     assert _register(far).status == [["ok", "ok"]]
+    # retries.flag off (a registration whose status is its verification's): the same runs, nothing flagged
+    quiet = _register(far, T0=torch.cat([T, T0]), targets=torch.cat([targets, targets]),
+                      **{"retries.count": 1, "retries.widen": 1.0, "retries.below": 0.99, "retries.flag": False})  # fmt: skip
+    torch.testing.assert_close(quiet.T_world_from_cam, res.T_world_from_cam, atol=0, rtol=0)
+    assert quiet.retries["still_below"].tolist() == [[False, False], [False, True]]
+    assert quiet.status[0] == res.status[0] and quiet.status[1] == ["ok", "ok"]
+    assert not any("low final similarity" in why for group in quiet.reasons for why in group)
 
 
 def test_retry_groups_tied_by_the_mean_independent_by_the_worst_view():
