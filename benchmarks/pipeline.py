@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--train-batch", type=int, default=4, help="samples per step")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
-    p.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together")
+    p.add_argument("--batch-pairs", type=int, default=0, help="pairs registered together (0: mvreg.evaluate's default for the device)")
     p.add_argument("--out", default="runs/pipeline", metavar="DIR", help="the evaluation's files and the training")
     p.add_argument("--json", metavar="PATH", help="the run record (default: OUT/pipeline.json)")
     return p

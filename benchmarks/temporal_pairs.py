@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
-    p.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together")
+    p.add_argument("--batch-pairs", type=int, default=0, help="pairs registered together (0: mvreg.evaluate's default for the device)")
     p.add_argument("--budget-s", type=float, default=0.0, help="wall budget for all variants (0: none)")
     p.add_argument("--out", default="runs/temporal_pairs", metavar="DIR", help="results and each variant's run")
     g = p.add_argument_group("X-ray physics (benchmarks/pipeline.py's options; defaults: its own)")

@@ -151,6 +151,17 @@ def _fine(
     return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low, ver
 
 
+#: Pairs registered together by default (``--batch-pairs 0``): a GPU renders a larger batch in one launch per
+#: step, where a CPU's cost grows with the pairs and a smaller batch keeps its memory down. A pair registered in
+#: a batch ends as it does alone, so the batch changes the wall time only.
+DEFAULT_BATCH_PAIRS = {"cuda": 64, "cpu": 16}
+
+
+def batch_pairs(args, device) -> int:
+    """The pairs per registration batch: ``args.batch_pairs``, or for 0 :data:`DEFAULT_BATCH_PAIRS` of the device."""
+    return args.batch_pairs or DEFAULT_BATCH_PAIRS.get(torch.device(device).type, 16)
+
+
 def _hypotheses_record(start) -> list:
     """Per pair and view of a cross-view start: ``{"start_hypothesis": the view whose estimate it starts from
     (or "mean"), "disagreement_mm": the partner's hypothesis' 3D distance from the view's own estimate}``."""
@@ -196,7 +207,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
         T_fine, status, sims, times, iters, engines, starts, low, ver = _fine(
-            working_case(case, getattr(args, "work_size", None)), T0, eps_hat, cfg_m, args.batch_pairs, method,
+            working_case(case, getattr(args, "work_size", None)), T0, eps_hat, cfg_m, batch_pairs(args, device), method,
             progress,
         )  # fmt: skip
         wall = time.perf_counter() - t0
@@ -244,7 +255,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         print(
             f"[mvreg.evaluate] {case.label} {name}: {P} pairs, {counted} X-rays counted | "
             f"{cfg_m.describe(case.fixed)} | fine registration {wall:.1f} s "
-            f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {args.batch_pairs}, "
+            f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {batch_pairs(args, device)}, "
             f"{', '.join(sorted(set(engines)))})",
             flush=True,
         )

@@ -38,6 +38,7 @@ from .cases import (
     ABLATION_METHOD,
     DIFFPOSE_METHOD,
     Case,
+    batch_pairs,
     evaluate_case,
     method_register_config,
     registration_defaults,
@@ -153,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_register_options(p, simulated=True)
     o = p.add_argument_group("output")
     o.add_argument("--out", default="runs/evaluate", metavar="DIR", help="results.json and tables.md go here")
-    o.add_argument("--batch-pairs", type=int, default=16, help="pairs registered together in one batch")
+    o.add_argument("--batch-pairs", type=int, default=0, help="pairs registered together (0: 64 on a GPU, 16 on a CPU)")
     o.add_argument(
         "--work-size", type=int, metavar="N",
         help="the fine registration's working size: the X-rays and their detector resized to N x N pixels "
@@ -383,8 +384,8 @@ def run(args) -> dict[str, Any]:
             raise ValueError(f"--init-noise must be DEG,MM, got {args.init_noise!r}") from None
     if args.work_size is not None and args.work_size < 8:
         raise ValueError(f"--work-size must be at least 8 pixels, got {args.work_size}")
-    if args.pairs < 1 or args.batch_pairs < 1:
-        raise ValueError("--pairs and --batch-pairs must be >= 1")
+    if args.pairs < 1 or args.batch_pairs < 0:
+        raise ValueError("--pairs must be >= 1 and --batch-pairs >= 0 (0: the device's default)")
     device = _device(args.device)
     registration_defaults(args)
     if check_register_options(args).hypotheses == "cross" and args.init_noise is not None:
@@ -426,8 +427,7 @@ def run(args) -> dict[str, Any]:
         "cts": {c.label: c.scene.source for c in cases},
         "metrics": {k: {"label": lab, "unit": u} for k, (lab, u) in METRICS.items()},
         "register": asdict(reg_cfg),
-        "work_size": args.work_size,
-        "register_preset": args.preset,
+        "work_size": args.work_size, "register_preset": args.preset,
         "registration_by_method": setting,
         "pairs_per_image": None if not args.deepfluoro else args.pairs_per_image,
         "simulation": None
@@ -440,7 +440,7 @@ def run(args) -> dict[str, Any]:
             "renderer": args.sim_renderer,
         },
         "init_noise": args.init_noise,
-        "pairs": args.pairs,
+        "pairs": args.pairs, "batch_pairs": batch_pairs(args, device),
         "seed": args.seed,
         "summary": summary,
         "views": records,

@@ -263,3 +263,16 @@ def test_diffdrr_rendered_xrays_match_warp_drrs():
                                             renderer="diffdrr")  # fmt: skip
     assert float(ours.max()) > 1.0
     torch.testing.assert_close(theirs, ours, atol=1e-4 * float(ours.max()), rtol=0)
+
+
+def test_batch_pairs_default_by_device_and_bad_values_refused():
+    import argparse
+
+    from mvreg.evaluate.cases import DEFAULT_BATCH_PAIRS, batch_pairs
+
+    assert batch_pairs(argparse.Namespace(batch_pairs=0), "cpu") == DEFAULT_BATCH_PAIRS["cpu"] == 16
+    assert batch_pairs(argparse.Namespace(batch_pairs=0), "cuda:1") == DEFAULT_BATCH_PAIRS["cuda"] == 64
+    assert batch_pairs(argparse.Namespace(batch_pairs=5), "cuda") == 5
+    args = E.build_parser().parse_args(["--pairs", "1", "--batch-pairs", "-1", "--device", "cpu"])
+    with pytest.raises(ValueError, match="--batch-pairs >= 0"):
+        E.run(args)
