@@ -152,8 +152,9 @@ def _fine(
 
 
 #: Pairs registered together by default (``--batch-pairs 0``): a GPU renders a larger batch in one launch per
-#: step, where a CPU's cost grows with the pairs and a smaller batch keeps its memory down. A pair registered in
-#: a batch ends as it does alone, so the batch changes the wall time only.
+#: step (50 temporal pairs of the chest CT in one batch: 1.50 s per pair against 1.64 s in batches of 16, one
+#: H100, docs/results.md), where a CPU's cost grows with the pairs and a smaller batch keeps its memory down. A
+#: pair registered in a batch ends as it does alone, so the batch changes the wall time only.
 DEFAULT_BATCH_PAIRS = {"cuda": 64, "cpu": 16}
 
 
