@@ -358,14 +358,18 @@ class Retries:
     for it, and a retry replaces a run only where it ends higher.
 
     ``below``: on the simulated X-rays of docs/results.md, tied pairs that ended under 1 mm had a mean
-    ``mncc`` of 0.81–0.99, those that ended over 10 mm 0.41–0.81. ``flag``: the views still below it after the
-    retries are warnings (the status of a registration without a verification of its own, :class:`Checks`)."""
+    ``mncc`` of 0.81–0.99, those that ended over 10 mm 0.41–0.81. ``score``: what is held to ``below`` —
+    ``"similarity"``, the local stage's final similarity, or ``"verification"``, the verification score at the
+    final pose (:class:`Checks` ``verify_measure``): partial views of a captured pose have a low similarity, not
+    a low gradient correlation. ``flag``: the views still below it after the retries are warnings (the status of a
+    registration without a verification of its own)."""
 
     count: int = 2
     below: float = 0.85
     widen: float = 2.0
     grid: Grid | None = None
     flag: bool = True
+    score: str = "similarity"
 
     def __post_init__(self):
         _positive_int("retries.count", self.count)
@@ -373,10 +377,11 @@ class Retries:
                f"retries.below must be a similarity in [-1, 1], got {self.below}")  # fmt: skip
         _check(math.isfinite(self.widen) and self.widen >= 1, f"retries.widen must be >= 1, got {self.widen}")
         _check(isinstance(self.flag, bool), f"retries.flag must be true or false, got {self.flag!r}")
+        _choice("retries.score", self.score, ("similarity", "verification"))
 
     def describe(self) -> str:
         return (
-            f"up to {self.count} retries below similarity {self.below:g} (spread x{self.widen:g} each"
+            f"up to {self.count} retries below {self.score} {self.below:g} (spread x{self.widen:g} each"
             + (f", {self.grid.describe()}" if self.grid else "")
             + ")"
             + ("" if self.flag else ", the views still below it not flagged")

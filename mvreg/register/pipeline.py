@@ -24,7 +24,7 @@ def stages_of(cfg: RegisterConfig) -> list[Stage]:
     if cfg.restarts is not None:
         stages.append(RestartStage(cfg.restarts, local, checks))
     if cfg.retries is not None:
-        stages.append(RetryStage(cfg.retries, search))
+        stages.append(RetryStage(cfg.retries, search, local.similarity, checks))
     if cfg.partner is not None:
         stages.append(PartnerStage(cfg.partner, stages[0], local.similarity, checks))
     if cfg.recapture is not None:

@@ -53,9 +53,6 @@ _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=
 #: (docs/results.md).
 TEMPORAL_VERIFY_MEASURE = "gc"
 TEMPORAL_VERIFY_BELOW = 0.9
-#: ``temporal``'s retries: a pair whose local similarity (mncc, the bone contrast fitted) ends below it runs
-#: again, its global search widened; a view still below it is not flagged for that (the verification decides).
-TEMPORAL_RETRY_BELOW = 0.82
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
     "paper": RegisterConfig(),
     "diffpose": RegisterConfig(local=LocalConfig(
@@ -83,10 +80,10 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
     ),
     "temporal": RegisterConfig(
         # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
-        # the paper's 0 %. A pair with a view whose final similarity (mncc at full resolution, the bone contrast
-        # fitted) is below 0.82 runs again, its global search widened; then each view whose gradient
-        # correlation is below 0.9 is searched again on its own after a rotation grid (±24°, 8° apart), kept
-        # only where its gc rises: the views left over 10 mm inside the field had started 11-19° off in
+        # the paper's 0 %. A pair with a view whose gradient correlation at the final pose is below 0.9 runs
+        # again, its global search widened (by mncc below 0.82 instead, captured partial views ran again: 15 of 94
+        # captured held-out views ended below it); then each view still below 0.9 is searched
+        # again on its own after a rotation grid (±24°, 8° apart), kept only where its gc rises: the views left over 10 mm inside the field had started 11-19° off in
         # rotation. A view still below 0.9 is a warning, whatever its mncc. The coarse renders read the shrunk volume (the
         # pyramid): the same views captured, 1.75 against 2.37 s per pair (H200). max_move is off: an estimate
         # far off must move far to be corrected, and the check flagged nearly every such view; so is the field
@@ -94,7 +91,7 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         # projects onto the detector at the truth (2 %) than at its start (6 %) (docs/results.md).
         local=_ROBUST_LOCAL,
         global_search=_GLOBAL,
-        retries=Retries(count=2, below=TEMPORAL_RETRY_BELOW, flag=False),
+        retries=Retries(count=2, below=TEMPORAL_VERIFY_BELOW, score="verification", flag=False),
         recapture=Recapture(below=TEMPORAL_VERIFY_BELOW),
         checks=Checks(verify_measure=TEMPORAL_VERIFY_MEASURE, verify_below=TEMPORAL_VERIFY_BELOW, max_move_mm=0.0,
                       min_field_fraction=0.0),

@@ -106,10 +106,23 @@ class RetryStage(Stage):
     ``retries.widen ** k`` × the spread (after ``retries.grid``'s translation grid where one is set, else the
     global search's); the better run by similarity is kept after each (:func:`~.selection.choose_runs`). A
     group's retries do not depend on which other groups are retried with it (the global stage shares its
-    offsets across groups). The views still below the threshold at the end are warnings (:meth:`flag`)."""
+    offsets across groups). With ``retries.score = "verification"`` the threshold holds the views' verification
+    scores (``similarity`` and ``checks``' measure at the final pose), not their similarity; the better run is
+    still the higher similarity. The views still below the threshold at the end are warnings (:meth:`flag`)."""
 
-    def __init__(self, retries: Retries, search: GlobalStage):
-        self.retries, self.search = retries, search
+    def __init__(self, retries: Retries, search: GlobalStage, similarity: Similarity | None = None,
+                 checks: Checks | None = None):  # fmt: skip
+        self.retries, self.search, self.similarity, self.checks = retries, search, similarity, checks
+        if retries.score == "verification" and (similarity is None or checks is None):
+            raise ValueError("retries by the verification score need the similarity settings and the checks")
+
+    def trigger_score(self, problem, res: RegistrationResult) -> torch.Tensor:
+        """``(G, N)`` what ``retries.below`` holds: the final similarity, or the verification score."""
+        if self.retries.score == "similarity":
+            return res.similarity.double().cpu()
+        from .verify import Verifier
+
+        return Verifier(problem, self.similarity, self.checks)(res.T_world_from_cam)
 
     def run(self, problem, model: PoseModel, res: RegistrationResult, progress=None) -> RegistrationResult:
         cfg = self.retries
@@ -121,8 +134,9 @@ class RetryStage(Stage):
         sims[0] = res.similarity.double().cpu()
         chosen = torch.zeros(G, N, dtype=torch.long)
         retried = torch.zeros(R, G, dtype=torch.bool)
+        score = self.trigger_score(problem, res)
         for k in range(1, R + 1):
-            need = retry_groups(res.similarity.cpu(), tied, cfg.below)
+            need = retry_groups(score, tied, cfg.below)
             if not need.any():
                 break
             idx = need.nonzero().flatten()
@@ -131,7 +145,8 @@ class RetryStage(Stage):
             sims[k, idx] = again.similarity.double().cpu()
             res, won = merge_runs(res, again, idx, tied)
             chosen[idx] = torch.where(won, k, chosen[idx])
-        res.retries = {"retried": retried, "similarity": sims, "chosen": chosen}
+            score = self.trigger_score(problem, res)
+        res.retries = {"retried": retried, "similarity": sims, "chosen": chosen, "score": score}
         return res
 
     def flag(self, res: RegistrationResult, model: PoseModel) -> None:
@@ -231,7 +246,7 @@ def warn_low_similarity(res: RegistrationResult, tied: bool, retries: Retries) -
     own similarity; with ``retries.flag`` those that did not fail become ``"warning"``s whose reason starts
     ``"low final similarity"`` (in place). On the simulated X-rays of docs/results.md such pairs were mostly
     gross failures, which nothing else flags: their similarity had risen from the start."""
-    sim = res.similarity.cpu().double()
+    sim = res.retries["score"] if retries.score == "verification" else res.similarity.cpu().double()
     G, N = sim.shape
     score = group_score(sim, tied)[:, None].expand(G, N) if tied else sim
     low = is_below(score, retries.below)
@@ -243,7 +258,7 @@ def warn_low_similarity(res: RegistrationResult, tied: bool, retries: Retries) -
         if res.status[g][i] != "failed":
             s = float(score[g, i])
             why = (
-                f"low final similarity: {s:.3f} ({what}) is still below retries.below = {retries.below:g} "
+                f"low final {retries.score}: {s:.3f} ({what}) is still below retries.below = {retries.below:g} "
                 f"after {retries.count} retries; likely a local optimum, check the overlay"
             )
             res.status[g][i] = "warning"

@@ -30,7 +30,7 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_temporal_one_otherwise()
     temporal = R.register_preset("temporal")
     assert (temporal.mode, temporal.global_search, temporal.local) == ("independent", rig.global_search,
                                                                       R.register_preset("global").local)
-    assert temporal.retries == R.Retries(count=2, below=0.82, flag=False) and temporal.partner is None
+    assert temporal.retries == R.Retries(count=2, below=0.9, score="verification", flag=False) and temporal.partner is None
     assert temporal.recapture == R.Recapture(below=0.9)  # views below it searched again after a rotation grid
     # the status: gradient correlation at the final pose, which told a far view that mncc verified
     assert (temporal.checks.verify_measure, temporal.checks.verify_below, temporal.checks.max_move_mm,

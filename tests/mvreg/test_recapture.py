@@ -127,7 +127,8 @@ def test_the_recapture_config_and_its_options():
     temporal = R.register_preset("temporal")
     assert temporal.recapture == R.Recapture(below=0.9) and temporal.checks.verify_below == 0.9
     assert temporal.checks.verify_measure == "gc"  # the recapture stage's score is the verification's
-    assert temporal.retries.below == 0.82 and not temporal.retries.flag and temporal.drr.pyramid
+    assert temporal.retries.below == 0.9 and temporal.retries.score == "verification" and not temporal.retries.flag
+    assert temporal.drr.pyramid
     assert R.Recapture().grid == R.Grid(axes="rotation", points=7, spacing_deg=8.0, keep=4)
     said = temporal.describe(False)
     assert "views verified below 0.9 searched again after a rotation grid" in said and "verified by gc >= 0.9" in said

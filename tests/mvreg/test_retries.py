@@ -139,3 +139,33 @@ def test_retries_under_auto_wait_for_the_views_kind_and_fail_where_the_preset_ha
     assert R.register_config_from_args(auto, fixed=False).retries.count == 2  # temporal views: temporal's
     with pytest.raises(ValueError, match="need a global search"):
         check_register_options(p.parse_args(["--init-poses", "x.json", "--preset", "paper", "--retries", "2"]))
+
+
+def test_retries_by_the_verification_score(far):
+    """``retries.score = "verification"``: the threshold holds each view's verification score at its final pose
+    (here gradient correlation), not its similarity; the better run is still the higher similarity."""
+    from mvreg.register.problem import RegistrationProblem
+    from mvreg.register.verify import Verifier
+
+    scene, vol, T, targets, T0, _c = far
+    by_gc = {**RETRY, "retries.score": "verification", "checks.verify_measure": "gc"}
+    once = _register(far)
+    problem = RegistrationProblem(vol, scene.affine, scene.detector, targets, "siddon")
+    gc = Verifier(problem, R.register_preset("paper", {**LOCAL, **NARROW}).local.similarity,
+                  R.Checks(verify_measure="gc"))(once.T_world_from_cam)  # fmt: skip
+    assert gc.min() < 0.99  # the stuck view
+    res = _register(far, **by_gc)
+    assert res.retries["retried"].tolist() == [[True]]
+    assert _mtre(scene, T, res.T_world_from_cam).max() < 1.5
+    # its last scores are the verification's at the final poses
+    final = Verifier(problem, R.register_preset("paper", {**LOCAL, **NARROW}).local.similarity,
+                     R.Checks(verify_measure="gc"))(res.T_world_from_cam)  # fmt: skip
+    torch.testing.assert_close(res.retries["score"], final)
+    # a threshold every view's gc passes: nothing is retried, the first run stands to the last bit
+    low = float(gc.min()) - 0.01
+    none = _register(far, **{**by_gc, "retries.below": low})
+    assert not none.retries["retried"].any()
+    torch.testing.assert_close(none.T_world_from_cam, once.T_world_from_cam, atol=0, rtol=0)
+    assert "retries below verification" in R.register_preset("paper", {**LOCAL, **NARROW, **by_gc}).describe(False)
+    with pytest.raises(ValueError, match="retries.score"):
+        R.Retries(score="truth")
