@@ -42,15 +42,15 @@ _ROBUST_LOCAL = LocalConfig(  # the local stage that ``robust`` and ``global`` s
     return_best=True,
 )
 _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=2)
-#: ``temporal``'s verification (the status, and which views the recapture stage searches again): gradient
-#: correlation at the final pose, at the working size. mncc, the similarity the local stage ascends, cannot tell a
-#: local optimum that matches the intensities from a capture: on 6 held-out pairs (CPU, 128², seed 2027) a view
-#: 42 mm off verified at mncc 0.909, above 5 of the 10 views under 3 mm; its gradient correlation was 0.54
-#: against 0.958-0.985 for theirs. On 100 views of the dev set (H200, 256², seed 2026) the captured views' gc is at least
-#: 0.927 but for one (0.755, the body on 21 % of the detector), the views left over 10 mm (all out of the field)
-#: at most 0.793, and before the recapture stage the one far view inside the field 0.508; at 0.9 no far view
-#: passes on either set and 1 of 94 captured views is flagged, where mncc at 0.82 flagged 12 of 90
-#: (docs/results.md).
+#: ``temporal``'s verification (the status; which views the retries and the recapture stage search again):
+#: gradient correlation at the final pose, at the working size. mncc, the similarity the local stage ascends,
+#: cannot tell a local optimum that matches the intensities from a capture: on 6 held-out pairs (CPU, 128², seed
+#: 2027) a view 42 mm off verified at mncc 0.909, above 5 of the 10 views under 3 mm; its gradient correlation
+#: was 0.54 against 0.958-0.985 for theirs. Read off that set and 100 views of a dev set (H200, 256², seed 2026:
+#: captured views gc >= 0.927 but one, 0.755 with the body on 21 % of the detector; far views <= 0.793), 0.9 then
+#: reported no view over 10 mm ok on 100 held-out views (seed 2028) nor on 100 X-rays rendered by DiffDRR, and
+#: flagged 1 captured view of 94 and of 85, where mncc at 0.82 flagged 15 of the 94 (docs/results.md). Those GPU
+#: runs retried by mncc below 0.82; retrying by gc (below) was measured on the CPU only.
 TEMPORAL_VERIFY_MEASURE = "gc"
 TEMPORAL_VERIFY_BELOW = 0.9
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
@@ -81,14 +81,15 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
     "temporal": RegisterConfig(
         # global's stages: on 100 views of temporal pairs of the chest CT (H100, 256²) 85 % under 1 mm against
         # the paper's 0 %. A pair with a view whose gradient correlation at the final pose is below 0.9 runs
-        # again, its global search widened (by mncc below 0.82 instead, captured partial views ran again: 15 of 94
-        # captured held-out views ended below it); then each view still below 0.9 is searched
-        # again on its own after a rotation grid (±24°, 8° apart), kept only where its gc rises: the views left over 10 mm inside the field had started 11-19° off in
-        # rotation. A view still below 0.9 is a warning, whatever its mncc. The coarse renders read the shrunk volume (the
-        # pyramid): the same views captured, 1.75 against 2.37 s per pair (H200). max_move is off: an estimate
-        # far off must move far to be corrected, and the check flagged nearly every such view; so is the field
-        # check: a view recaptured from 42 mm to 0.5 mm (held-out pair, CPU) was flagged because less of the CT
-        # projects onto the detector at the truth (2 %) than at its start (6 %) (docs/results.md).
+        # again, its global search widened (by mncc below 0.82 instead, captured partial views ran again: 15 of
+        # 94 captured held-out views ended below it); then each view still below 0.9 is searched again on its
+        # own after a rotation grid (±24°, 8° apart), kept only where its gc rises: the views left over 10 mm
+        # inside the field had started 11-19° off in rotation. A view still below 0.9 is a warning, whatever its
+        # mncc. The coarse renders read the shrunk volume (the pyramid): the same views captured, 1.75 against
+        # 2.37 s per pair (H200). max_move is off: an estimate far off must move far to be corrected, and the
+        # check flagged nearly every such view; so is the field check: a view recaptured from 42 mm to 0.5 mm
+        # (held-out pair, CPU) was flagged because less of the CT projects onto the detector at the truth (2 %)
+        # than at its start (6 %) (docs/results.md).
         local=_ROBUST_LOCAL,
         global_search=_GLOBAL,
         retries=Retries(count=2, below=TEMPORAL_VERIFY_BELOW, score="verification", flag=False),

@@ -81,11 +81,13 @@ def simulate_images(
     return torch.cat(out).reshape(P, N, 1, scene.detector.height, scene.detector.width)
 
 
-def diffdrr_projector(volume: torch.Tensor, affine: torch.Tensor, detector, method: str = "siddon"):
+def diffdrr_projector(volume: torch.Tensor, affine: torch.Tensor, detector, method: str = "siddon", poses: int = 4):
     """DiffDRR 0.6's renderer of ``volume`` ``(X, Y, Z)`` (voxel → world by ``affine`` ``(4, 4)``, mm) on
     ``detector`` (a centred ``warp_drr.Detector``), as a callable ``render(T_world_from_cam (B, 4, 4)) → (B, 1, H,
     W)`` float32 on the volume's device: the same line integrals as ``warp_drr.DRR`` in the same frames
-    (:mod:`warp_drr.interop`), from DiffDRR's own code.
+    (:mod:`warp_drr.interop`), from DiffDRR's own code, ``poses`` at a time (DiffDRR holds every ray's
+    intersections at once: 27 GB for 8 poses at 256² of the chest CT's shape on a GPU,
+    benchmarks/results/drr_speed_h200_1adfa31.json).
 
     The subject is built from torchio's public names as ``diffdrr.data.read`` builds it, with the volume as-is
     (no HU transform, no re-centring) and the ``"AP"`` orientation, whose ``reorient`` the poses undo. One
@@ -115,6 +117,6 @@ def diffdrr_projector(volume: torch.Tensor, affine: torch.Tensor, detector, meth
     def render(T: torch.Tensor) -> torch.Tensor:
         E = diffdrr_from_warp_pose(T.detach().double().cpu(), "AP").float().to(device)
         with torch.no_grad():
-            return drr(RigidTransform(E)).float()
+            return torch.cat([drr(RigidTransform(E[s : s + poses])).float() for s in range(0, E.shape[0], poses)])
 
     return render

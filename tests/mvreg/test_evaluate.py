@@ -263,6 +263,15 @@ def test_diffdrr_rendered_xrays_match_warp_drrs():
                                             renderer="diffdrr")  # fmt: skip
     assert float(ours.max()) > 1.0
     torch.testing.assert_close(theirs, ours, atol=1e-4 * float(ours.max()), rtol=0)
+    # rendered a pose at a time, the same images
+    one = simulate_xrays.diffdrr_projector(warp_drr_mu(scene), scene.affine, scene.detector, poses=1)
+    torch.testing.assert_close(one(T.reshape(-1, 4, 4)), theirs.reshape(-1, 1, 24, 24), atol=1e-5, rtol=0)
+
+
+def warp_drr_mu(scene):
+    import warp_drr
+
+    return warp_drr.hu_to_mu(scene.hu)
 
 
 def test_batch_pairs_default_by_device_and_bad_values_refused():
