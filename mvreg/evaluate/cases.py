@@ -153,8 +153,8 @@ def _fine(
 
 #: Pairs registered together by default (``--batch-pairs 0``): a GPU renders a larger batch in one launch per
 #: step (50 temporal pairs of the chest CT in one batch: 1.50 s per pair against 1.64 s in batches of 16, one
-#: H100, docs/results.md), where a CPU's cost grows with the pairs and a smaller batch keeps its memory down. A
-#: pair registered in a batch ends as it does alone, so the batch changes the wall time only.
+#: H100, docs/results.md); on a CPU 16 keeps the memory down (larger CPU batches were not timed). A pair
+#: registered in a batch ends as it does alone, so the batch changes the wall time only.
 DEFAULT_BATCH_PAIRS = {"cuda": 64, "cpu": 16}
 
 
