@@ -490,6 +490,9 @@ def test_temporal_pairs_tiny_cpu_run_compares_variants_on_the_same_pairs(tmp_pat
     assert {v["variant"] for v in views} == {"default", "loose"} and len(views) == 8  # 2 views x 2 stages x 2
     assert all(v["verification_score"] is not None for v in views if v["stage"] == "fine")
     assert "verification threshold" in (out / "summary.md").read_text()
+    # the sweep reads each variant's own verification measure: temporal's gc, global's mncc
+    assert (a["verify_measure"], b["verify_measure"]) == ("gc", "mncc")
+    assert "default (gc)" in (out / "summary.md").read_text()
 
 
 def test_volume_reads_tiny_cpu_run_compares_texture_with_array(tmp_path):
