@@ -116,13 +116,15 @@ class RetryStage(Stage):
         if retries.score == "verification" and (similarity is None or checks is None):
             raise ValueError("retries by the verification score need the similarity settings and the checks")
 
-    def trigger_score(self, problem, res: RegistrationResult) -> torch.Tensor:
-        """``(G, N)`` what ``retries.below`` holds: the final similarity, or the verification score."""
+    def trigger(self, problem):
+        """``trigger(result) → (G, N)``, what ``retries.below`` holds: the final similarity, or the verification
+        score at the final poses (its targets prepared once for every round)."""
         if self.retries.score == "similarity":
-            return res.similarity.double().cpu()
+            return lambda res: res.similarity.double().cpu()
         from .verify import Verifier
 
-        return Verifier(problem, self.similarity, self.checks)(res.T_world_from_cam)
+        verify = Verifier(problem, self.similarity, self.checks)
+        return lambda res: verify(res.T_world_from_cam)
 
     def run(self, problem, model: PoseModel, res: RegistrationResult, progress=None) -> RegistrationResult:
         cfg = self.retries
@@ -134,7 +136,8 @@ class RetryStage(Stage):
         sims[0] = res.similarity.double().cpu()
         chosen = torch.zeros(G, N, dtype=torch.long)
         retried = torch.zeros(R, G, dtype=torch.bool)
-        score = self.trigger_score(problem, res)
+        trigger = self.trigger(problem)
+        score = trigger(res)
         for k in range(1, R + 1):
             need = retry_groups(score, tied, cfg.below)
             if not need.any():
@@ -145,7 +148,7 @@ class RetryStage(Stage):
             sims[k, idx] = again.similarity.double().cpu()
             res, won = merge_runs(res, again, idx, tied)
             chosen[idx] = torch.where(won, k, chosen[idx])
-            score = self.trigger_score(problem, res)
+            score = trigger(res)
         res.retries = {"retried": retried, "similarity": sims, "chosen": chosen, "score": score}
         return res
 
@@ -243,7 +246,7 @@ class RecaptureStage(Stage):
 def warn_low_similarity(res: RegistrationResult, tied: bool, retries: Retries) -> None:
     """After the retries: ``res.retries["still_below"]``, the ``(G, N)`` bool of the views still below
     ``retries.below`` — every view of a tied group below it (they share one pose), else each view below it by its
-    own similarity; with ``retries.flag`` those that did not fail become ``"warning"``s whose reason starts
+    own score (``retries.score``: its similarity or its verification score); with ``retries.flag`` those that did not fail become ``"warning"``s whose reason starts
     ``"low final similarity"`` (in place). On the simulated X-rays of docs/results.md such pairs were mostly
     gross failures, which nothing else flags: their similarity had risen from the start."""
     sim = res.retries["score"] if retries.score == "verification" else res.similarity.cpu().double()
