@@ -181,6 +181,7 @@ def variant_row(name: str, options: list[str], records: list[dict], wall_s: floa
         "over_10mm_ok": told["over_10mm_ok"],
         "under_1mm_flagged": told["under_1mm_flagged"],
         "wall_per_pair_s": fine[0]["wall_per_pair_s"] if fine else None,
+        "stage_wall_per_pair_s": fine[0].get("stage_wall_per_pair_s") if fine else None,
         "command_wall_s": wall_s,
         "verify_measure": measure,
         "sweep": threshold_sweep(fine),
@@ -235,6 +236,13 @@ def format_tables(rows: list[dict], skipped: list[dict]) -> str:
         text += ("\n\nverification score (each variant's measure at the final pose): views over 10 mm passed / "
                  "views under 1 mm flagged\n")
         text += run_record.format_table(heads, sweep)
+    timed = [r for r in rows if r.get("stage_wall_per_pair_s")]
+    if timed:
+        names = list(dict.fromkeys(k for r in timed for k in r["stage_wall_per_pair_s"]))
+        heads = ["variant"] + names
+        body = [[r["variant"]] + [_f(r["stage_wall_per_pair_s"].get(k), ".3g") for k in names] for r in timed]
+        text += "\n\nwall per pair by stage (s; the registration's setup, its stages in order, its checks)\n"
+        text += run_record.format_table(heads, body)
     return text
 
 

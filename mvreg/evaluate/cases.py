@@ -98,18 +98,37 @@ def working_case(case: Case, size: int | None) -> Case:
     return dataclasses.replace(case, images=resize(case.images, size), detector=resize_detector(case.detector, size, size))
 
 
+@dataclasses.dataclass
+class FineRun:
+    """The fine registration of a case's ``P`` pairs: poses ``T (P, 2, 4, 4)``, per pair and view its status
+    (``"status: reason"``), similarities ``(P, 2, 2)`` initial / final, the optimisation seconds of each batch,
+    the iterations per pair, the engine of each batch, the start hypotheses (or ``None``), whether each view
+    ended below the retries' threshold (``None`` without retries), its verification score, and each stage's
+    wall time summed over the batches (s; ``RegistrationResult.stage_s``)."""
+
+    T: torch.Tensor
+    status: list
+    sims: torch.Tensor
+    times: list
+    iters: list
+    engines: list
+    starts: list | None
+    low: list
+    ver: list
+    stage_s: dict
+
+
 def _fine(
     case: Case, T0: torch.Tensor, eps_hat, reg_cfg: RegisterConfig, batch: int, method: str, progress=None
-):
+) -> FineRun:
     """Fine registration of every pair of a case, ``batch`` pairs per call (each pair's result the one it gets
-    alone); returns (T (P, 2, 4, 4), status (P, 2), similarity (P, 2, 2): initial / final, seconds per call,
-    iterations per pair, the engine of each call, the start hypotheses (or ``None``) and, per pair and view,
-    whether it ended below the retries' threshold (``None`` without retries) and its verification score)."""
+    alone)."""
     scene = case.scene
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.local.similarity.fit_bone else None
     outs, status, sims, times, iters, engines, starts, low, ver = [], [], [], [], [], [], [], [], []
+    stage_s: dict[str, float] = {}
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
         if reg_cfg.mode == "joint" and not case.fixed and case.eps_true is None:
@@ -148,7 +167,9 @@ def _fine(
         G, N = res.similarity.shape
         low += [[None] * N] * G if res.retries is None else res.retries["still_below"].tolist()
         ver += res.verification.tolist()
-    return torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low, ver
+        for name, sec in res.stage_s.items():
+            stage_s[name] = stage_s.get(name, 0.0) + sec
+    return FineRun(torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low, ver, stage_s)
 
 
 #: Pairs registered together by default (``--batch-pairs 0``): a GPU renders a larger batch in one launch per
@@ -207,11 +228,13 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         t0 = time.perf_counter()
         if progress is not None:
             progress.message(f"{case.label} {name}: fine registration of {P} pairs")
-        T_fine, status, sims, times, iters, engines, starts, low, ver = _fine(
+        run = _fine(
             working_case(case, getattr(args, "work_size", None)), T0, eps_hat, cfg_m, batch_pairs(args, device), method,
             progress,
         )  # fmt: skip
         wall = time.perf_counter() - t0
+        T_fine, status, sims, starts = run.T, run.status, run.sims, run.starts
+        stage_per_pair = {k: v / P for k, v in run.stage_s.items()}
         before = view_metrics(case.T_true, T0, pts, case.detector)
         after = view_metrics(case.T_true, T_fine, pts, case.detector)
         for p in range(P):
@@ -244,10 +267,11 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "reason": status[p][i].partition(": ")[2],
                         "similarity_initial": float(sims[p, i, 0]),
                         "similarity": float(sims[p, i, 1]),
-                        "iterations": iters[p],
-                        "low_similarity": low[p][i],  # still below retries.below after the retries
-                        "verification_score": ver[p][i],
+                        "iterations": run.iters[p],
+                        "low_similarity": run.low[p][i],  # still below retries.below after the retries
+                        "verification_score": run.ver[p][i],
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
+                        "stage_wall_per_pair_s": stage_per_pair,  # the same, stage by stage
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering
                         **(starts[p][i] if starts else {}),
                     }
@@ -256,8 +280,9 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
         print(
             f"[mvreg.evaluate] {case.label} {name}: {P} pairs, {counted} X-rays counted | "
             f"{cfg_m.describe(case.fixed)} | fine registration {wall:.1f} s "
-            f"({sum(times) / max(P, 1):.2f} s of optimisation per pair in batches of {batch_pairs(args, device)}, "
-            f"{', '.join(sorted(set(engines)))})",
+            f"({sum(run.times) / max(P, 1):.2f} s of optimisation per pair in batches of {batch_pairs(args, device)}, "
+            f"{', '.join(sorted(set(run.engines)))}; per pair "
+            f"{', '.join(f'{k} {v:.2f} s' for k, v in stage_per_pair.items())})",
             flush=True,
         )
     return records

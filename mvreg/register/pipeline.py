@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import time
+
 import torch
 
 from .checks import warn_implausible
@@ -87,20 +89,47 @@ def register(
     them are warnings (:func:`~.stages.warn_low_similarity`).
     """
     cfg = RegisterConfig() if cfg is None else cfg
+    clock = StageClock(targets.device)
     problem = RegistrationProblem(volume, affine, detector, targets, method, bone, pyramid=cfg.drr.pyramid)
-    return run_stages(problem, model, stages_of(cfg), cfg.checks, cfg.local.similarity, progress)
+    clock.lap("setup")
+    return run_stages(problem, model, stages_of(cfg), cfg.checks, cfg.local.similarity, progress, clock)
+
+
+def stage_name(stage: Stage) -> str:
+    """A stage's name in ``result.stage_s``: its class's, less ``Stage``, lower case (``RetryStage`` → ``"retry"``)."""
+    return type(stage).__name__.removesuffix("Stage").lower()
+
+
+class StageClock:
+    """Wall time per stage (s), the device synchronised at every lap so that queued kernels count where they ran."""
+
+    def __init__(self, device):
+        self.device = torch.device(device)
+        self.laps: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        now = time.perf_counter()
+        self.laps[name] = self.laps.get(name, 0.0) + now - self._t
+        self._t = now
 
 
 def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stage], checks: Checks,
-               similarity: Similarity, progress=None) -> RegistrationResult:
+               similarity: Similarity, progress=None, clock: StageClock | None = None) -> RegistrationResult:
     """Run ``stages`` (:func:`stages_of`) on ``problem`` from ``model``'s starts, then flag the implausible
     views (:func:`~.checks.warn_implausible` by ``checks``), let every stage flag its own, and score every view
     once more at its final pose (:mod:`.verify`, ``similarity`` with ``checks.verify_measure``), flagging those
-    below ``checks.verify_below``."""
+    below ``checks.verify_below``. ``result.stage_s`` gets each stage's wall time (``clock``'s laps so far
+    first)."""
+    clock = clock or StageClock(problem.targets.device)
     first, *later = stages
     res = first.run(problem, model, progress)
+    clock.lap(stage_name(first))
     for stage in later:
         res = stage.run(problem, model, res, progress)
+        clock.lap(stage_name(stage))
     warn_implausible(
         res.status, res.reasons, res.T_initial, res.T_world_from_cam, problem.volume.shape, problem.affine,
         problem.detector, checks,
@@ -108,4 +137,6 @@ def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stag
     for stage in stages:
         stage.flag(res, model)
     flag_unverified(res, Verifier(problem, similarity, checks)(res.T_world_from_cam), checks)
+    clock.lap("checks")
+    res.stage_s = dict(clock.laps)
     return res

@@ -59,6 +59,9 @@ class RegistrationResult:
             synchronising (s), the host time of one iteration's launch or graph replay (s; the median of a scale's
             first 32, the largest over the scales), their device time by CUDA events (s; ``None`` on CPU) and how
             many were issued.
+        stage_s: wall time (s, device synchronised) of each stage that ran, in order (:func:`~.pipeline.stage_name`:
+            ``"setup"`` the problem's preparation, then e.g. ``"global"``, ``"retry"``, ``"recapture"``, and
+            ``"checks"`` the plausibility checks and the final verification); empty until the pipeline has run.
     """
 
     T_world_from_cam: torch.Tensor
@@ -81,6 +84,7 @@ class RegistrationResult:
     verification: torch.Tensor | None = None
     engine: str = "loop"
     engine_timing: dict | None = field(default=None, repr=False)
+    stage_s: dict[str, float] = field(default_factory=dict)
 
     def group_json(self, g: int, names=None) -> dict[str, Any]:
         """One group's result as JSON-ready data (poses as nested lists, mm)."""
@@ -152,6 +156,7 @@ class RegistrationResult:
             "iterations": self.iterations[g],
             "time_s": self.time_s,
             "setup_s": self.setup_s,
+            "stage_s": dict(self.stage_s),
             "views": views,
             "trajectory": {
                 "iteration": tr["iteration"].tolist(),

@@ -232,3 +232,15 @@ def test_temporal_pairs_reports_the_views_in_the_field_apart():
     assert empty["in_field"]["over_10mm_ok"] == empty["in_field"]["under_1mm_flagged"] == 0
     assert empty["out_of_field"] == {"views": 6, "flagged": 2}
     assert "views in the field" in tp.format_tables([row, empty], [])
+
+
+def test_the_result_times_each_stage_in_order(without, recaptured):
+    # stage_s: the setup, each stage that ran (named by its class), then the checks; wall seconds, all of them
+    assert list(without.stage_s) == ["setup", "global", "checks"]
+    assert list(recaptured.stage_s) == ["setup", "global", "recapture", "checks"]
+    for res in (without, recaptured):
+        assert all(isinstance(s, float) and s >= 0.0 for s in res.stage_s.values())
+        assert res.stage_s["global"] > 0.0
+    # the recapture stage searched a view again (a global search and local stages): more than the checks cost
+    assert recaptured.stage_s["recapture"] > recaptured.stage_s["checks"]
+    assert recaptured.group_json(0)["stage_s"] == recaptured.stage_s
