@@ -87,8 +87,7 @@ class DRR(nn.Module):
         self.channels: tuple[int, ...] | None = None
         if labels is not None:
             labels = _checks.check_labels(labels, self.volume)
-            present = torch.unique(labels).tolist()
-            chosen = _checks.check_channels(channels, [int(v) for v in present])
+            chosen = _checks.check_channels(channels, _checks.present_labels(labels))
             self.channels = tuple(chosen)
             # The voxel -> output channel map is all the kernels need (a buffer: follows .to() and state_dict).
             self.register_buffer("channel_of_voxel", _checks.channel_map(labels, chosen))

@@ -26,6 +26,10 @@ class RegistrationProblem:
         pyramid: a render at a downsampling factor ``f > 1`` integrates the volume shrunk ``f`` times per axis
             (:func:`shrink_volume`), as ITK's multi-resolution registration shrinks both images per level:
             the coarse levels, the global search and its grids cost about ``f³`` times fewer voxel steps.
+
+    The shrunk volumes, the bone labels and the DRR modules are built once per problem and shared by its
+    :meth:`select` / :meth:`repeat` copies (the same volume): every stage renders through the same modules
+    instead of preparing the CT again (with ``fit_bone``, its voxel → channel map).
     """
 
     volume: torch.Tensor
@@ -36,6 +40,7 @@ class RegistrationProblem:
     bone: torch.Tensor | None = None
     pyramid: bool = False
     _shrunk: dict = field(default_factory=dict, repr=False, compare=False)
+    _drrs: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -74,7 +79,10 @@ class RegistrationProblem:
 
     def bone_labels(self) -> torch.Tensor:
         """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``fit_bone``, checked against the volume."""
-        return bone_labels(self.bone, self.volume)
+        key = ("labels", id(self.bone), id(self.volume))
+        if key not in self._drrs:
+            self._drrs[key] = bone_labels(self.bone, self.volume)
+        return self._drrs[key]
 
     def drr(self, detector=None, labels: torch.Tensor | None = None, factor: int = 1):
         """A ``warp_drr.DRR`` of the volume on ``detector`` (default: the problem's); with ``labels`` (the
@@ -82,6 +90,11 @@ class RegistrationProblem:
         downsampling factor; with :attr:`pyramid` the volume (and labels) shrunk by it."""
         import warp_drr
 
+        det = self.detector if detector is None else detector
+        # the labels of a problem are always its bone_labels(): whether there are any is the key's part
+        key = ("drr", det, int(factor), labels is not None, id(self.volume), id(self.bone))
+        if key in self._drrs:
+            return self._drrs[key]
         volume, affine = self.volume, self.affine
         if self.pyramid and factor > 1:
             if factor not in self._shrunk:
@@ -91,8 +104,8 @@ class RegistrationProblem:
             volume, affine, shrunk_labels = self._shrunk[factor]
             labels = None if labels is None else shrunk_labels.to(torch.uint8)
         label_kw = {} if labels is None else {"labels": labels, "channels": (0, 1)}
-        det = self.detector if detector is None else detector
-        return warp_drr.DRR(volume, affine, det, method=self.method, check=False, **label_kw)
+        self._drrs[key] = warp_drr.DRR(volume, affine, det, method=self.method, check=False, **label_kw)
+        return self._drrs[key]
 
 
 def bone_labels(bone, volume) -> torch.Tensor:

@@ -178,3 +178,22 @@ def test_all_channels_render_in_one_launch_forward_and_backward():
     with _runtime.launches_seen() as launched:
         drr(T).sum().backward()
     assert launched == ["render_labels_forward", "render_labels_backward"]
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.bool, torch.int16, torch.int64])
+def test_present_labels_and_the_channel_map_agree_with_a_sort(dtype):
+    # the counting / comparing fast paths (uint8 and bool labels, a few channels) against unique + a lookup
+    from warp_drr import _checks
+
+    gen = torch.Generator().manual_seed(3)
+    top = 2 if dtype == torch.bool else 12
+    labels = torch.randint(0, top, (9, 7, 5), generator=gen).to(dtype)
+    labels.view(-1)[0] = top - 1  # the largest label present
+    assert _checks.present_labels(labels) == [int(v) for v in torch.unique(labels).tolist()]
+    present = _checks.present_labels(labels)
+    for channels in (present[::-1][:3], present):  # a few channels (fast path), and all of them (12 > 8)
+        lut = {c: k for k, c in enumerate(channels)}
+        expect = torch.tensor([lut.get(int(v), -1) for v in labels.reshape(-1)], dtype=torch.int32)
+        got = _checks.channel_map(labels, channels)
+        assert got.dtype == torch.int32 and got.is_contiguous() and got.shape == labels.shape
+        assert torch.equal(got.reshape(-1), expect)
