@@ -45,9 +45,9 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "whose physics differ from the DRRs'; global: robust's local stage after a global search instead of "
         "restarts; rig: global's stages at the paper's learning rates, joint through the views' known "
         "relation, retrying the pairs that end at a low similarity (measured best from a regressor's "
-        "estimates on a fixed rig); temporal: global's stages, retrying the pairs with a view below the "
-        "verification threshold (mncc 0.82) and flagging those still below it (what auto gives temporal "
-        "pairs; docs/results.md)",
+        "estimates on a fixed rig); temporal: global's stages, retrying the pairs with a view whose gradient "
+        "correlation at the final pose is below 0.9, searching such views again after a rotation grid, and "
+        "flagging those still below it (what auto gives temporal pairs; docs/results.md)",
     )
     g.add_argument(
         "--set", dest="register_set", action="append", default=[], metavar="PATH=VALUE",

@@ -49,8 +49,9 @@ _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=
 #: was 0.54 against 0.958-0.985 for theirs. Read off that set and 100 views of a dev set (H200, 256², seed 2026:
 #: captured views gc >= 0.927 but one, 0.755 with the body on 21 % of the detector; far views <= 0.793), 0.9 then
 #: reported no view over 10 mm ok on 100 held-out views (seed 2028) nor on 100 X-rays rendered by DiffDRR, and
-#: flagged 1 captured view of 94 and of 85, where mncc at 0.82 flagged 15 of the 94 (docs/results.md). Those GPU
-#: runs retried by mncc below 0.82; retrying by gc (below) was measured on the CPU only.
+#: flagged 1 captured view of 94 and of 85, where mncc at 0.82 flagged 15 of the 94 (docs/results.md). Retrying
+#: by gc (below) rather than by mncc below 0.82 captured the same views on those three sets in 1.00-1.43 s per pair
+#: against 1.44-1.59 (H200).
 TEMPORAL_VERIFY_MEASURE = "gc"
 TEMPORAL_VERIFY_BELOW = 0.9
 REGISTER_PRESETS: dict[str, RegisterConfig] = {

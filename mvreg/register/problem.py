@@ -91,21 +91,26 @@ class RegistrationProblem:
         import warp_drr
 
         det = self.detector if detector is None else detector
-        # the labels of a problem are always its bone_labels(): whether there are any is the key's part
-        key = ("drr", det, int(factor), labels is not None, id(self.volume), id(self.bone))
+        # by the labels' identity: bone_labels() hands out one tensor per problem, so its stages share the module
+        key = ("drr", det, int(factor), None if labels is None else id(labels), id(self.volume))
         if key in self._drrs:
-            return self._drrs[key]
+            return self._drrs[key][0]
+        given = labels  # kept with the module, so that no other tensor can take its id while the entry lives
         volume, affine = self.volume, self.affine
         if self.pyramid and factor > 1:
             if factor not in self._shrunk:
-                shrunk = shrink_volume(volume, affine, factor)
-                bone = None if labels is None else shrink_volume(labels.float(), affine, factor, reduce="max")[0]
-                self._shrunk[factor] = (*shrunk, bone)
-            volume, affine, shrunk_labels = self._shrunk[factor]
-            labels = None if labels is None else shrunk_labels.to(torch.uint8)
+                self._shrunk[factor] = shrink_volume(volume, affine, factor)
+            volume, affine = self._shrunk[factor]
+            if labels is not None:  # a voxel of the shrunk volume is bone where any of its block is
+                lkey = ("shrunk labels", int(factor), id(given))
+                if lkey not in self._drrs:
+                    small = shrink_volume(given.float(), self.affine, factor, reduce="max")[0]
+                    self._drrs[lkey] = (small.to(torch.uint8), given)
+                labels = self._drrs[lkey][0]
         label_kw = {} if labels is None else {"labels": labels, "channels": (0, 1)}
-        self._drrs[key] = warp_drr.DRR(volume, affine, det, method=self.method, check=False, **label_kw)
-        return self._drrs[key]
+        module = warp_drr.DRR(volume, affine, det, method=self.method, check=False, **label_kw)
+        self._drrs[key] = (module, given)
+        return module
 
 
 def bone_labels(bone, volume) -> torch.Tensor:

@@ -62,3 +62,25 @@ def test_registration_with_the_pyramid_recovers_the_pose():
     err = M.mtre_3d(T, res.T_world_from_cam, scene.points)
     assert err.max() < 0.5, err
     assert "pyramid" in R.register_preset("paper", settings).describe(False)
+
+
+def test_a_problem_builds_each_renderer_once_for_every_copy_and_stage():
+    scene, vol, _eps, T, targets = _clean_problem(1, 1)
+    det = resize_detector(scene.detector, 16, 16)
+    problem = RegistrationProblem(vol, scene.affine, scene.detector, targets, bone=scene.hu > 350, pyramid=True)
+    labels = problem.bone_labels()
+    assert problem.bone_labels() is labels  # one label tensor per problem
+    plain, bone2 = problem.drr(det, factor=2), problem.drr(det, labels, factor=2)
+    # the retries' and the recapture stage's copies (select / repeat) render through the same modules
+    for copy in (problem, problem.select(torch.tensor([0])), problem.repeat(3)):
+        assert copy.drr(det, factor=2) is plain and copy.drr(det, copy.bone_labels(), factor=2) is bone2
+    assert problem.drr() is not plain and problem.drr() is problem.drr(scene.detector, factor=1)
+    # the shrunk volume once, rendered with and without the bone channel (in either order)
+    with torch.no_grad():
+        two = bone2(T.reshape(2, 4, 4).float())
+        one = plain(T.reshape(2, 4, 4).float())
+    assert two.shape == (2, 2, 16, 16)
+    torch.testing.assert_close(two.sum(1), one.view(2, 16, 16), rtol=1e-5, atol=1e-6)  # the channels add up
+    other = RegistrationProblem(vol, scene.affine, scene.detector, targets, bone=scene.hu > 350, pyramid=True)
+    assert other.drr(det, other.bone_labels(), factor=2).channels == (0, 1)  # labelled first, then plain
+    assert isinstance(other.drr(det, factor=2), warp_drr.DRR)
