@@ -89,7 +89,7 @@ def register(
     them are warnings (:func:`~.stages.warn_low_similarity`).
     """
     cfg = RegisterConfig() if cfg is None else cfg
-    clock = StageClock(targets.device)
+    clock = StageClock(volume.device)  # where the stages run (targets may come from the host)
     problem = RegistrationProblem(volume, affine, detector, targets, method, bone, pyramid=cfg.drr.pyramid)
     clock.lap("setup")
     return run_stages(problem, model, stages_of(cfg), cfg.checks, cfg.local.similarity, progress, clock)
@@ -123,7 +123,7 @@ def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stag
     once more at its final pose (:mod:`.verify`, ``similarity`` with ``checks.verify_measure``), flagging those
     below ``checks.verify_below``. ``result.stage_s`` gets each stage's wall time (``clock``'s laps so far
     first)."""
-    clock = clock or StageClock(problem.targets.device)
+    clock = clock or StageClock(problem.device)
     first, *later = stages
     res = first.run(problem, model, progress)
     clock.lap(stage_name(first))
