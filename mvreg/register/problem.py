@@ -80,9 +80,9 @@ class RegistrationProblem:
     def bone_labels(self) -> torch.Tensor:
         """The ``(X, Y, Z)`` uint8 labels (1 = bone) of ``fit_bone``, checked against the volume."""
         key = ("labels", id(self.bone), id(self.volume))
-        if key not in self._drrs:
-            self._drrs[key] = bone_labels(self.bone, self.volume)
-        return self._drrs[key]
+        if key not in self._drrs:  # every entry is (what was built, what it was built from)
+            self._drrs[key] = (bone_labels(self.bone, self.volume), self.bone)
+        return self._drrs[key][0]
 
     def drr(self, detector=None, labels: torch.Tensor | None = None, factor: int = 1):
         """A ``warp_drr.DRR`` of the volume on ``detector`` (default: the problem's); with ``labels`` (the
