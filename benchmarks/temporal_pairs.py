@@ -248,7 +248,7 @@ def format_tables(rows: list[dict], skipped: list[dict]) -> str:
 
 def _views(name: str, records: list[dict]) -> list[dict]:
     keep = ("pair", "view", "stage", "mtre_3d_mm", "status", "reason", "similarity", "verification_score",
-            "body_coverage")
+            "body_coverage", "structure")
     return [{"variant": name, **{k: r.get(k) for k in keep}} for r in records if r["counted"]]
 
 

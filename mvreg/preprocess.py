@@ -38,6 +38,7 @@ __all__ = [
     "minmax",
     "resize",
     "resize_detector",
+    "structure_share",
 ]
 
 #: The maximum intensity of the DeepFluoro images, DiffPose's ``I0`` of the log transform.
@@ -66,6 +67,23 @@ def check_image(image: torch.Tensor, name: str = "image") -> torch.Tensor:
             value = float(flat[0])
         raise ValueError(f"{name} is constant ({value:g}): there is nothing to register")
     return image
+
+
+def structure_share(image: torch.Tensor, cells: int = 16) -> torch.Tensor:
+    """How much an image shows: the share of its variance that its mean over square cells of ``1 / cells`` of
+    its smaller side keeps (``(..., H, W)`` → ``(...)`` float64 in [0, 1]; 1 for images under ``cells`` px).
+
+    Anatomy varies over many pixels and keeps nearly all of it; noise averages out over a cell of ``k²``
+    pixels (white noise keeps about ``1 / k²``). On the chest CT's simulated X-rays (2·10⁴ photons, 0.7 px
+    blur) every view showing any of the body, even 3 % of the detector, kept 0.81 or more at 64²-256²; the
+    views that missed the patient kept 0.02-0.09."""
+    H, W = image.shape[-2:]
+    k = max(1, min(H, W) // cells)
+    x = image.double().reshape(-1, 1, H, W)
+    total = x.var((-2, -1))
+    coarse = F.avg_pool2d(x, k).var((-2, -1))
+    share = torch.where(total > 0, coarse / total.clamp_min(1e-300), torch.zeros_like(total)).clamp(0, 1)
+    return share.reshape(image.shape[:-2])
 
 
 def center_crop(image: torch.Tensor, size) -> tuple[torch.Tensor, tuple[int, int]]:

@@ -103,8 +103,9 @@ class FineRun:
     """The fine registration of a case's ``P`` pairs: poses ``T (P, 2, 4, 4)``, per pair and view its status
     (``"status: reason"``), similarities ``(P, 2, 2)`` initial / final, the optimisation seconds of each batch,
     the iterations per pair, the engine of each batch, the start hypotheses (or ``None``), whether each view
-    ended below the retries' threshold (``None`` without retries), its verification score, and each stage's
-    wall time summed over the batches (s; ``RegistrationResult.stage_s``)."""
+    ended below the retries' threshold (``None`` without retries), its verification score, how much its X-ray
+    shows (``RegistrationResult.structure``), and each stage's wall time summed over the batches (s;
+    ``RegistrationResult.stage_s``)."""
 
     T: torch.Tensor
     status: list
@@ -115,6 +116,7 @@ class FineRun:
     starts: list | None
     low: list
     ver: list
+    structure: list
     stage_s: dict
 
 
@@ -127,7 +129,7 @@ def _fine(
     P = T0.shape[0]
     volume = registration_volume(scene, reg_cfg)
     bone = registration_bone(scene) if reg_cfg.local.similarity.fit_bone else None
-    outs, status, sims, times, iters, engines, starts, low, ver = [], [], [], [], [], [], [], [], []
+    outs, status, sims, times, iters, engines, starts, low, ver, shown = [], [], [], [], [], [], [], [], [], []
     stage_s: dict[str, float] = {}
     for s in range(0, P, batch):
         sl = slice(s, min(P, s + batch))
@@ -167,9 +169,12 @@ def _fine(
         G, N = res.similarity.shape
         low += [[None] * N] * G if res.retries is None else res.retries["still_below"].tolist()
         ver += res.verification.tolist()
+        shown += res.structure.tolist()
         for name, sec in res.stage_s.items():
             stage_s[name] = stage_s.get(name, 0.0) + sec
-    return FineRun(torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low, ver, stage_s)
+    return FineRun(
+        torch.cat(outs), status, torch.cat(sims), times, iters, engines, starts or None, low, ver, shown, stage_s
+    )
 
 
 #: Pairs registered together by default (``--batch-pairs 0``): a GPU renders a larger batch in one launch per
@@ -270,6 +275,7 @@ def evaluate_case(case: Case, reg_cfg, args, device, method: str, progress=None)
                         "iterations": run.iters[p],
                         "low_similarity": run.low[p][i],  # still below retries.below after the retries
                         "verification_score": run.ver[p][i],
+                        "structure": run.structure[p][i],  # how much the X-ray shows (checks.min_structure)
                         "wall_per_pair_s": wall / P,  # fine registration of the method's pairs, per pair
                         "stage_wall_per_pair_s": stage_per_pair,  # the same, stage by stage
                         "T_world_from_cam": T_fine[p, i].tolist(),  # mm; for overlays and re-rendering

@@ -2,13 +2,14 @@
 similarity alone. A view that did not fail gets ``status = "warning"`` and the reasons when its pose moved the
 CT further from the initial pose than the prior allows (``Checks.max_move_mm``), or when the CT left
 most of the detector's field (less than ``min_field_fraction`` of the share of the CT that projected onto it at
-the start)."""
+the start). :func:`flag_blank` warns of the views whose X-ray shows no structure (``Checks.min_structure``):
+they missed the patient, and no stage searches them again (:func:`blank_views`)."""
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["field_fraction", "warn_implausible"]
+__all__ = ["blank_views", "field_fraction", "flag_blank", "warn_implausible"]
 
 
 def _ct_grid(shape, affine, n: int = 5) -> torch.Tensor:
@@ -84,3 +85,31 @@ def warn_implausible(status, reasons, T_initial, T_end, shape, affine, detector,
             if why:
                 row[i] = "warning"
                 reasons[g][i] = "; ".join(why)
+
+
+def blank_views(targets: torch.Tensor, checks) -> tuple[torch.Tensor, torch.Tensor]:
+    """The views whose X-ray shows no structure: ``targets (G, N, 1, H, W)`` → ``(G, N)`` bool (none when
+    ``checks.min_structure`` is 0) and ``(G, N)`` float64 each view's
+    :func:`~mvreg.preprocess.structure_share` (at the working size), both on the CPU."""
+    from ..preprocess import structure_share
+
+    share = structure_share(targets[:, :, 0]).cpu()
+    return share < checks.min_structure, share
+
+
+def flag_blank(res, targets: torch.Tensor, checks) -> None:
+    """Record each view's structure share (``res.structure``) and, with ``checks.min_structure``, turn the
+    views that show no structure and did not fail into ``"warning"``s whose reason starts ``"no structure"``
+    (in place): nothing in them can be registered, whatever their similarity."""
+    blank, share = blank_views(targets, checks)
+    res.structure = share
+    for g, i in blank.nonzero().tolist():
+        if res.status[g][i] == "failed":
+            continue
+        why = (
+            f"no structure: the X-ray keeps {float(share[g, i]):.2f} of its variance over cells of 1/16 of "
+            f"its side, below checks.min_structure = {checks.min_structure:g} (noise keeps little, anatomy "
+            f"nearly all); it may have missed the patient, and no stage searched it again"
+        )
+        res.status[g][i] = "warning"
+        res.reasons[g][i] = f"{res.reasons[g][i]}; {why}" if res.reasons[g][i] else why

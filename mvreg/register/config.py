@@ -449,6 +449,10 @@ class Checks:
             128² and 64², docs/results.md).
             With ``DRRModel.pyramid`` a verification at a smaller size renders the shrunk volume, as every render
             at a downsampling factor does.
+        min_structure: a view whose X-ray shows no structure — it keeps less than this share of its variance
+            averaged over cells of 1/16 of its side (:func:`mvreg.preprocess.structure_share`; noise keeps
+            little, anatomy nearly all) — is a ``"warning"`` ("no structure"), and no later stage (retries,
+            partner, recapture) searches it again: nothing in it can be registered (0: off).
     """
 
     fail_drop: float = 0.0
@@ -457,6 +461,7 @@ class Checks:
     verify_measure: str = "mncc"
     verify_below: float = -1.0
     verify_size: int = 0
+    min_structure: float = 0.0
 
     def __post_init__(self):
         _finite("max_move_mm", self.max_move_mm, 0, " (0: no check)")
@@ -467,6 +472,8 @@ class Checks:
                f"verify_below must be a similarity in [-1, 1] (-1: no check), got {self.verify_below}")  # fmt: skip
         _check(0 <= self.min_field_fraction <= 1,
                f"min_field_fraction must be in [0, 1] (0: no check), got {self.min_field_fraction}")  # fmt: skip
+        _check(isinstance(self.min_structure, (int, float)) and 0 <= self.min_structure < 1,
+               f"min_structure must be in [0, 1) (0: no check), got {self.min_structure!r}")  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ import time
 
 import torch
 
-from .checks import warn_implausible
+from .checks import flag_blank, warn_implausible
 from .config import Checks, RegisterConfig, Similarity
 from .poses import PoseModel
 from .problem import RegistrationProblem
@@ -121,8 +121,8 @@ def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stag
     """Run ``stages`` (:func:`stages_of`) on ``problem`` from ``model``'s starts, then flag the implausible
     views (:func:`~.checks.warn_implausible` by ``checks``), let every stage flag its own, and score every view
     once more at its final pose (:mod:`.verify`, ``similarity`` with ``checks.verify_measure``), flagging those
-    below ``checks.verify_below``. ``result.stage_s`` gets each stage's wall time (``clock``'s laps so far
-    first)."""
+    below ``checks.verify_below`` and those whose X-ray shows no structure (:func:`~.checks.flag_blank`).
+    ``result.stage_s`` gets each stage's wall time (``clock``'s laps so far first)."""
     clock = clock or StageClock(problem.device)
     first, *later = stages
     res = first.run(problem, model, progress)
@@ -137,6 +137,7 @@ def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stag
     for stage in stages:
         stage.flag(res, model)
     flag_unverified(res, Verifier(problem, similarity, checks)(res.T_world_from_cam), checks)
+    flag_blank(res, problem.targets, checks)
     clock.lap("checks")
     res.stage_s = dict(clock.laps)
     return res

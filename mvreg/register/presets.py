@@ -96,7 +96,7 @@ REGISTER_PRESETS: dict[str, RegisterConfig] = {
         retries=Retries(count=2, below=TEMPORAL_VERIFY_BELOW, score="verification", flag=False),
         recapture=Recapture(below=TEMPORAL_VERIFY_BELOW),
         checks=Checks(verify_measure=TEMPORAL_VERIFY_MEASURE, verify_below=TEMPORAL_VERIFY_BELOW, max_move_mm=0.0,
-                      min_field_fraction=0.0),
+                      min_field_fraction=0.0, min_structure=0.5),
         drr=DRRModel(pyramid=True),
     ),
 }

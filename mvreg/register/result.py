@@ -52,6 +52,9 @@ class RegistrationResult:
             (relative to the config's ``bone_multiplier``).
         verification: ``(G, N)`` float64 each view's verification score at the returned pose
             (:mod:`mvreg.register.verify`), or ``None`` before the pipeline's checks.
+        structure: ``(G, N)`` float64 how much each view's X-ray shows
+            (:func:`mvreg.preprocess.structure_share` at the working size; ``Checks.min_structure`` flags
+            those below it), or ``None`` before the pipeline's checks.
         engine: what ran the iterations (``cfg.local.engine`` resolved): ``"loop"``, ``"static"``, ``"graph"``, or
             ``"static (CUDA graph capture failed: ...)"``; several scales that ran differently are listed.
         engine_timing: ``None`` for ``"loop"``; else ``{"capture_s", "launch_s", "call_s", "device_s",
@@ -82,6 +85,7 @@ class RegistrationResult:
     recapture: dict[str, torch.Tensor] | None = field(default=None, repr=False)
     bone_factor: torch.Tensor | None = None
     verification: torch.Tensor | None = None
+    structure: torch.Tensor | None = None
     engine: str = "loop"
     engine_timing: dict | None = field(default=None, repr=False)
     stage_s: dict[str, float] = field(default_factory=dict)
@@ -127,6 +131,9 @@ class RegistrationResult:
         if self.verification is not None:
             for i, view in enumerate(views):
                 view["verification_score"] = float(self.verification[g, i])
+        if self.structure is not None:
+            for i, view in enumerate(views):
+                view["structure"] = float(self.structure[g, i])
         if self.restarts is not None:
             for i, view in enumerate(views):
                 view["restarts"] = {

@@ -19,10 +19,20 @@ def group_score(similarity: torch.Tensor, tied: bool) -> torch.Tensor:
     return s.mean(1) if tied else s.min(1).values
 
 
-def retry_groups(similarity: torch.Tensor, tied: bool, below: float) -> torch.Tensor:
+def retry_groups(
+    similarity: torch.Tensor, tied: bool, below: float, skip: torch.Tensor | None = None
+) -> torch.Tensor:
     """``(G,)`` bool: the groups a retry runs again, those whose :func:`group_score` is below ``below``; a
-    non-finite similarity always counts as below."""
-    return is_below(group_score(similarity, tied), below)
+    non-finite similarity always counts as below. ``skip``: ``(G, N)`` bool views left out: a group is judged by
+    its other views alone (each skipped view counted at the mean of the others), and one with none left is not
+    run again."""
+    s = similarity.double()
+    if skip is None or not skip.any():
+        return is_below(group_score(s, tied), below)
+    keep = ~skip
+    others = torch.where(keep, s, torch.zeros_like(s)).sum(1) / keep.sum(1).clamp_min(1)
+    s = torch.where(skip, others[:, None], s)
+    return is_below(group_score(s, tied), below) & keep.any(1)
 
 
 def is_below(score: torch.Tensor, below: float) -> torch.Tensor:

@@ -14,6 +14,7 @@ import math
 
 import torch
 
+from .checks import blank_views
 from .config import Checks, GlobalSearch, Grid, LocalConfig, Partner, Recapture, Restarts, Retries, Similarity
 from .global_search import CandidateScorer, global_search
 from .local import run_local
@@ -108,7 +109,9 @@ class RetryStage(Stage):
     group's retries do not depend on which other groups are retried with it (the global stage shares its
     offsets across groups). With ``retries.score = "verification"`` the threshold holds the views' verification
     scores (``similarity`` and ``checks``' measure at the final pose), not their similarity; the better run is
-    still the higher similarity. The views still below the threshold at the end are warnings (:meth:`flag`)."""
+    still the higher similarity. A view whose X-ray shows no structure (``checks.min_structure``,
+    :func:`~.checks.blank_views`) does not make its group run again; its group is judged by its other views.
+    The views still below the threshold at the end are warnings (:meth:`flag`)."""
 
     def __init__(self, retries: Retries, search: GlobalStage, similarity: Similarity | None = None,
                  checks: Checks | None = None):  # fmt: skip
@@ -138,8 +141,9 @@ class RetryStage(Stage):
         retried = torch.zeros(R, G, dtype=torch.bool)
         trigger = self.trigger(problem)
         score = trigger(res)
+        blank = blank_views(problem.targets, self.checks or Checks())[0]  # without checks: none
         for k in range(1, R + 1):
-            need = retry_groups(score, tied, cfg.below)
+            need = retry_groups(score, tied, cfg.below, skip=blank)
             if not need.any():
                 break
             idx = need.nonzero().flatten()
@@ -162,7 +166,8 @@ class PartnerStage(Stage):
     again from the partner's registered pose (the two frames show one patient from nearly one view), through
     ``search`` (the :class:`GlobalStage`, or the :class:`LocalStage` without a global search); the view keeps
     the new run only where its verification score is higher (the other views are left as they are). A pair
-    restarted in a batch ends as it does alone. ``partner.rounds`` times, each from the latest poses.
+    restarted in a batch ends as it does alone. ``partner.rounds`` times, each from the latest poses. A view
+    whose X-ray shows no structure (``checks.min_structure``) is not restarted.
     ``result.partner`` lists ``{"restarted": (R, G, N) bool, "score": (R + 1, G, N), "chosen": (G, N)}``."""
 
     def __init__(self, partner: Partner, search: Stage, similarity: Similarity, checks: Checks):
@@ -178,9 +183,10 @@ class PartnerStage(Stage):
         scores[0] = score
         restarted = torch.zeros(R, G, N, dtype=torch.bool)
         chosen = torch.zeros(G, N, dtype=torch.long)
+        blank = blank_views(problem.targets, self.checks)[0]
         for k in range(1, R + 1):
             low = unverified(score, self.checks)
-            need = low & (~low).any(1, keepdim=True)  # a partner above the threshold to start from
+            need = low & ~blank & (~low).any(1, keepdim=True)  # a partner above the threshold to start from
             if not need.any():
                 break
             idx = need.any(1).nonzero().flatten()
@@ -207,7 +213,8 @@ class RecaptureStage(Stage):
     (:class:`~.config.Recapture`): ``search`` (the :class:`GlobalStage`) from the view's own start after
     ``recapture.grid``, then the local stage from each of its maxima; the view keeps the new pose only where its
     verification score rises (its partner view, verified or not, is left as it is: each searched view is a
-    one-view group of its own, so a view recaptured in a batch ends as it does alone). ``result.recapture``
+    one-view group of its own, so a view recaptured in a batch ends as it does alone); a view whose X-ray
+    shows no structure (``checks.min_structure``) is not searched. ``result.recapture``
     lists ``{"searched": (G, N) bool, "score": (2, G, N) before / after (NaN where not searched), "won": (G, N)
     bool}``; ``result.global_search`` still describes the first stage's search."""
 
@@ -222,7 +229,7 @@ class RecaptureStage(Stage):
 
         G, N = model.shape
         score = Verifier(problem, self.similarity, self.checks)(res.T_world_from_cam)
-        low = is_below(score, self.recapture.below)
+        low = is_below(score, self.recapture.below) & ~blank_views(problem.targets, self.checks)[0]
         scores = torch.full((2, G, N), math.nan, dtype=torch.float64)
         scores[0] = score
         won_all = torch.zeros(G, N, dtype=torch.bool)
