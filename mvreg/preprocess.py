@@ -74,9 +74,10 @@ def structure_share(image: torch.Tensor, cells: int = 16) -> torch.Tensor:
     its smaller side keeps (``(..., H, W)`` → ``(...)`` float64 in [0, 1]; 1 for images under ``cells`` px).
 
     Anatomy varies over many pixels and keeps nearly all of it; noise averages out over a cell of ``k²``
-    pixels (white noise keeps about ``1 / k²``). On the chest CT's simulated X-rays (2·10⁴ photons, 0.7 px
-    blur) every view showing any of the body, even 3 % of the detector, kept 0.81 or more at 64²-256²; the
-    views that missed the patient kept 0.02-0.09."""
+    pixels (white noise keeps about ``1 / k²``). On 300 simulated X-rays of the chest CT's temporal pairs (256²,
+    2·10⁴ photons, 0.7 px blur) the views that missed the patient kept 0.02 (0.09 at 64²), every view with the
+    body on 10 % of the detector or more 0.89 or more, and slivers of the body's edge (1.4-7.5 % of the
+    detector) 0.43-0.98 (docs/results.md)."""
     H, W = image.shape[-2:]
     k = max(1, min(H, W) // cells)
     x = image.double().reshape(-1, 1, H, W)
