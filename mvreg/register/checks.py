@@ -109,7 +109,7 @@ def flag_blank(res, targets: torch.Tensor, checks) -> None:
         why = (
             f"no structure: the X-ray keeps {float(share[g, i]):.2f} of its variance over cells of 1/16 of "
             f"its side, below checks.min_structure = {checks.min_structure:g} (noise keeps little, anatomy "
-            f"nearly all); it may have missed the patient, and no stage searched it again"
+            f"nearly all); it may have missed the patient (no later stage ran for it)"
         )
         res.status[g][i] = "warning"
         res.reasons[g][i] = f"{res.reasons[g][i]}; {why}" if res.reasons[g][i] else why

@@ -51,7 +51,7 @@ _GLOBAL = GlobalSearch(candidates=64, keep=1, rot_deg=4.0, trans_mm=30.0, scale=
 #: reported no view over 10 mm ok on 100 held-out views (seed 2028) nor on 100 X-rays rendered by DiffDRR, and
 #: flagged 1 captured view of 94 and of 85, where mncc at 0.82 flagged 15 of the 94 (docs/results.md). Retrying
 #: by gc (below) rather than by mncc below 0.82 captured the same views on those three sets in 1.00-1.43 s per pair
-#: against 1.44-1.59 (H200).
+#: against 1.44-1.59 (H200); skipping the views that show no structure (``min_structure``), in 0.90-1.24 s.
 TEMPORAL_VERIFY_MEASURE = "gc"
 TEMPORAL_VERIFY_BELOW = 0.9
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
