@@ -47,7 +47,8 @@ def add_register_options(p: argparse.ArgumentParser, *, simulated: bool = False)
         "relation, retrying the pairs that end at a low similarity (measured best from a regressor's "
         "estimates on a fixed rig); temporal: global's stages, retrying the pairs with a view whose gradient "
         "correlation at the final pose is below 0.9, searching such views again after a rotation grid, and "
-        "flagging those still below it (what auto gives temporal pairs; docs/results.md)",
+        "flagging those still below it and those whose X-ray shows no structure (what auto gives temporal "
+        "pairs; docs/results.md)",
     )
     g.add_argument(
         "--set", dest="register_set", action="append", default=[], metavar="PATH=VALUE",

@@ -35,6 +35,7 @@ def test_auto_is_the_rig_preset_for_fixed_views_and_the_temporal_one_otherwise()
     # the status: gradient correlation at the final pose, which told a far view that mncc verified
     assert (temporal.checks.verify_measure, temporal.checks.verify_below, temporal.checks.max_move_mm,
             temporal.checks.min_field_fraction) == ("gc", 0.9, 0.0, 0.0)  # fmt: skip
+    assert temporal.checks.min_structure == 0.5 and rig.checks.min_structure == 0.0  # blank views: temporal's
     assert temporal.drr.pyramid and not rig.drr.pyramid  # temporal's coarse renders read the shrunk volume
     assert rig.checks.max_move_mm == 0.0 and rig.checks.verify_below == -1  # its status: the retries' threshold
     assert _cfg(["--preset", "paper"], fixed=True).mode == "independent"  # the reproducible setting
