@@ -99,7 +99,7 @@ def blank_views(targets: torch.Tensor, checks) -> tuple[torch.Tensor, torch.Tens
 
 def flag_blank(res, targets: torch.Tensor, checks) -> None:
     """Record each view's structure share (``res.structure``) and, with ``checks.min_structure``, turn the
-    views that show no structure and did not fail into ``"warning"``s whose reason starts ``"no structure"``
+    views that show no structure and did not fail into ``"warning"``s whose reason includes ``"no structure"``
     (in place): nothing in them can be registered, whatever their similarity."""
     blank, share = blank_views(targets, checks)
     res.structure = share
