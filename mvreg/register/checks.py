@@ -87,22 +87,18 @@ def warn_implausible(status, reasons, T_initial, T_end, shape, affine, detector,
                 reasons[g][i] = "; ".join(why)
 
 
-def blank_views(targets: torch.Tensor, checks) -> tuple[torch.Tensor, torch.Tensor]:
-    """The views whose X-ray shows no structure: ``targets (G, N, 1, H, W)`` → ``(G, N)`` bool (none when
-    ``checks.min_structure`` is 0) and ``(G, N)`` float64 each view's
-    :func:`~mvreg.preprocess.structure_share` (at the working size), both on the CPU."""
-    from ..preprocess import structure_share
-
-    share = structure_share(targets[:, :, 0]).cpu()
-    return share < checks.min_structure, share
+def blank_views(problem, checks) -> torch.Tensor:
+    """``(G, N)`` bool on the CPU: the views of ``problem`` (a :class:`~.problem.RegistrationProblem`) whose
+    X-ray shows no structure, below ``checks.min_structure`` (none when it is 0)."""
+    return problem.structure() < checks.min_structure
 
 
-def flag_blank(res, targets: torch.Tensor, checks) -> None:
+def flag_blank(res, problem, checks) -> None:
     """Record each view's structure share (``res.structure``) and, with ``checks.min_structure``, turn the
     views that show no structure and did not fail into ``"warning"``s whose reason includes ``"no structure"``
     (in place): nothing in them can be registered, whatever their similarity."""
-    blank, share = blank_views(targets, checks)
-    res.structure = share
+    blank = blank_views(problem, checks)
+    res.structure = share = problem.structure()
     for g, i in blank.nonzero().tolist():
         if res.status[g][i] == "failed":
             continue

@@ -137,7 +137,7 @@ def run_stages(problem: RegistrationProblem, model: PoseModel, stages: list[Stag
     for stage in stages:
         stage.flag(res, model)
     flag_unverified(res, Verifier(problem, similarity, checks)(res.T_world_from_cam), checks)
-    flag_blank(res, problem.targets, checks)
+    flag_blank(res, problem, checks)
     clock.lap("checks")
     res.stage_s = dict(clock.laps)
     return res

@@ -84,6 +84,16 @@ class RegistrationProblem:
             self._drrs[key] = (bone_labels(self.bone, self.volume), self.bone)
         return self._drrs[key][0]
 
+    def structure(self) -> torch.Tensor:
+        """``(G, N)`` float64 on the CPU: how much each target shows (:func:`mvreg.preprocess.structure_share`),
+        computed once for the stages and checks that ask."""
+        key = ("structure", id(self.targets))
+        if key not in self._drrs:
+            from ..preprocess import structure_share
+
+            self._drrs[key] = (structure_share(self.targets[:, :, 0]).cpu(), self.targets)
+        return self._drrs[key][0]
+
     def drr(self, detector=None, labels: torch.Tensor | None = None, factor: int = 1):
         """A ``warp_drr.DRR`` of the volume on ``detector`` (default: the problem's); with ``labels`` (the
         :meth:`bone_labels`) it renders bone and the rest as two channels. ``factor``: the render's

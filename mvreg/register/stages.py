@@ -141,7 +141,7 @@ class RetryStage(Stage):
         retried = torch.zeros(R, G, dtype=torch.bool)
         trigger = self.trigger(problem)
         score = trigger(res)
-        blank = blank_views(problem.targets, self.checks or Checks())[0]  # without checks: none
+        blank = blank_views(problem, self.checks or Checks())  # without checks: none
         for k in range(1, R + 1):
             need = retry_groups(score, tied, cfg.below, skip=blank)
             if not need.any():
@@ -183,7 +183,7 @@ class PartnerStage(Stage):
         scores[0] = score
         restarted = torch.zeros(R, G, N, dtype=torch.bool)
         chosen = torch.zeros(G, N, dtype=torch.long)
-        blank = blank_views(problem.targets, self.checks)[0]
+        blank = blank_views(problem, self.checks)
         for k in range(1, R + 1):
             low = unverified(score, self.checks)
             need = low & ~blank & (~low).any(1, keepdim=True)  # a partner above the threshold to start from
@@ -229,7 +229,7 @@ class RecaptureStage(Stage):
 
         G, N = model.shape
         score = Verifier(problem, self.similarity, self.checks)(res.T_world_from_cam)
-        low = is_below(score, self.recapture.below) & ~blank_views(problem.targets, self.checks)[0]
+        low = is_below(score, self.recapture.below) & ~blank_views(problem, self.checks)
         scores = torch.full((2, G, N), math.nan, dtype=torch.float64)
         scores[0] = score
         won_all = torch.zeros(G, N, dtype=torch.bool)
